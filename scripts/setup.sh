@@ -1,0 +1,16 @@
+#!/usr/bin/env bash
+# Installs torchrl_flowvla into the current Python environment.
+# - Installs the local CPU wheel torch==2.13.0 only when no torch is importable;
+#   an installed torch (CPU or CUDA) is kept as it is.
+# - Then installs the package in editable mode with the dev and mnist extras.
+set -euo pipefail
+PY="${PYTHON:-python3}"
+cd "$(dirname "$0")/.."
+if ! "$PY" -c "import torch" >/dev/null 2>&1; then
+    echo "[setup] no torch found: installing torch==2.13.0"
+    "$PY" -m pip install -q "torch==2.13.0"
+else
+    echo "[setup] keeping installed torch $("$PY" -c 'import torch; print(torch.__version__)')"
+fi
+"$PY" -m pip install -q -e ".[dev,mnist]"
+echo "[setup] done"

@@ -1,0 +1,84 @@
+"""Velocity heads ``v_theta(x_t, t, c)``.
+
+Every head is a plain ``nn.Module`` with one signature, so it can be wrapped in a
+``TensorDictModule(head, in_keys=[("flow", "x_t"), "flow_time", "condition"],
+out_keys=[("flow", "velocity")])``:
+
+    head(x_t: [*B, *event], t: [*B], condition: [*B, D] | [*B, N, D] | None) -> [*B, *event]
+
+``t`` is in the paper's coordinate (``t = 0`` noise, ``t = 1`` data). The MLP head takes a
+condition vector; a transformer head (VLA issue) takes condition tokens through the same call.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+__all__ = ["SinusoidalTimeEmbedding", "MLPVelocityHead"]
+
+
+class SinusoidalTimeEmbedding(nn.Module):
+    """``t`` (``[*B]``, in [0, 1]) -> ``[*B, dim]`` sin/cos features of ``scale * t``."""
+
+    def __init__(self, dim: int, *, scale: float = 1000.0, max_period: float = 10000.0) -> None:
+        super().__init__()
+        if dim < 2 or dim % 2:
+            raise ValueError(f"time embedding dim must be an even integer >= 2, got {dim}")
+        half = dim // 2
+        freqs = torch.exp(-math.log(max_period) * torch.arange(half, dtype=torch.float32) / half)
+        self.register_buffer("freqs", freqs, persistent=False)
+        self.scale = scale
+
+    def forward(self, t: torch.Tensor) -> torch.Tensor:
+        args = (self.scale * t).unsqueeze(-1).float() * self.freqs
+        return torch.cat([torch.sin(args), torch.cos(args)], dim=-1)
+
+
+class MLPVelocityHead(nn.Module):
+    """MLP velocity field for small targets (the toys).
+
+    Input: the flattened ``x_t`` (``[*B, prod(event_shape)]``), an MLP time embedding and an
+    optional condition vector (``[*B, condition_dim]``), concatenated. Output ``[*B, *event]``.
+    """
+
+    def __init__(
+        self,
+        event_shape: Sequence[int] | int,
+        *,
+        condition_dim: int = 0,
+        hidden_dim: int = 256,
+        depth: int = 3,
+        time_dim: int = 64,
+        activation: type[nn.Module] = nn.SiLU,
+    ) -> None:
+        super().__init__()
+        self.event_shape = torch.Size([event_shape] if isinstance(event_shape, int) else event_shape)
+        if depth < 1:
+            raise ValueError(f"depth must be >= 1, got {depth}")
+        self.condition_dim = condition_dim
+        event_numel = self.event_shape.numel()
+        self.time_embed = nn.Sequential(
+            SinusoidalTimeEmbedding(time_dim), nn.Linear(time_dim, time_dim), activation()
+        )
+        layers: list[nn.Module] = []
+        width = event_numel + time_dim + condition_dim
+        for _ in range(depth):
+            layers += [nn.Linear(width, hidden_dim), activation()]
+            width = hidden_dim
+        layers.append(nn.Linear(width, event_numel))
+        self.net = nn.Sequential(*layers)
+
+    def forward(
+        self, x_t: torch.Tensor, t: torch.Tensor, condition: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        batch = x_t.shape[: x_t.ndim - len(self.event_shape)]
+        feats = [x_t.reshape(*batch, -1), self.time_embed(t).to(x_t.dtype)]
+        if self.condition_dim:
+            if condition is None:
+                raise ValueError(f"this head expects a condition of dim {self.condition_dim}, got None")
+            feats.append(condition.to(x_t.dtype))
+        return self.net(torch.cat(feats, dim=-1)).reshape(*batch, *self.event_shape)

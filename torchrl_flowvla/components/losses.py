@@ -1,0 +1,207 @@
+"""Conditional flow-matching loss as a TorchRL :class:`~torchrl.objectives.LossModule`.
+
+Paper coordinate: ``t = 0`` is noise. For a target ``x1`` (``[*B, *event]``), the loss draws
+``t ~ p(t)`` (``[*B]``) from a time sampler and ``x0 ~ N(0, I)``, forms
+``x_t = t x1 + (1 - t) x0`` and regresses the network's velocity on ``x1 - x0``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from tensordict.utils import NestedKey
+from torchrl.objectives.common import LossModule
+
+from torchrl_flowvla.components.keys import ACTION_IS_PAD, FLOW_TIME, NOISE, SAMPLE, VELOCITY
+from torchrl_flowvla.components.paths import LinearPath
+from torchrl_flowvla.components.time_samplers import TimeSampler, make_time_sampler
+
+__all__ = ["FlowMatchingLoss"]
+
+
+class FlowMatchingLoss(LossModule):
+    """v-MSE flow-matching loss with any time schedule, a per-dimension mask and ``action_is_pad``.
+
+    Args:
+        velocity_network: TensorDict module reading ``sample`` (``x_t``), ``time`` (``t``) and
+            condition entries; writing ``velocity``, all ``[*B, *event]`` except ``t`` (``[*B]``).
+        time_sampler: a :class:`TimeSampler` or a config for :func:`make_time_sampler`.
+
+    Keyword Args:
+        condition_encoder: optional TensorDict module run before the velocity network.
+        loss_mask: optional per-dimension mask over the target's LAST dim (``True``/1 = supervised),
+            e.g. the 7 physical dims of a 32-dim padded action.
+        reduction: ``"mean"`` (over supervised elements), ``"sum"``, or ``"none"``
+            (masked per-element squared errors, ``[*B, *event]``).
+        generator: optional ``torch.Generator`` for ``t`` and ``x0``.
+
+    Keys (``set_keys``): ``target`` (default ``"action"``), ``pad_mask`` (default
+    ``"action_is_pad"``, ``[*B, H]``, True = padded, ignored where absent; ``None`` disables it),
+    ``sample``, ``time``, ``noise``, ``velocity``.
+
+    Returns a tensordict with ``loss_flow`` and detached ``flow_time_{mean,std,min,max}``.
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        target: NestedKey = "action"
+        pad_mask: NestedKey | None = ACTION_IS_PAD
+        sample: NestedKey = SAMPLE
+        time: NestedKey = FLOW_TIME
+        noise: NestedKey = NOISE
+        velocity: NestedKey = VELOCITY
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+    flow_network: TensorDictModuleBase
+    flow_network_params: TensorDictParams
+    target_flow_network_params: TensorDictParams
+
+    def __init__(
+        self,
+        velocity_network: TensorDictModuleBase,
+        time_sampler: TimeSampler | str | Mapping = "uniform",
+        *,
+        condition_encoder: TensorDictModuleBase | None = None,
+        loss_mask: torch.Tensor | Sequence[bool] | None = None,
+        reduction: str = "mean",
+        generator: torch.Generator | None = None,
+    ) -> None:
+        if reduction not in ("mean", "sum", "none"):
+            raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}")
+        super().__init__()
+        self._in_keys = None
+        network = (
+            velocity_network
+            if condition_encoder is None
+            else TensorDictSequential(condition_encoder, velocity_network)
+        )
+        self.convert_to_functional(network, "flow_network")
+        self.time_sampler = make_time_sampler(time_sampler)
+        if loss_mask is not None:
+            loss_mask = torch.as_tensor(loss_mask)
+            if loss_mask.ndim != 1:
+                raise ValueError(f"loss_mask must be 1-D over the target's last dim, got shape {tuple(loss_mask.shape)}")
+            loss_mask = loss_mask.float()
+        self.register_buffer("loss_mask", loss_mask)
+        self.reduction = reduction
+        self.generator = generator
+        self.path = LinearPath()
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    @property
+    def in_keys(self):
+        if self._in_keys is None:
+            flow = {self.tensor_keys.sample, self.tensor_keys.time, self.tensor_keys.velocity}
+            keys = [self.tensor_keys.target]
+            keys += [k for k in self.flow_network.in_keys if k not in flow]
+            if self.tensor_keys.pad_mask is not None:
+                keys.append(self.tensor_keys.pad_mask)
+            self._in_keys = list(dict.fromkeys(keys))
+        return self._in_keys
+
+    @in_keys.setter
+    def in_keys(self, values):
+        self._in_keys = values
+
+    @property
+    def out_keys(self):
+        return ["loss_flow", "flow_time_mean", "flow_time_std", "flow_time_min", "flow_time_max"]
+
+    def set_keys(self, **kwargs) -> None:
+        super().set_keys(**kwargs)
+        self._in_keys = None
+
+    # -- pieces (reused by the diagnostics and by losses that extend this one) --------------------
+    def predict(
+        self, tensordict: TensorDictBase, t: torch.Tensor, x0: torch.Tensor | None = None
+    ) -> TensorDictBase:
+        """Runs the network at time ``t`` (``[*B]``) and returns a work tensordict holding
+        ``noise`` (x0), ``sample`` (x_t), ``time`` (t) and ``velocity``, all under the set keys."""
+        keys = self.tensor_keys
+        x1 = tensordict.get(keys.target)
+        batch = tensordict.batch_size
+        if x1.shape[: len(batch)] != batch or x1.ndim == len(batch):
+            raise ValueError(
+                f"target {keys.target!r} has shape {tuple(x1.shape)}; expected [*batch, *event] "
+                f"with batch {tuple(batch)}"
+            )
+        if x0 is None:
+            x0 = torch.randn(x1.shape, generator=self.generator, device=x1.device, dtype=x1.dtype)
+        t = t.to(device=x1.device, dtype=x1.dtype)
+        work = tensordict.select(*self.in_keys, strict=False)
+        work.set(keys.noise, x0)
+        work.set(keys.time, t)
+        work.set(keys.sample, self.path.interpolate(x0, x1, t))
+        with self.flow_network_params.to_module(self.flow_network):
+            work = self.flow_network(work)
+        return work
+
+    def sample_time(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """Draws ``t`` of shape ``tensordict.batch_size`` from the time sampler."""
+        target = tensordict.get(self.tensor_keys.target)
+        return self.time_sampler.sample(
+            tensordict.batch_size, generator=self.generator, device=target.device, dtype=target.dtype
+        )
+
+    def element_weights(self, tensordict: TensorDictBase, target: torch.Tensor) -> torch.Tensor | None:
+        """Weights ``[*B, *event]`` (1 = supervised) from ``loss_mask`` and the pad mask, or None."""
+        weight = None
+        if self.loss_mask is not None:
+            if self.loss_mask.shape[0] != target.shape[-1]:
+                raise ValueError(
+                    f"loss_mask has {self.loss_mask.shape[0]} entries but the target's last dim "
+                    f"is {target.shape[-1]} (target shape {tuple(target.shape)})"
+                )
+            weight = self.loss_mask.to(target.dtype).expand_as(target)
+        pad_key = self.tensor_keys.pad_mask
+        pad = tensordict.get(pad_key, None) if pad_key is not None else None
+        if pad is not None:
+            if pad.shape != target.shape[: pad.ndim]:
+                raise ValueError(
+                    f"pad mask {pad_key!r} has shape {tuple(pad.shape)}, which is not a prefix of "
+                    f"the target shape {tuple(target.shape)}"
+                )
+            keep = (~pad.bool()).to(target.dtype).reshape(*pad.shape, *[1] * (target.ndim - pad.ndim))
+            weight = keep.expand_as(target) if weight is None else weight * keep
+        return weight
+
+    def squared_error(
+        self, tensordict: TensorDictBase, work: TensorDictBase
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``(v - (x1 - x0))^2`` times the element weights (``[*B, *event]``), and the weights."""
+        keys = self.tensor_keys
+        x1 = tensordict.get(keys.target)
+        target_v = self.path.target_velocity(work.get(keys.noise), x1)
+        se = (work.get(keys.velocity) - target_v).pow(2)
+        weight = self.element_weights(tensordict, x1)
+        return (se if weight is None else se * weight), weight
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        t = self.sample_time(tensordict)
+        work = self.predict(tensordict, t)
+        se, weight = self.squared_error(tensordict, work)
+        if self.reduction == "none":
+            loss = se
+        elif self.reduction == "sum":
+            loss = se.sum()
+        else:
+            denom = se.new_tensor(se.numel()) if weight is None else weight.sum().clamp_min(1.0)
+            loss = se.sum() / denom
+        t = t.detach()
+        return TensorDict(
+            {
+                "loss_flow": loss,
+                "flow_time_mean": t.mean(),
+                "flow_time_std": t.std() if t.numel() > 1 else torch.zeros((), device=t.device),
+                "flow_time_min": t.min(),
+                "flow_time_max": t.max(),
+            },
+            batch_size=[],
+        )
