@@ -19,16 +19,13 @@ import time
 from pathlib import Path
 
 import hydra
-import matplotlib
+import matplotlib.pyplot as plt  # headless machines fall back to the Agg backend
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict.nn import TensorDictModule
+from tqdm import tqdm
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import torch  # noqa: E402
-from omegaconf import DictConfig, OmegaConf  # noqa: E402
-from tensordict.nn import TensorDictModule  # noqa: E402
-from tqdm import tqdm  # noqa: E402
-
-from torchrl_flowvla.components import (  # noqa: E402
+from torchrl_flowvla.components import (
     EulerSampler,
     FlowMatchingLoss,
     MLPVelocityHead,
@@ -37,11 +34,11 @@ from torchrl_flowvla.components import (  # noqa: E402
     make_time_sampler,
     velocity_profile,
 )
-from torchrl_flowvla.components.keys import CONDITION, FLOW_TIME, NOISE, SAMPLE, VELOCITY  # noqa: E402
-from torchrl_flowvla.data.toy import RING_CONDITIONS, RingToy  # noqa: E402
-from torchrl_flowvla.evaluation.reports import save_figure, write_json, atomic_write_text  # noqa: E402
-from torchrl_flowvla.evaluation.statistics import conditional_energy_distance, mean_std  # noqa: E402
-from torchrl_flowvla.training.logging import make_logger  # noqa: E402
+from torchrl_flowvla.components.keys import CONDITION, FLOW_TIME, NOISE, SAMPLE, VELOCITY
+from torchrl_flowvla.data.toy import RING_CONDITIONS, RingToy
+from torchrl_flowvla.evaluation.reports import atomic_write_text, save_figure, write_json
+from torchrl_flowvla.evaluation.statistics import conditional_energy_distance, mean_std
+from torchrl_flowvla.training.logging import make_logger
 
 CONDITION_TITLES = {
     "none": "no condition",
@@ -94,9 +91,7 @@ def train_one(cfg, toy: RingToy, seed: int, device, logger, train_data):
     torch.manual_seed(seed)
     gen = torch.Generator(device=device).manual_seed(seed)
     encoder, velocity = make_flow(cfg, toy.n_conditions, device)
-    loss_module = FlowMatchingLoss(
-        velocity, cfg.schedule, condition_encoder=encoder, generator=gen
-    )
+    loss_module = FlowMatchingLoss(velocity, cfg.schedule, condition_encoder=encoder, generator=gen)
     optim = torch.optim.AdamW(
         loss_module.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay
     )
@@ -121,9 +116,16 @@ def train_one(cfg, toy: RingToy, seed: int, device, logger, train_data):
     return loss_module, encoder, velocity
 
 
+def mode_hit_rate(toy: RingToy, x: torch.Tensor, condition_id: torch.Tensor) -> float:
+    """Share of samples within 3 std of a mode that their condition allows."""
+    dist = torch.cdist(x.double(), toy.means)  # [N, K]
+    allowed = toy.weights[condition_id] > 0  # [N, K]
+    return float(((dist < 3 * toy.std) & allowed).any(-1).double().mean())
+
+
 @torch.no_grad()
-def sample_quality(cfg, toy, encoder, velocity, heldout, seed, device) -> dict[int, tuple[float, torch.Tensor]]:
-    """Conditional energy distance of fs-step samples to held-out data, one shared noise draw."""
+def sample_quality(cfg, toy, encoder, velocity, heldout, seed, device) -> dict[int, tuple]:
+    """Conditional energy distance and mode hit rate of fs-step samples (one shared noise draw)."""
     gen = torch.Generator().manual_seed(20_000 + seed)
     cond = heldout["condition_id"]
     x0 = torch.randn(cond.shape[0], 2, generator=gen)
@@ -133,7 +135,8 @@ def sample_quality(cfg, toy, encoder, velocity, heldout, seed, device) -> dict[i
         td = heldout.select("condition_id").to(device)
         td.set(NOISE, x0.to(device))
         x = sampler(td)["action"].float().cpu()
-        out[int(fs)] = (conditional_energy_distance(x, cond, heldout["action"], cond), x)
+        ed = conditional_energy_distance(x, cond, heldout["action"], cond)
+        out[int(fs)] = (ed, mode_hit_rate(toy, x, cond), x)
     return out
 
 
@@ -158,7 +161,10 @@ def plot_figure(cfg, toys, heldouts, t_grid, oracle, learned, path):
         ax.set_ylabel("$x_1[1]$")
         ax = axes[1, j]
         stack = torch.stack(learned[c])  # [S, T]
-        mean, std = stack.mean(0), stack.std(0) if stack.shape[0] > 1 else torch.zeros_like(stack[0])
+        mean, std = (
+            stack.mean(0),
+            stack.std(0) if stack.shape[0] > 1 else torch.zeros_like(stack[0]),
+        )
         ax.plot(t_grid, oracle[c], "k--", lw=2, label="oracle $R_v(t,c)$")
         ax.plot(t_grid, mean, color="C0", lw=2, label=f"learned v-MSE ({stack.shape[0]} seeds)")
         ax.fill_between(t_grid, (mean - std).clamp_min(1e-6), mean + std, color="C0", alpha=0.3)
@@ -175,13 +181,27 @@ def plot_figure(cfg, toys, heldouts, t_grid, oracle, learned, path):
 
 def plot_samples(cfg, samples, heldouts, path):
     conds, fss = list(cfg.conditions), [int(f) for f in cfg.eval.flow_steps]
-    fig, axes = plt.subplots(len(fss), len(conds), figsize=(4 * len(conds), 4 * len(fss)), squeeze=False)
+    fig, axes = plt.subplots(
+        len(fss), len(conds), figsize=(4 * len(conds), 4 * len(fss)), squeeze=False
+    )
     for j, c in enumerate(conds):
         for i, fs in enumerate(fss):
             ax = axes[i, j]
             x = samples[c][fs]
-            ax.scatter(x[:, 0], x[:, 1], c=heldouts[c]["condition_id"], cmap="tab10", s=3, alpha=0.6, vmin=0, vmax=9)
+            ax.scatter(
+                x[:, 0],
+                x[:, 1],
+                c=heldouts[c]["condition_id"],
+                cmap="tab10",
+                s=3,
+                alpha=0.6,
+                vmin=0,
+                vmax=9,
+            )
             ax.set_title(f"{CONDITION_TITLES[c]}, fs={fs} (seed {cfg.train.seeds[0]})")
+            lim = cfg.toy.radius + 4 * cfg.toy.std
+            ax.set_xlim(-lim, lim)
+            ax.set_ylim(-lim, lim)
             ax.set_aspect("equal")
     fig.tight_layout()
     save_figure(fig, path, dpi=100)
@@ -228,8 +248,23 @@ def write_summary(cfg, rows_by_cond, path, elapsed):
         "|---|" + "---|" * (len(cfg.eval.flow_steps) + 1),
     ]
     for c, r in rows_by_cond.items():
-        cells = [f"{r['ed'][int(fs)][0]:.4f} ± {r['ed'][int(fs)][1]:.4f}" for fs in cfg.eval.flow_steps]
+        cells = [
+            f"{r['ed'][int(fs)][0]:.4f} ± {r['ed'][int(fs)][1]:.4f}" for fs in cfg.eval.flow_steps
+        ]
         lines.append(f"| {c} | " + " | ".join(cells) + f" | {r['floor']:.4f} |")
+    lines += [
+        "",
+        "Mode hit rate: share of samples within 3 std of a mode that their condition allows "
+        "(one-step decoding lands on E[x1 | c], so it hits only when the condition resolves the mode).",
+        "",
+        "| condition | " + " | ".join(f"fs={fs}" for fs in cfg.eval.flow_steps) + " |",
+        "|---|" + "---|" * len(cfg.eval.flow_steps),
+    ]
+    for c, r in rows_by_cond.items():
+        cells = [
+            f"{r['hit'][int(fs)][0]:.3f} ± {r['hit'][int(fs)][1]:.3f}" for fs in cfg.eval.flow_steps
+        ]
+        lines.append(f"| {c} | " + " | ".join(cells) + " |")
     lines += ["", f"Wall time: {elapsed:.0f} s.", ""]
     atomic_write_text(path, "\n".join(lines))
 
@@ -251,77 +286,152 @@ def main(cfg: DictConfig) -> None:
     rows, summary_rows = [], {}
     toys, heldouts, oracles, learned, samples = {}, {}, {}, {}, {}
 
-    for c_idx, c in enumerate(cfg.conditions):
+    for c in cfg.conditions:
+        c_idx = RING_CONDITIONS.index(c)  # seeds depend on the condition, not on its position
         toy = RingToy(c, n_modes=cfg.toy.n_modes, radius=cfg.toy.radius, std=cfg.toy.std)
         toys[c] = toy
         # Data: a fixed training set and an independent held-out set (different seeds).
-        train_data = toy.sample(cfg.train.n_train, generator=torch.Generator().manual_seed(1_000 + c_idx))
-        heldout = toy.sample(cfg.eval.n_heldout, generator=torch.Generator().manual_seed(2_000 + c_idx))
+        train_data = toy.sample(
+            cfg.train.n_train, generator=torch.Generator().manual_seed(1_000 + c_idx)
+        )
+        heldout = toy.sample(
+            cfg.eval.n_heldout, generator=torch.Generator().manual_seed(2_000 + c_idx)
+        )
         heldouts[c] = heldout
         # 1. Oracle.
         oracle = gaussian_mixture_velocity_loss(
-            t_grid, toy.means, toy.std, toy.weights, condition_probs=toy.condition_probs,
-            n_mc=cfg.eval.n_mc, generator=torch.Generator().manual_seed(3_000 + c_idx),
+            t_grid,
+            toy.means,
+            toy.std,
+            toy.weights,
+            condition_probs=toy.condition_probs,
+            n_mc=cfg.eval.n_mc,
+            generator=torch.Generator().manual_seed(3_000 + c_idx),
         ).float()
         oracles[c] = oracle
-        rows.append({
-            "experiment": "toy_ring", "metric": "oracle_R_v", "condition": c, "schedule": None,
-            "seeds": None, "fs": None, "r": None, "H": None, "n_mc": int(cfg.eval.n_mc),
-            "t": t_grid.tolist(), "value": oracle.tolist(),
-        })
+        rows.append(
+            {
+                "experiment": "toy_ring",
+                "metric": "oracle_R_v",
+                "condition": c,
+                "schedule": None,
+                "seeds": None,
+                "fs": None,
+                "r": None,
+                "H": None,
+                "n_mc": int(cfg.eval.n_mc),
+                "t": t_grid.tolist(),
+                "value": oracle.tolist(),
+            }
+        )
         floor = conditional_energy_distance(
-            toy.sample_given(heldout["condition_id"], generator=torch.Generator().manual_seed(4_000 + c_idx)),
-            heldout["condition_id"], heldout["action"], heldout["condition_id"],
+            toy.sample_given(
+                heldout["condition_id"], generator=torch.Generator().manual_seed(4_000 + c_idx)
+            ),
+            heldout["condition_id"],
+            heldout["action"],
+            heldout["condition_id"],
         )
         # 2-3. Learned flows.
         learned[c], eds = [], {int(fs): [] for fs in cfg.eval.flow_steps}
+        hits = {int(fs): [] for fs in cfg.eval.flow_steps}
         for seed in cfg.train.seeds:
-            loss_module, encoder, velocity = train_one(cfg, toy, int(seed), device, logger, train_data)
+            loss_module, encoder, velocity = train_one(
+                cfg, toy, int(seed), device, logger, train_data
+            )
             prof = velocity_profile(
-                loss_module, heldout.to(device), t_grid,
+                loss_module,
+                heldout.to(device),
+                t_grid,
                 generator=torch.Generator().manual_seed(5_000 + int(seed)),
             )["v_mse"].cpu()
             learned[c].append(prof)
-            rows.append({
-                "experiment": "toy_ring", "metric": "v_mse", "condition": c, "schedule": schedule,
-                "seed": int(seed), "fs": None, "r": None, "H": None,
-                "t": t_grid.tolist(), "value": prof.tolist(),
-            })
+            rows.append(
+                {
+                    "experiment": "toy_ring",
+                    "metric": "v_mse",
+                    "condition": c,
+                    "schedule": schedule,
+                    "seed": int(seed),
+                    "fs": None,
+                    "r": None,
+                    "H": None,
+                    "t": t_grid.tolist(),
+                    "value": prof.tolist(),
+                }
+            )
             quality = sample_quality(cfg, toy, encoder, velocity, heldout, int(seed), device)
-            for fs, (ed, x) in quality.items():
+            for fs, (ed, hit, x) in quality.items():
                 eds[fs].append(ed)
-                rows.append({
-                    "experiment": "toy_ring", "metric": "conditional_energy_distance",
-                    "condition": c, "schedule": schedule, "seed": int(seed), "fs": fs,
-                    "r": None, "H": None, "value": ed,
-                })
+                hits[fs].append(hit)
+                for metric, value in (("conditional_energy_distance", ed), ("mode_hit_rate", hit)):
+                    rows.append(
+                        {
+                            "experiment": "toy_ring",
+                            "metric": metric,
+                            "condition": c,
+                            "schedule": schedule,
+                            "seed": int(seed),
+                            "fs": fs,
+                            "r": None,
+                            "H": None,
+                            "value": value,
+                        }
+                    )
                 if seed == cfg.train.seeds[0]:
                     samples.setdefault(c, {})[fs] = x
         stack = torch.stack(learned[c])
         follows, corr, gap = profile_follows(stack.mean(0), oracle, cfg)
         summary_rows[c] = {
-            "oracle0": float(oracle[0]), "oracle1": float(oracle[-1]),
-            "learned0": mean_std(stack[:, 0].tolist()), "learned1": mean_std(stack[:, -1].tolist()),
-            "corr": corr, "gap": gap, "follows": follows, "floor": floor,
+            "oracle0": float(oracle[0]),
+            "oracle1": float(oracle[-1]),
+            "learned0": mean_std(stack[:, 0].tolist()),
+            "learned1": mean_std(stack[:, -1].tolist()),
+            "corr": corr,
+            "gap": gap,
+            "follows": follows,
+            "floor": floor,
             "ed": {fs: mean_std(v) for fs, v in eds.items()},
+            "hit": {fs: mean_std(v) for fs, v in hits.items()},
         }
-        rows.append({
-            "experiment": "toy_ring", "metric": "energy_distance_floor", "condition": c,
-            "schedule": None, "seeds": None, "fs": None, "r": None, "H": None, "value": floor,
-        })
-        if not all(math.isfinite(v) for r in rows for v in ([r["value"]] if isinstance(r["value"], float) else r["value"])):
+        rows.append(
+            {
+                "experiment": "toy_ring",
+                "metric": "energy_distance_floor",
+                "condition": c,
+                "schedule": None,
+                "seeds": None,
+                "fs": None,
+                "r": None,
+                "H": None,
+                "value": floor,
+            }
+        )
+        if not all(
+            math.isfinite(v)
+            for r in rows
+            for v in ([r["value"]] if isinstance(r["value"], float) else r["value"])
+        ):
             raise FloatingPointError(f"non-finite result for condition {c!r}; see {out_dir}")
 
     elapsed = time.time() - start
-    write_json(out_dir / "results.json", {
-        "experiment": "toy_ring", "preset": cfg._preset,
-        "config": OmegaConf.to_container(cfg, resolve=True), "wall_time_s": elapsed, "rows": rows,
-    })
+    write_json(
+        out_dir / "results.json",
+        {
+            "experiment": "toy_ring",
+            "preset": cfg._preset,
+            "config": OmegaConf.to_container(cfg, resolve=True),
+            "wall_time_s": elapsed,
+            "rows": rows,
+        },
+    )
     write_summary(cfg, summary_rows, out_dir / "summary.md", elapsed)
     plot_figure(cfg, toys, heldouts, t_grid, oracles, learned, out_dir / "figure_profiles.png")
     plot_samples(cfg, samples, heldouts, out_dir / "figure_samples.png")
-    print(f"wrote {out_dir}/results.json, summary.md, figure_profiles.png, figure_samples.png "
-          f"in {elapsed:.0f} s")
+    print(
+        f"wrote {out_dir}/results.json, summary.md, figure_profiles.png, figure_samples.png "
+        f"in {elapsed:.0f} s"
+    )
 
 
 if __name__ == "__main__":

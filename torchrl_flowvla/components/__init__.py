@@ -7,6 +7,7 @@ from torchrl_flowvla.components import keys
 from torchrl_flowvla.components.diagnostics import (
     gaussian_mixture_velocity_loss,
     mixture_trace_variance,
+    mixture_velocity_variance,
     velocity_profile,
 )
 from torchrl_flowvla.components.heads import MLPVelocityHead, SinusoidalTimeEmbedding
@@ -47,6 +48,7 @@ __all__ = [
     "FlowMatchingLoss",
     "velocity_profile",
     "mixture_trace_variance",
+    "mixture_velocity_variance",
     "gaussian_mixture_velocity_loss",
     "MLPVelocityHead",
     "SinusoidalTimeEmbedding",

@@ -17,7 +17,12 @@ from tensordict import TensorDictBase
 
 from torchrl_flowvla.components.losses import FlowMatchingLoss
 
-__all__ = ["velocity_profile", "mixture_trace_variance", "gaussian_mixture_velocity_loss"]
+__all__ = [
+    "velocity_profile",
+    "mixture_trace_variance",
+    "mixture_velocity_variance",
+    "gaussian_mixture_velocity_loss",
+]
 
 
 @torch.no_grad()
@@ -40,7 +45,9 @@ def velocity_profile(
     Returns ``{"t": [T], "v_mse": [T], "sem": [T]}`` (``sem``: standard error over samples).
     """
     if data.batch_dims != 1:
-        raise ValueError(f"data must have one batch dim [N], got batch_size={tuple(data.batch_size)}")
+        raise ValueError(
+            f"data must have one batch dim [N], got batch_size={tuple(data.batch_size)}"
+        )
     t_grid = torch.as_tensor(t_grid, dtype=torch.float32).flatten()
     if t_grid.numel() == 0 or (t_grid < 0).any() or (t_grid > 1).any():
         raise ValueError(f"t_grid must be non-empty and inside [0, 1], got {t_grid.tolist()}")
@@ -73,7 +80,9 @@ def _check_mixture(means: torch.Tensor, std: float, weights: torch.Tensor) -> No
         raise ValueError(f"std must be > 0, got std={std!r}")
     if weights.shape[-1] != means.shape[0]:
         raise ValueError(f"weights {tuple(weights.shape)} do not match {means.shape[0]} components")
-    if (weights < 0).any() or not torch.allclose(weights.sum(-1), torch.ones((), dtype=weights.dtype)):
+    if (weights < 0).any() or not torch.allclose(
+        weights.sum(-1), torch.ones((), dtype=weights.dtype)
+    ):
         raise ValueError("mixture weights must be >= 0 and sum to 1 along the last dim")
 
 
@@ -128,7 +137,7 @@ def gaussian_mixture_velocity_loss(
     _check_mixture(means, std, weights)
     if int(n_mc) < 1:
         raise ValueError(f"n_mc must be >= 1, got n_mc={n_mc!r}")
-    n_cond, n_comp = weights.shape
+    n_cond = weights.shape[0]
     d = means.shape[1]
     s2 = float(std) ** 2
     t_grid = torch.as_tensor(t_grid, dtype=torch.float64).flatten()
@@ -137,25 +146,43 @@ def gaussian_mixture_velocity_loss(
     if condition_probs is None:
         condition_probs = torch.full((n_cond,), 1.0 / n_cond, dtype=torch.float64)
     condition_probs = torch.as_tensor(condition_probs, dtype=torch.float64)
-    if condition_probs.shape != (n_cond,) or not torch.isclose(condition_probs.sum(), torch.ones((), dtype=torch.float64)):
-        raise ValueError(f"condition_probs must be [{n_cond}] and sum to 1, got {condition_probs.tolist()}")
+    if condition_probs.shape != (n_cond,) or not torch.isclose(
+        condition_probs.sum(), torch.ones((), dtype=torch.float64)
+    ):
+        raise ValueError(
+            f"condition_probs must be [{n_cond}] and sum to 1, got {condition_probs.tolist()}"
+        )
 
-    log_w = torch.log(weights)  # -inf for components outside the condition's support
     out = torch.empty(n_cond, t_grid.numel(), dtype=torch.float64)
     at_zero = mixture_trace_variance(means, std, weights)  # [C]
     for j, t in enumerate(t_grid.tolist()):
         if t == 0.0:
             out[:, j] = at_zero
             continue
-        var_t = t * t * s2 + (1 - t) ** 2
-        # x_t | c: pick k ~ w_c, then x_t ~ N(t mu_k, var_t I).
+        # x_t | c: pick k ~ w_c, then x_t ~ N(t mu_k, sigma_t^2 I).
+        sigma_t = (t * t * s2 + (1 - t) ** 2) ** 0.5
         k = torch.multinomial(weights, int(n_mc), replacement=True, generator=generator)  # [C, M]
         eps = torch.randn(n_cond, int(n_mc), d, generator=generator, dtype=torch.float64)
-        x_t = t * means[k] + var_t**0.5 * eps  # [C, M, d]
-        sq = ((x_t.unsqueeze(-2) - t * means) ** 2).sum(-1)  # [C, M, K]
-        post = torch.softmax(log_w.unsqueeze(1) - sq / (2 * var_t), dim=-1)  # [C, M, K]
-        mu_bar = post @ means  # [C, M, d]
-        spread = (post * ((means - mu_bar.unsqueeze(-2)) ** 2).sum(-1)).sum(-1)  # [C, M]
-        value = d * s2 / var_t + (1 - t) ** 2 / var_t**2 * spread
-        out[:, j] = value.mean(-1)
+        x_t = t * means[k] + sigma_t * eps  # [C, M, d]
+        for c in range(n_cond):
+            out[c, j] = mixture_velocity_variance(x_t[c], t, means, std, weights[c]).mean()
     return out if per_condition else condition_probs @ out
+
+
+def mixture_velocity_variance(
+    x_t: torch.Tensor, t: float, means: torch.Tensor, std: float, weights: torch.Tensor
+) -> torch.Tensor:
+    """``Tr Var(x1 - x0 | x_t) = Tr Var(x1 | x_t) / (1 - t)^2`` per point, closed form.
+
+    ``x_t``: ``[M, d]``; ``weights``: ``[K]``. Uses ``sigma_t^2 = t^2 std^2 + (1 - t)^2`` and
+    ``d std^2 / sigma_t^2 + (1 - t)^2 / sigma_t^4 * sum_k p(k | x_t) |mu_k - mu_bar(x_t)|^2``.
+    """
+    means = torch.as_tensor(means, dtype=torch.float64)
+    weights = torch.as_tensor(weights, dtype=torch.float64)
+    x_t = torch.as_tensor(x_t, dtype=torch.float64)
+    var_t = t * t * float(std) ** 2 + (1 - t) ** 2
+    sq = ((x_t.unsqueeze(-2) - t * means) ** 2).sum(-1)  # [M, K]
+    post = torch.softmax(torch.log(weights) - sq / (2 * var_t), dim=-1)  # -inf outside support
+    mu_bar = post @ means  # [M, d]
+    spread = (post * ((means - mu_bar.unsqueeze(-2)) ** 2).sum(-1)).sum(-1)  # [M]
+    return means.shape[1] * float(std) ** 2 / var_t + (1 - t) ** 2 / var_t**2 * spread

@@ -56,7 +56,9 @@ class MLPVelocityHead(nn.Module):
         activation: type[nn.Module] = nn.SiLU,
     ) -> None:
         super().__init__()
-        self.event_shape = torch.Size([event_shape] if isinstance(event_shape, int) else event_shape)
+        self.event_shape = torch.Size(
+            [event_shape] if isinstance(event_shape, int) else event_shape
+        )
         if depth < 1:
             raise ValueError(f"depth must be >= 1, got {depth}")
         self.condition_dim = condition_dim
@@ -79,6 +81,8 @@ class MLPVelocityHead(nn.Module):
         feats = [x_t.reshape(*batch, -1), self.time_embed(t).to(x_t.dtype)]
         if self.condition_dim:
             if condition is None:
-                raise ValueError(f"this head expects a condition of dim {self.condition_dim}, got None")
+                raise ValueError(
+                    f"this head expects a condition of dim {self.condition_dim}, got None"
+                )
             feats.append(condition.to(x_t.dtype))
         return self.net(torch.cat(feats, dim=-1)).reshape(*batch, *self.event_shape)

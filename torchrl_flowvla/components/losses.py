@@ -37,11 +37,13 @@ class FlowMatchingLoss(LossModule):
             e.g. the 7 physical dims of a 32-dim padded action.
         reduction: ``"mean"`` (over supervised elements), ``"sum"``, or ``"none"``
             (masked per-element squared errors, ``[*B, *event]``).
+        use_pad_mask: honour the ``pad_mask`` entry where present (default True). pi0-style
+            training that supervises padded steps passes False.
         generator: optional ``torch.Generator`` for ``t`` and ``x0``.
 
     Keys (``set_keys``): ``target`` (default ``"action"``), ``pad_mask`` (default
-    ``"action_is_pad"``, ``[*B, H]``, True = padded, ignored where absent; ``None`` disables it),
-    ``sample``, ``time``, ``noise``, ``velocity``.
+    ``"action_is_pad"``, ``[*B, H]``, True = padded, ignored where absent), ``sample``,
+    ``time``, ``noise``, ``velocity``.
 
     Returns a tensordict with ``loss_flow`` and detached ``flow_time_{mean,std,min,max}``.
     """
@@ -49,7 +51,7 @@ class FlowMatchingLoss(LossModule):
     @dataclass
     class _AcceptedKeys:
         target: NestedKey = "action"
-        pad_mask: NestedKey | None = ACTION_IS_PAD
+        pad_mask: NestedKey = ACTION_IS_PAD
         sample: NestedKey = SAMPLE
         time: NestedKey = FLOW_TIME
         noise: NestedKey = NOISE
@@ -69,6 +71,7 @@ class FlowMatchingLoss(LossModule):
         condition_encoder: TensorDictModuleBase | None = None,
         loss_mask: torch.Tensor | Sequence[bool] | None = None,
         reduction: str = "mean",
+        use_pad_mask: bool = True,
         generator: torch.Generator | None = None,
     ) -> None:
         if reduction not in ("mean", "sum", "none"):
@@ -85,10 +88,13 @@ class FlowMatchingLoss(LossModule):
         if loss_mask is not None:
             loss_mask = torch.as_tensor(loss_mask)
             if loss_mask.ndim != 1:
-                raise ValueError(f"loss_mask must be 1-D over the target's last dim, got shape {tuple(loss_mask.shape)}")
+                raise ValueError(
+                    f"loss_mask must be 1-D over the target's last dim, got shape {tuple(loss_mask.shape)}"
+                )
             loss_mask = loss_mask.float()
         self.register_buffer("loss_mask", loss_mask)
         self.reduction = reduction
+        self.use_pad_mask = use_pad_mask
         self.generator = generator
         self.path = LinearPath()
 
@@ -101,7 +107,7 @@ class FlowMatchingLoss(LossModule):
             flow = {self.tensor_keys.sample, self.tensor_keys.time, self.tensor_keys.velocity}
             keys = [self.tensor_keys.target]
             keys += [k for k in self.flow_network.in_keys if k not in flow]
-            if self.tensor_keys.pad_mask is not None:
+            if self.use_pad_mask:
                 keys.append(self.tensor_keys.pad_mask)
             self._in_keys = list(dict.fromkeys(keys))
         return self._in_keys
@@ -147,10 +153,15 @@ class FlowMatchingLoss(LossModule):
         """Draws ``t`` of shape ``tensordict.batch_size`` from the time sampler."""
         target = tensordict.get(self.tensor_keys.target)
         return self.time_sampler.sample(
-            tensordict.batch_size, generator=self.generator, device=target.device, dtype=target.dtype
+            tensordict.batch_size,
+            generator=self.generator,
+            device=target.device,
+            dtype=target.dtype,
         )
 
-    def element_weights(self, tensordict: TensorDictBase, target: torch.Tensor) -> torch.Tensor | None:
+    def element_weights(
+        self, tensordict: TensorDictBase, target: torch.Tensor
+    ) -> torch.Tensor | None:
         """Weights ``[*B, *event]`` (1 = supervised) from ``loss_mask`` and the pad mask, or None."""
         weight = None
         if self.loss_mask is not None:
@@ -161,14 +172,16 @@ class FlowMatchingLoss(LossModule):
                 )
             weight = self.loss_mask.to(target.dtype).expand_as(target)
         pad_key = self.tensor_keys.pad_mask
-        pad = tensordict.get(pad_key, None) if pad_key is not None else None
+        pad = tensordict.get(pad_key, None) if self.use_pad_mask else None
         if pad is not None:
             if pad.shape != target.shape[: pad.ndim]:
                 raise ValueError(
                     f"pad mask {pad_key!r} has shape {tuple(pad.shape)}, which is not a prefix of "
                     f"the target shape {tuple(target.shape)}"
                 )
-            keep = (~pad.bool()).to(target.dtype).reshape(*pad.shape, *[1] * (target.ndim - pad.ndim))
+            keep = (
+                (~pad.bool()).to(target.dtype).reshape(*pad.shape, *[1] * (target.ndim - pad.ndim))
+            )
             weight = keep.expand_as(target) if weight is None else weight * keep
         return weight
 

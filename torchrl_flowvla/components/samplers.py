@@ -96,7 +96,9 @@ class EulerSampler(TensorDictModuleBase):
     ) -> TensorDictBase:
         """Writes ``x1`` (``[*B, *event]``) at ``out_key``; the input's other entries are kept."""
         fs = self.fs if fs is None else check_flow_steps(fs)
-        return_trajectory = self.return_trajectory if return_trajectory is None else return_trajectory
+        return_trajectory = (
+            self.return_trajectory if return_trajectory is None else return_trajectory
+        )
         batch = tensordict.batch_size
         work = tensordict.select(*self.in_keys, strict=False)
         if self.condition_encoder is not None:
@@ -106,7 +108,10 @@ class EulerSampler(TensorDictModuleBase):
         if x is None:
             dtype = self.dtype or torch.get_default_dtype()
             x = torch.randn(
-                (*batch, *self.event_shape), generator=generator, device=tensordict.device, dtype=dtype
+                (*batch, *self.event_shape),
+                generator=generator,
+                device=tensordict.device,
+                dtype=dtype,
             )
         elif x.shape != (*batch, *self.event_shape):
             raise ValueError(

@@ -258,7 +258,9 @@ class LogitNormalTime(TimeSampler):
         tc = t.clamp(1e-12, 1 - 1e-12)
         z = (torch.logit(tc) - self.m) / self.s
         out = 0.5 * (1 + torch.erf(z / math.sqrt(2)))
-        return torch.where(t <= 0, torch.zeros_like(t), torch.where(t >= 1, torch.ones_like(t), out))
+        return torch.where(
+            t <= 0, torch.zeros_like(t), torch.where(t >= 1, torch.ones_like(t), out)
+        )
 
     @property
     def spec(self):
@@ -302,7 +304,9 @@ class OpenPITime(TimeSampler):
         self.has_density = self.base.has_density
 
     def sample(self, shape, *, generator=None, device=None, dtype=torch.float32):
-        return from_openpi_time(self.base.sample(shape, generator=generator, device=device, dtype=dtype))
+        return from_openpi_time(
+            self.base.sample(shape, generator=generator, device=device, dtype=dtype)
+        )
 
     def density(self, t):
         return self.base.density(to_openpi_time(t))
@@ -334,7 +338,9 @@ def _parse_spec(text: str) -> dict:
     try:
         node = ast.parse(text.strip(), mode="eval").body
     except SyntaxError:
-        raise ValueError(f"cannot parse time schedule {text!r}; expected e.g. 'beta(0.5, 1.0)'") from None
+        raise ValueError(
+            f"cannot parse time schedule {text!r}; expected e.g. 'beta(0.5, 1.0)'"
+        ) from None
 
     def convert(n: ast.AST) -> Any:
         if isinstance(n, ast.Name):
@@ -384,7 +390,9 @@ def make_time_sampler(
     if isinstance(config, str):
         config = _parse_spec(config)
     if not isinstance(config, Mapping):
-        raise TypeError(f"time schedule config must be a str or mapping, got {type(config).__name__}")
+        raise TypeError(
+            f"time schedule config must be a str or mapping, got {type(config).__name__}"
+        )
     config = dict(config)
     name = config.pop("name", None)
     if name not in TIME_SAMPLERS:

@@ -25,14 +25,21 @@ class RingToy:
 
     def __init__(self, condition: str, *, n_modes: int = 8, radius: float = 4.0, std: float = 0.5):
         if condition not in RING_CONDITIONS:
-            raise ValueError(f"unknown ring condition {condition!r}; known: {list(RING_CONDITIONS)}")
+            raise ValueError(
+                f"unknown ring condition {condition!r}; known: {list(RING_CONDITIONS)}"
+            )
         if n_modes < 2 or n_modes % 2:
             raise ValueError(f"n_modes must be an even integer >= 2, got n_modes={n_modes!r}")
         if not radius > 0:
             raise ValueError(f"radius must be > 0, got radius={radius!r}")
         if not std > 0:
             raise ValueError(f"std must be > 0, got std={std!r}")
-        self.condition, self.n_modes, self.radius, self.std = condition, n_modes, float(radius), float(std)
+        self.condition, self.n_modes, self.radius, self.std = (
+            condition,
+            n_modes,
+            float(radius),
+            float(std),
+        )
         angles = 2 * math.pi * torch.arange(n_modes, dtype=torch.float64) / n_modes
         self.means = self.radius * torch.stack([torch.cos(angles), torch.sin(angles)], dim=-1)
         if condition == "none":

@@ -9,7 +9,9 @@ __all__ = ["make_logger"]
 LOGGERS = ("csv", "wandb", "none")
 
 
-def make_logger(kind: str, exp_name: str, log_dir: str | os.PathLike, *, project: str = "torchrl_flowvla"):
+def make_logger(
+    kind: str, exp_name: str, log_dir: str | os.PathLike, *, project: str = "torchrl_flowvla"
+):
     """Returns a TorchRL logger (``log_scalar(name, value, step)``) or None for ``kind="none"``.
 
     ``"wandb"`` always runs offline: nothing leaves the machine; sync later with ``wandb sync``.
