@@ -14,7 +14,6 @@ execution knobs r and H do not apply (written as null in results.json).
 
 from __future__ import annotations
 
-import math
 import time
 from pathlib import Path
 
@@ -36,7 +35,12 @@ from torchrl_flowvla.components import (
 )
 from torchrl_flowvla.components.keys import CONDITION, FLOW_TIME, NOISE, SAMPLE, VELOCITY
 from torchrl_flowvla.data.toy import RING_CONDITIONS, RingToy
-from torchrl_flowvla.evaluation.reports import atomic_write_text, save_figure, write_json
+from torchrl_flowvla.evaluation.reports import (
+    atomic_write_text,
+    result_row,
+    save_figure,
+    write_json,
+)
 from torchrl_flowvla.evaluation.statistics import conditional_energy_distance, mean_std
 from torchrl_flowvla.training.logging import make_logger
 
@@ -310,19 +314,14 @@ def main(cfg: DictConfig) -> None:
         ).float()
         oracles[c] = oracle
         rows.append(
-            {
-                "experiment": "toy_ring",
-                "metric": "oracle_R_v",
-                "condition": c,
-                "schedule": None,
-                "seeds": None,
-                "fs": None,
-                "r": None,
-                "H": None,
-                "n_mc": int(cfg.eval.n_mc),
-                "t": t_grid.tolist(),
-                "value": oracle.tolist(),
-            }
+            result_row(
+                "toy_ring",
+                "oracle_R_v",
+                oracle.tolist(),
+                condition=c,
+                n_mc=int(cfg.eval.n_mc),
+                t=t_grid.tolist(),
+            )
         )
         floor = conditional_energy_distance(
             toy.sample_given(
@@ -347,18 +346,15 @@ def main(cfg: DictConfig) -> None:
             )["v_mse"].cpu()
             learned[c].append(prof)
             rows.append(
-                {
-                    "experiment": "toy_ring",
-                    "metric": "v_mse",
-                    "condition": c,
-                    "schedule": schedule,
-                    "seed": int(seed),
-                    "fs": None,
-                    "r": None,
-                    "H": None,
-                    "t": t_grid.tolist(),
-                    "value": prof.tolist(),
-                }
+                result_row(
+                    "toy_ring",
+                    "v_mse",
+                    prof.tolist(),
+                    condition=c,
+                    schedule=schedule,
+                    seed=int(seed),
+                    t=t_grid.tolist(),
+                )
             )
             quality = sample_quality(cfg, toy, encoder, velocity, heldout, int(seed), device)
             for fs, (ed, hit, x) in quality.items():
@@ -366,17 +362,15 @@ def main(cfg: DictConfig) -> None:
                 hits[fs].append(hit)
                 for metric, value in (("conditional_energy_distance", ed), ("mode_hit_rate", hit)):
                     rows.append(
-                        {
-                            "experiment": "toy_ring",
-                            "metric": metric,
-                            "condition": c,
-                            "schedule": schedule,
-                            "seed": int(seed),
-                            "fs": fs,
-                            "r": None,
-                            "H": None,
-                            "value": value,
-                        }
+                        result_row(
+                            "toy_ring",
+                            metric,
+                            value,
+                            condition=c,
+                            schedule=schedule,
+                            seed=int(seed),
+                            fs=fs,
+                        )
                     )
                 if seed == cfg.train.seeds[0]:
                     samples.setdefault(c, {})[fs] = x
@@ -394,25 +388,7 @@ def main(cfg: DictConfig) -> None:
             "ed": {fs: mean_std(v) for fs, v in eds.items()},
             "hit": {fs: mean_std(v) for fs, v in hits.items()},
         }
-        rows.append(
-            {
-                "experiment": "toy_ring",
-                "metric": "energy_distance_floor",
-                "condition": c,
-                "schedule": None,
-                "seeds": None,
-                "fs": None,
-                "r": None,
-                "H": None,
-                "value": floor,
-            }
-        )
-        if not all(
-            math.isfinite(v)
-            for r in rows
-            for v in ([r["value"]] if isinstance(r["value"], float) else r["value"])
-        ):
-            raise FloatingPointError(f"non-finite result for condition {c!r}; see {out_dir}")
+        rows.append(result_row("toy_ring", "energy_distance_floor", floor, condition=c))
 
     elapsed = time.time() - start
     write_json(

@@ -3,12 +3,19 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 from pathlib import Path
 from typing import Any
 
-__all__ = ["atomic_write_text", "atomic_write_bytes", "write_json", "save_figure"]
+__all__ = [
+    "atomic_write_text",
+    "atomic_write_bytes",
+    "write_json",
+    "save_figure",
+    "result_row",
+]
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
@@ -46,3 +53,17 @@ def save_figure(fig, path: str | os.PathLike, **kwargs) -> Path:
     fmt = Path(path).suffix.lstrip(".") or "png"
     fig.savefig(buf, format=fmt, **kwargs)
     return atomic_write_bytes(path, buf.getvalue())
+
+
+def result_row(experiment: str, metric: str, value, **fields) -> dict:
+    """One measured cell for ``results.json``. It always names the decoding and execution knobs
+    ``fs``, ``r`` and ``H`` plus ``schedule`` and ``seed`` (``None`` where they do not apply),
+    and refuses a non-finite value."""
+    values = value if isinstance(value, list | tuple) else [value]
+    if not all(isinstance(v, int | float) and math.isfinite(v) for v in values):
+        raise FloatingPointError(f"{experiment}/{metric} {fields}: non-finite or non-numeric value")
+    row = {"experiment": experiment, "metric": metric, "schedule": None, "seed": None}
+    row.update({"fs": None, "r": None, "H": None})
+    row.update(fields)
+    row["value"] = value
+    return row
