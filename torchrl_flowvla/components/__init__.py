@@ -10,8 +10,13 @@ from torchrl_flowvla.components.diagnostics import (
     mixture_velocity_variance,
     velocity_profile,
 )
-from torchrl_flowvla.components.heads import MLPVelocityHead, SinusoidalTimeEmbedding
-from torchrl_flowvla.components.losses import FlowMatchingLoss
+from torchrl_flowvla.components.encoders import ConvImageEncoder
+from torchrl_flowvla.components.heads import (
+    MLPVelocityHead,
+    SinusoidalTimeEmbedding,
+    TransformerVelocityHead,
+)
+from torchrl_flowvla.components.losses import FlowMatchingLoss, TokenFlowMatchingLoss
 from torchrl_flowvla.components.paths import LinearPath, expand_time
 from torchrl_flowvla.components.samplers import EulerSampler, check_flow_steps
 from torchrl_flowvla.components.time_samplers import (
@@ -27,6 +32,7 @@ from torchrl_flowvla.components.time_samplers import (
     make_time_sampler,
     to_openpi_time,
 )
+from torchrl_flowvla.components.tokens import TokenEmbedding
 
 __all__ = [
     "keys",
@@ -52,4 +58,8 @@ __all__ = [
     "gaussian_mixture_velocity_loss",
     "MLPVelocityHead",
     "SinusoidalTimeEmbedding",
+    "TransformerVelocityHead",
+    "ConvImageEncoder",
+    "TokenEmbedding",
+    "TokenFlowMatchingLoss",
 ]

@@ -56,7 +56,7 @@ def velocity_profile(
     try:
         per_sample = []  # [N_chunk, T] per chunk
         for start in range(0, data.shape[0], batch_size):
-            chunk = data[start : start + batch_size]
+            chunk = model.prepare(data[start : start + batch_size])
             x1 = chunk.get(model.tensor_keys.target)
             x0 = torch.randn(x1.shape, generator=generator, dtype=x1.dtype).to(x1.device)
             cols = []

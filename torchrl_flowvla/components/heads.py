@@ -18,7 +18,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-__all__ = ["SinusoidalTimeEmbedding", "MLPVelocityHead"]
+__all__ = ["SinusoidalTimeEmbedding", "MLPVelocityHead", "TransformerVelocityHead"]
 
 
 class SinusoidalTimeEmbedding(nn.Module):
@@ -86,3 +86,57 @@ class MLPVelocityHead(nn.Module):
                 )
             feats.append(condition.to(x_t.dtype))
         return self.net(torch.cat(feats, dim=-1)).reshape(*batch, *self.event_shape)
+
+
+class TransformerVelocityHead(nn.Module):
+    """Bidirectional pre-LayerNorm Transformer over ``[condition tokens, target tokens]``.
+
+    ``x_t``: ``[*B, L, A]`` (``L`` target tokens of width ``A``: token embeddings or action
+    steps); ``t``: ``[*B]``; ``condition``: tokens ``[*B, N, condition_dim]`` or a vector
+    ``[*B, condition_dim]`` (one token). No causal mask. The time embedding is added to every
+    target token; the velocity is read from the target positions: ``[*B, L, A]``.
+    """
+
+    def __init__(
+        self,
+        target_len: int,
+        target_dim: int,
+        *,
+        condition_dim: int,
+        d_model: int = 256,
+        depth: int = 4,
+        heads: int = 8,
+        mlp_dim: int = 1024,
+        dropout: float = 0.1,
+    ) -> None:
+        super().__init__()
+        if d_model % heads:
+            raise ValueError(f"d_model={d_model} must be divisible by heads={heads}")
+        self.target_len, self.target_dim = target_len, target_dim
+        self.in_proj = nn.Linear(target_dim, d_model)
+        self.cond_proj = nn.Linear(condition_dim, d_model)
+        self.pos = nn.Parameter(torch.randn(target_len, d_model) * 0.02)
+        self.time_embed = nn.Sequential(
+            SinusoidalTimeEmbedding(d_model),
+            nn.Linear(d_model, d_model),
+            nn.SiLU(),
+            nn.Linear(d_model, d_model),
+        )
+        layer = nn.TransformerEncoderLayer(
+            d_model, heads, mlp_dim, dropout, activation="gelu", batch_first=True, norm_first=True
+        )
+        self.blocks = nn.TransformerEncoder(layer, depth, enable_nested_tensor=False)
+        self.norm = nn.LayerNorm(d_model)
+        self.out_proj = nn.Linear(d_model, target_dim)
+
+    def forward(
+        self, x_t: torch.Tensor, t: torch.Tensor, condition: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        batch = x_t.shape[:-2]
+        x = x_t.reshape(-1, self.target_len, self.target_dim)
+        h = self.in_proj(x) + self.pos + self.time_embed(t.reshape(-1)).to(x.dtype).unsqueeze(1)
+        if condition is not None:
+            c = condition.reshape(x.shape[0], -1, condition.shape[-1]).to(x.dtype)
+            h = torch.cat([self.cond_proj(c), h], dim=1)
+        out = self.norm(self.blocks(h)[:, -self.target_len :])
+        return self.out_proj(out).reshape(*batch, self.target_len, self.target_dim)

@@ -20,7 +20,19 @@ from torchrl_flowvla.components.keys import ACTION_IS_PAD, FLOW_TIME, NOISE, SAM
 from torchrl_flowvla.components.paths import LinearPath
 from torchrl_flowvla.components.time_samplers import TimeSampler, make_time_sampler
 
-__all__ = ["FlowMatchingLoss"]
+__all__ = ["FlowMatchingLoss", "TokenFlowMatchingLoss"]
+
+
+def _time_stats(t: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Detached ``flow_time_{mean,std,min,max}`` of the sampled times, for logging."""
+    t = t.detach()
+    std = t.std() if t.numel() > 1 else torch.zeros((), device=t.device)
+    return {
+        "flow_time_mean": t.mean(),
+        "flow_time_std": std,
+        "flow_time_min": t.min(),
+        "flow_time_max": t.max(),
+    }
 
 
 class FlowMatchingLoss(LossModule):
@@ -125,6 +137,10 @@ class FlowMatchingLoss(LossModule):
         self._in_keys = None
 
     # -- pieces (reused by the diagnostics and by losses that extend this one) --------------------
+    def prepare(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Hook run before :meth:`predict`: builds whatever the target needs (identity here)."""
+        return tensordict
+
     def predict(
         self, tensordict: TensorDictBase, t: torch.Tensor, x0: torch.Tensor | None = None
     ) -> TensorDictBase:
@@ -197,6 +213,7 @@ class FlowMatchingLoss(LossModule):
         return (se if weight is None else se * weight), weight
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict = self.prepare(tensordict)
         t = self.sample_time(tensordict)
         work = self.predict(tensordict, t)
         se, weight = self.squared_error(tensordict, work)
@@ -207,14 +224,68 @@ class FlowMatchingLoss(LossModule):
         else:
             denom = se.new_tensor(se.numel()) if weight is None else weight.sum().clamp_min(1.0)
             loss = se.sum() / denom
-        t = t.detach()
-        return TensorDict(
-            {
-                "loss_flow": loss,
-                "flow_time_mean": t.mean(),
-                "flow_time_std": t.std() if t.numel() > 1 else torch.zeros((), device=t.device),
-                "flow_time_min": t.min(),
-                "flow_time_max": t.max(),
-            },
-            batch_size=[],
+        return TensorDict({"loss_flow": loss, **_time_stats(t)}, batch_size=[])
+
+
+class TokenFlowMatchingLoss(FlowMatchingLoss):
+    """Flow matching on learned token embeddings plus ``ce_weight * CE`` on ``x1_hat``.
+
+    The target ``x1 = embedding(tokens)`` (``[*B, L, d]``) is built inside the loss, so the
+    embedding table is learned. At the sampled ``t`` (paper coordinate), the clean-target
+    estimate ``x1_hat = x_t + (1 - t) v`` is read through ``embedding.logits`` and scored by
+    cross-entropy against ``tokens``. Returns ``loss_flow``, ``loss_ce`` (already weighted),
+    the unweighted ``ce`` and the ``flow_time`` statistics.
+
+    Keys: those of :class:`FlowMatchingLoss` plus ``tokens`` (default ``"tokens"``); the
+    target key (default ``("flow", "x1")``) is where the embedded target is written.
+    """
+
+    @dataclass
+    class _AcceptedKeys(FlowMatchingLoss._AcceptedKeys):
+        target: NestedKey = ("flow", "x1")
+        tokens: NestedKey = "tokens"
+
+    default_keys = _AcceptedKeys
+
+    def __init__(
+        self, velocity_network, embedding, time_sampler="uniform", *, ce_weight=2.0, **kwargs
+    ):
+        super().__init__(velocity_network, time_sampler, **kwargs)
+        if ce_weight < 0:
+            raise ValueError(f"ce_weight must be >= 0, got ce_weight={ce_weight!r}")
+        self.embedding = embedding
+        self.ce_weight = float(ce_weight)
+
+    @property
+    def in_keys(self):
+        keys = [k for k in super().in_keys if k != self.tensor_keys.target]
+        return list(dict.fromkeys([self.tensor_keys.tokens, *keys]))
+
+    @in_keys.setter
+    def in_keys(self, values):
+        self._in_keys = values
+
+    @property
+    def out_keys(self):
+        return ["loss_flow", "loss_ce", "ce", *super().out_keys[1:]]
+
+    def prepare(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """A shallow copy of ``tensordict`` with ``x1 = embedding(tokens)`` at the target key."""
+        out = tensordict.copy()
+        out.set(self.tensor_keys.target, self.embedding(tensordict.get(self.tensor_keys.tokens)))
+        return out
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict = self.prepare(tensordict)
+        t = self.sample_time(tensordict)
+        work = self.predict(tensordict, t)
+        se, weight = self.squared_error(tensordict, work)
+        denom = se.new_tensor(se.numel()) if weight is None else weight.sum().clamp_min(1.0)
+        keys = self.tensor_keys
+        x1_hat = self.path.x1_hat(work.get(keys.sample), work.get(keys.velocity), t)
+        logits = self.embedding.logits(x1_hat)
+        ce = torch.nn.functional.cross_entropy(
+            logits.flatten(0, -2), tensordict.get(keys.tokens).flatten()
         )
+        losses = {"loss_flow": se.sum() / denom, "loss_ce": self.ce_weight * ce, "ce": ce.detach()}
+        return TensorDict({**losses, **_time_stats(t)}, batch_size=[])
