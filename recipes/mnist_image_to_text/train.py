@@ -44,6 +44,7 @@ from torchrl_flowvla.components import (
 from torchrl_flowvla.components.keys import CONDITION, FLOW_TIME, NOISE, SAMPLE, VELOCITY
 from torchrl_flowvla.data.mnist import (
     DIGIT_SLICE,
+    GRID_CELLS,
     SEQ_LEN,
     VOCAB_SIZE,
     MnistGrids,
@@ -57,6 +58,7 @@ from torchrl_flowvla.evaluation.reports import (
     save_figure,
     write_json,
 )
+from torchrl_flowvla.evaluation.statistics import sequence_accuracy
 from torchrl_flowvla.training.logging import make_logger
 from torchrl_flowvla.training.schedules import warmup_cosine
 
@@ -105,7 +107,9 @@ def make_model(cfg, run: dict, device):
     m = cfg.model
     d = int(m.d_model)
     encoder = TensorDictModule(
-        ConvImageEncoder(1, int(run["encoder_width"]), d), in_keys=[IMAGE], out_keys=[CONDITION]
+        ConvImageEncoder(1, int(run["encoder_width"]), d, n_down=int(m.encoder_downsamples)),
+        in_keys=[IMAGE],
+        out_keys=[CONDITION],
     )
     head = TransformerVelocityHead(
         SEQ_LEN,
@@ -121,6 +125,15 @@ def make_model(cfg, run: dict, device):
         head = torch.compile(head)
     velocity = TensorDictModule(head, in_keys=[SAMPLE, FLOW_TIME, CONDITION], out_keys=[VELOCITY])
     embedding = TokenEmbedding(VOCAB_SIZE, d)
+    if m.aligned_positions:
+        # Digit token k and grid cell k start from the same (unit-variance) position code, so
+        # attention can route cell k to output k from the first step. Both stay learned.
+        code = torch.randn(
+            GRID_CELLS * GRID_CELLS, d, generator=torch.Generator().manual_seed(int(cfg.train.seed))
+        )
+        with torch.no_grad():
+            encoder.module.pos.copy_(code)
+            head.pos[DIGIT_SLICE].copy_(code)
     return encoder.to(device), velocity.to(device), embedding.to(device)
 
 
@@ -249,15 +262,6 @@ def decode_accuracy(cfg, encoder, velocity, embedding, test, device) -> dict[int
         digits = torch.cat(preds)[:, DIGIT_SLICE]
         out[int(fs)] = sequence_accuracy(digits, labels)
     return out
-
-
-def sequence_accuracy(pred: torch.Tensor, labels: torch.Tensor) -> dict[str, float]:
-    """``pred``/``labels``: ``[G, 16]``. Exact match counts a grid only if all 16 are right."""
-    correct = pred == labels
-    return {
-        "exact_match": float(correct.all(-1).float().mean()),
-        "token_accuracy": float(correct.float().mean()),
-    }
 
 
 def config_hash(cfg, run) -> str:

@@ -7,7 +7,7 @@ from collections.abc import Sequence
 
 import torch
 
-__all__ = ["energy_distance", "conditional_energy_distance", "mean_std"]
+__all__ = ["energy_distance", "conditional_energy_distance", "mean_std", "sequence_accuracy"]
 
 
 def energy_distance(x: torch.Tensor, y: torch.Tensor) -> float:
@@ -48,3 +48,17 @@ def mean_std(values: Sequence[float]) -> tuple[float, float]:
     if len(values) < 2:
         return mean, 0.0
     return mean, math.sqrt(sum((v - mean) ** 2 for v in values) / (len(values) - 1))
+
+
+def sequence_accuracy(pred: torch.Tensor, labels: torch.Tensor) -> dict[str, float]:
+    """``pred``, ``labels``: ``[G, L]`` tokens. ``exact_match`` counts a sequence only if all ``L``
+    tokens are right; ``token_accuracy`` is the share of right tokens."""
+    if pred.shape != labels.shape:
+        raise ValueError(
+            f"pred {tuple(pred.shape)} and labels {tuple(labels.shape)} differ in shape"
+        )
+    correct = pred == labels
+    return {
+        "exact_match": float(correct.all(-1).float().mean()),
+        "token_accuracy": float(correct.float().mean()),
+    }

@@ -19,11 +19,15 @@ data:
 
 model:                # the appendix table
   encoder_width: 32   # CNN base width (the encoder-scale ablation varies it)
+  encoder_downsamples: 5  # stride-2 convs: 128 px -> 4x4 = 16 condition tokens, one per cell
   d_model: 256
   depth: 4
   heads: 8
   mlp_dim: 1024
   dropout: 0.1
+  # Ours, not the paper's: start digit token k and grid cell k from one shared position code.
+  # Without it, a CPU-sized model barely leaves chance in the cpu budget (see README).
+  aligned_positions: true
 
 train:
   seed: 0
