@@ -120,10 +120,12 @@ def test_ce_term_uses_x1_hat_at_the_sampled_time():
     tt = t.view(b, 1, 1)
     x_t = tt * x1 + (1 - tt) * x0
     v = head(x_t, t)
+
     def ce(x):
         return torch.nn.functional.cross_entropy(
             embedding.logits(x).flatten(0, 1), tokens.flatten()
         )
+
     assert torch.allclose(out["ce"], ce(x_t + (1 - tt) * v), atol=1e-5)
     assert torch.allclose(out["loss_ce"], 2.0 * out["ce"])
     assert not torch.allclose(out["ce"], ce(x_t), atol=1e-3)
