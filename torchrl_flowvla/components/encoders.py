@@ -6,7 +6,6 @@ import torch
 from torch import nn
 
 __all__ = ["ConvImageEncoder"]
-POS_STD = 0.02
 
 
 class ConvImageEncoder(nn.Module):
@@ -39,7 +38,7 @@ class ConvImageEncoder(nn.Module):
         self.features = nn.Sequential(*layers)
         self.proj = nn.Conv2d(c, d_model, 1)
         side = image_size // 2**n_down
-        self.pos = nn.Parameter(torch.randn(side * side, d_model) * POS_STD)
+        self.pos = nn.Parameter(torch.randn(side * side, d_model) * 0.02)
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         x = image.float() / 255.0 if image.dtype == torch.uint8 else image.float()

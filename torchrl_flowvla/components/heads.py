@@ -19,7 +19,6 @@ import torch
 from torch import nn
 
 __all__ = ["SinusoidalTimeEmbedding", "MLPVelocityHead", "TransformerVelocityHead"]
-POS_STD = 0.02
 
 
 class SinusoidalTimeEmbedding(nn.Module):
@@ -116,7 +115,7 @@ class TransformerVelocityHead(nn.Module):
         self.target_len, self.target_dim = target_len, target_dim
         self.in_proj = nn.Linear(target_dim, d_model)
         self.cond_proj = nn.Linear(condition_dim, d_model)
-        self.pos = nn.Parameter(torch.randn(target_len, d_model) * POS_STD)
+        self.pos = nn.Parameter(torch.randn(target_len, d_model) * 0.02)
         self.time_embed = nn.Sequential(
             SinusoidalTimeEmbedding(d_model),
             nn.Linear(d_model, d_model),

@@ -212,18 +212,21 @@ class FlowMatchingLoss(LossModule):
         weight = self.element_weights(tensordict, x1)
         return (se if weight is None else se * weight), weight
 
+    def reduce(self, se: torch.Tensor, weight: torch.Tensor | None) -> torch.Tensor:
+        """Applies ``reduction``: ``"mean"`` over supervised elements, ``"sum"`` or ``"none"``."""
+        if self.reduction == "none":
+            return se
+        if self.reduction == "sum":
+            return se.sum()
+        denom = se.new_tensor(se.numel()) if weight is None else weight.sum().clamp_min(1.0)
+        return se.sum() / denom
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict = self.prepare(tensordict)
         t = self.sample_time(tensordict)
         work = self.predict(tensordict, t)
         se, weight = self.squared_error(tensordict, work)
-        if self.reduction == "none":
-            loss = se
-        elif self.reduction == "sum":
-            loss = se.sum()
-        else:
-            denom = se.new_tensor(se.numel()) if weight is None else weight.sum().clamp_min(1.0)
-            loss = se.sum() / denom
+        loss = self.reduce(se, weight)
         return TensorDict({"loss_flow": loss, **_time_stats(t)}, batch_size=[])
 
 
@@ -280,12 +283,15 @@ class TokenFlowMatchingLoss(FlowMatchingLoss):
         t = self.sample_time(tensordict)
         work = self.predict(tensordict, t)
         se, weight = self.squared_error(tensordict, work)
-        denom = se.new_tensor(se.numel()) if weight is None else weight.sum().clamp_min(1.0)
         keys = self.tensor_keys
         x1_hat = self.path.x1_hat(work.get(keys.sample), work.get(keys.velocity), t)
         logits = self.embedding.logits(x1_hat)
         ce = torch.nn.functional.cross_entropy(
             logits.flatten(0, -2), tensordict.get(keys.tokens).flatten()
         )
-        losses = {"loss_flow": se.sum() / denom, "loss_ce": self.ce_weight * ce, "ce": ce.detach()}
+        losses = {
+            "loss_flow": self.reduce(se, weight),
+            "loss_ce": self.ce_weight * ce,
+            "ce": ce.detach(),
+        }
         return TensorDict({**losses, **_time_stats(t)}, batch_size=[])
