@@ -1,0 +1,617 @@
+"""The four LIBERO-style suites (spatial, object, goal, long), 10 tasks each.
+
+A task is data: the objects and fixtures of its scene, a nominal layout with its noise,
+an instruction (and a paraphrase), and a list of subgoals whose conjunction is success.
+:class:`TabletopTask` turns one into a dm_control ``base.Task``. Success is a predicate
+over privileged state (object and fixture poses); the policy never observes those.
+
+Positions are in the world frame of :mod:`torchrl_flowvla.envs.scene` ("left" is -y and
+"front" is +x, as seen from the ``agentview`` camera).
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import functools
+import zlib
+
+import numpy as np
+from dm_control.rl import control
+from dm_control.suite import base
+from dm_env import specs
+
+from torchrl_flowvla.envs import scene as sc
+
+SUITES = ("spatial", "object", "goal", "long")
+STEP_LIMITS = {"spatial": 180, "object": 200, "goal": 200, "long": 380}
+CONTROL_SUBSTEPS = 10  # x 0.005 s physics steps: 20 Hz control
+MAX_DELTA = 0.02  # metres per control step at |action| = 1
+N_INIT_STATES = 50
+GRIPPER_START = (-0.12, 0.0, 0.22)
+STATE_DIM = 8  # gripper xyz, two finger openings, gripper xyz velocity
+ACTION_DIM = 4  # gripper xyz delta in [-1, 1] (x MAX_DELTA), gripper command (-1 open, +1 close)
+
+
+@dataclasses.dataclass(frozen=True)
+class Subgoal:
+    """One predicate: ``kind`` in on | in | stack | zone | push | lift. ``ref`` names a
+    fixture (on, in, zone, push) or an object (stack); lift has none. ``zone`` and
+    ``push`` share a predicate (object resting in the mat); the expert picks-and-places
+    for one and pushes for the other."""
+
+    kind: str
+    obj: str
+    ref: str | None = None
+    slot: float = 0.0  # lateral offset (m) where the expert releases, for shared fixtures
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskSpec:
+    suite: str
+    index: int
+    instruction: str
+    paraphrase: str
+    objects: tuple[sc.ObjectSpec, ...]
+    fixtures: tuple[tuple[sc.FixtureSpec, tuple[float, float]], ...]
+    layout: tuple[tuple[float, float], ...]  # nominal xy per object
+    goals: tuple[Subgoal, ...]
+    noise: float = 0.015  # uniform xy noise (m) per object in the init states
+    shuffle_slots: bool = False  # object suite: objects take a random permutation of slots
+    alternate: tuple[str, tuple[Subgoal, ...]] | None = None  # the changed-task probe
+
+    @property
+    def name(self) -> str:
+        return f"{self.suite}/{self.index}"
+
+    @property
+    def step_limit(self) -> int:
+        return STEP_LIMITS[self.suite]
+
+    def object(self, name: str) -> sc.ObjectSpec:
+        for obj in self.objects:
+            if obj.name == name:
+                return obj
+        raise KeyError(f"task {self.name} has no object {name!r}")
+
+    def fixture(self, name: str) -> tuple[sc.FixtureSpec, tuple[float, float]]:
+        for fx, pos in self.fixtures:
+            if fx.name == name:
+                return fx, pos
+        raise KeyError(f"task {self.name} has no fixture {name!r}")
+
+
+# ----------------------------------------------------------------------------- suites
+def _obj(i: int, colour: str, shape: str) -> sc.ObjectSpec:
+    return sc.ObjectSpec(f"obj{i}", shape, colour)
+
+
+PLATE = sc.FixtureSpec("plate", "plate", "white")
+BASKET = sc.FixtureSpec("basket", "basket", "white")
+MAT = sc.FixtureSpec("mat", "mat", "green")
+
+
+def _spatial() -> list[TaskSpec]:
+    """Two identical black blocks; the instruction locates the target (obj0) by relation."""
+    twins = (_obj(0, "black", "block"), _obj(1, "black", "block"))
+    rows = [  # relation, paraphrase, plate, target, twin, extra fixtures
+        (
+            "left of the plate",
+            "to the plate's left",
+            (0.02, 0.0),
+            (0.02, -0.15),
+            (0.02, 0.15),
+            [(BASKET, (-0.12, -0.2))],
+        ),
+        (
+            "right of the plate",
+            "to the plate's right",
+            (0.0, 0.04),
+            (0.0, 0.19),
+            (0.0, -0.11),
+            [(MAT, (0.13, -0.2))],
+        ),
+        (
+            "in front of the plate",
+            "nearer to the camera than the plate",
+            (-0.02, 0.1),
+            (0.13, 0.1),
+            (-0.15, 0.1),
+            [(BASKET, (0.02, -0.17))],
+        ),
+        (
+            "behind the plate",
+            "on the far side of the plate",
+            (0.03, -0.08),
+            (-0.12, -0.08),
+            (0.16, -0.08),
+            [(MAT, (0.05, 0.17))],
+        ),
+        (
+            "next to the basket",
+            "beside the basket",
+            (-0.06, -0.19),
+            (0.12, 0.2),
+            (0.12, -0.02),
+            [(BASKET, (-0.05, 0.2))],
+        ),
+        (
+            "on the green mat",
+            "sitting on the green mat",
+            (-0.07, 0.14),
+            (0.11, -0.15),
+            (0.11, 0.05),
+            [(MAT, (0.11, -0.15))],
+        ),
+        (
+            "between the plate and the basket",
+            "in the middle of the plate and the basket",
+            (0.04, -0.19),
+            (0.04, 0.0),
+            (0.17, -0.19),
+            [(BASKET, (0.04, 0.19))],
+        ),
+        (
+            "at the front of the table",
+            "closest to the camera",
+            (-0.02, -0.15),
+            (0.17, 0.06),
+            (-0.06, 0.12),
+            [(MAT, (-0.1, 0.2))],
+        ),
+        (
+            "farthest from the plate",
+            "furthest away from the plate",
+            (0.05, -0.2),
+            (0.05, 0.21),
+            (0.05, -0.04),
+            [(BASKET, (-0.12, 0.06))],
+        ),
+        (
+            "closest to the plate",
+            "nearest the plate",
+            (-0.05, 0.15),
+            (-0.05, 0.02),
+            (0.13, -0.16),
+            [(MAT, (-0.1, -0.17))],
+        ),
+    ]
+    tasks = []
+    for i, (rel, para, plate, target, twin, extra) in enumerate(rows):
+        tasks.append(
+            TaskSpec(
+                "spatial",
+                i,
+                f"pick up the black block {rel} and place it on the plate",
+                f"grab the black block {para} and put it onto the plate",
+                twins,
+                ((PLATE, plate), *extra),
+                (target, twin),
+                (Subgoal("on", "obj0", "plate"),),
+                alternate=(
+                    "pick up the other black block and place it on the plate",
+                    (Subgoal("on", "obj1", "plate"),),
+                ),
+            )
+        )
+    return tasks
+
+
+OBJECT_CATALOGUE = (
+    ("red", "block"),
+    ("green", "can"),
+    ("blue", "ball"),
+    ("yellow", "block"),
+    ("purple", "can"),
+    ("orange", "ball"),
+    ("cyan", "block"),
+    ("white", "can"),
+    ("pink", "ball"),
+    ("black", "block"),
+)
+OBJECT_SLOTS = ((0.13, 0.0), (0.13, 0.16), (0.0, 0.06), (0.0, 0.21), (-0.14, 0.13), (0.15, -0.19))
+
+
+def _object_suite() -> list[TaskSpec]:
+    """Varied objects; 'put the {object} in the basket'. Layouts permute six slots."""
+    tasks = []
+    for k in range(10):
+        picks = [k, (k + 1) % 10, (k + 3) % 10, (k + 6) % 10]
+        objs = tuple(_obj(i, *OBJECT_CATALOGUE[j]) for i, j in enumerate(picks))
+        noun, other = objs[0].noun, objs[1].noun
+        tasks.append(
+            TaskSpec(
+                "object",
+                k,
+                f"put the {noun} in the basket",
+                f"place the {noun} into the basket",
+                objs,
+                ((BASKET, (-0.03, -0.17)),),
+                OBJECT_SLOTS[:4],
+                (Subgoal("in", "obj0", "basket"),),
+                noise=0.02,
+                shuffle_slots=True,
+                alternate=(f"put the {other} in the basket", (Subgoal("in", "obj1", "basket"),)),
+            )
+        )
+    return tasks
+
+
+def _goal_suite() -> list[TaskSpec]:
+    """One fixed layout, ten goals: place, stack, push, lift."""
+    objs = (_obj(0, "red", "block"), _obj(1, "blue", "block"), _obj(2, "yellow", "block"))
+    fixtures = ((PLATE, (-0.11, -0.19)), (BASKET, (0.1, -0.2)), (MAT, (0.14, 0.19)))
+    layout = ((0.02, 0.0), (-0.12, 0.08), (-0.04, 0.19))
+    rows = [
+        (
+            "put the red block on the plate",
+            "place the red block onto the plate",
+            (Subgoal("on", "obj0", "plate"),),
+        ),
+        (
+            "put the red block in the basket",
+            "drop the red block into the basket",
+            (Subgoal("in", "obj0", "basket"),),
+        ),
+        (
+            "put the blue block on the plate",
+            "place the blue block onto the plate",
+            (Subgoal("on", "obj1", "plate"),),
+        ),
+        (
+            "put the blue block in the basket",
+            "drop the blue block into the basket",
+            (Subgoal("in", "obj1", "basket"),),
+        ),
+        (
+            "stack the red block on the blue block",
+            "put the red block on top of the blue block",
+            (Subgoal("stack", "obj0", "obj1"),),
+        ),
+        (
+            "stack the blue block on the red block",
+            "put the blue block on top of the red block",
+            (Subgoal("stack", "obj1", "obj0"),),
+        ),
+        (
+            "push the yellow block onto the green mat",
+            "slide the yellow block onto the green mat",
+            (Subgoal("push", "obj2", "mat"),),
+        ),
+        (
+            "put the red block on the green mat",
+            "place the red block onto the green mat",
+            (Subgoal("zone", "obj0", "mat"),),
+        ),
+        ("lift the blue block", "pick the blue block up", (Subgoal("lift", "obj1"),)),
+        (
+            "put the yellow block in the basket",
+            "drop the yellow block into the basket",
+            (Subgoal("in", "obj2", "basket"),),
+        ),
+    ]
+    tasks = []
+    for i, (instr, para, goals) in enumerate(rows):
+        alt = rows[(i + 1) % 10]
+        tasks.append(
+            TaskSpec(
+                "goal",
+                i,
+                instr,
+                para,
+                objs,
+                fixtures,
+                layout,
+                goals,
+                noise=0.01,
+                alternate=(alt[0], alt[2]),
+            )
+        )
+    return tasks
+
+
+def _long_suite() -> list[TaskSpec]:
+    """Two subgoals chained in one instruction; success needs both at the end."""
+    fixtures = ((PLATE, (-0.11, -0.19)), (BASKET, (0.1, -0.2)), (MAT, (0.14, 0.19)))
+    layout = ((0.02, 0.0), (-0.12, 0.08), (-0.04, 0.19), (0.14, 0.04))
+    palettes = [
+        (("red", "block"), ("blue", "block"), ("green", "can"), ("orange", "ball")),
+        (("yellow", "block"), ("red", "block"), ("purple", "can"), ("cyan", "ball")),
+        (("blue", "can"), ("orange", "ball"), ("red", "block"), ("white", "block")),
+    ]
+
+    def objs(p: int):
+        return tuple(_obj(i, *palettes[p][i]) for i in range(4))
+
+    def n(p: int, i: int) -> str:
+        return f"{palettes[p][i][0]} {palettes[p][i][1]}"
+
+    rows = [  # palette, [(kind, obj, ref, slot)] x2, verb phrases
+        (
+            0,
+            [("in", 0, "basket", -0.035), ("in", 1, "basket", 0.035)],
+            "put the {0} in the basket and then put the {1} in the basket",
+        ),
+        (
+            0,
+            [("on", 0, "plate", 0.0), ("in", 1, "basket", 0.0)],
+            "put the {0} on the plate and then put the {1} in the basket",
+        ),
+        (
+            0,
+            [("stack", 0, 1, 0.0), ("in", 2, "basket", 0.0)],
+            "stack the {0} on the {1} and then put the {2} in the basket",
+        ),
+        (
+            0,
+            [("in", 3, "basket", 0.0), ("on", 2, "plate", 0.0)],
+            "put the {3} in the basket and then put the {2} on the plate",
+        ),
+        (
+            1,
+            [("on", 0, "plate", 0.0), ("push", 2, "mat", 0.0)],
+            "put the {0} on the plate and then push the {2} onto the green mat",
+        ),
+        (
+            1,
+            [("on", 0, "plate", -0.03), ("on", 1, "plate", 0.03)],
+            "put the {0} on the plate and then put the {1} on the plate",
+        ),
+        (
+            1,
+            [("stack", 1, 0, 0.0), ("in", 3, "basket", 0.0)],
+            "stack the {1} on the {0} and then put the {3} in the basket",
+        ),
+        (
+            2,
+            [("on", 0, "plate", 0.0), ("in", 3, "basket", 0.0)],
+            "put the {0} on the plate and then put the {3} in the basket",
+        ),
+        (
+            2,
+            [("zone", 3, "mat", 0.0), ("stack", 2, 3, 0.0)],
+            "put the {3} on the green mat and then stack the {2} on it",
+        ),
+        (
+            2,
+            [("on", 1, "plate", 0.0), ("in", 2, "basket", 0.0)],
+            "put the {1} on the plate and then put the {2} in the basket",
+        ),
+    ]
+    tasks = []
+    for i, (p, goals, text) in enumerate(rows):
+        names = [n(p, j) for j in range(4)]
+        subgoals = tuple(
+            Subgoal(kind, f"obj{o}", f"obj{ref}" if isinstance(ref, int) else ref, slot)
+            for kind, o, ref, slot in goals
+        )
+        instr = text.format(*names)
+        para = instr.replace("put the", "place the").replace(" and then ", ", then ")
+        first = subgoals[0]
+        tasks.append(
+            TaskSpec(
+                "long",
+                i,
+                instr,
+                para,
+                objs(p),
+                fixtures,
+                layout,
+                subgoals,
+                alternate=(tasks_alt_text(names, first), (first,)),
+            )
+        )
+    return tasks
+
+
+def tasks_alt_text(names: list[str], goal: Subgoal) -> str:
+    """Instruction of a single subgoal (the long suite's changed-task probe keeps one)."""
+    obj = names[int(goal.obj[3:])]
+    if goal.kind == "stack":
+        return f"stack the {obj} on the {names[int(goal.ref[3:])]}"
+    if goal.kind == "push":
+        return f"push the {obj} onto the green mat"
+    where = {"in": "in the basket", "on": "on the plate", "zone": "on the green mat"}
+    return f"put the {obj} {where[goal.kind]}"
+
+
+@functools.cache
+def suite_tasks(suite: str) -> tuple[TaskSpec, ...]:
+    builders = {
+        "spatial": _spatial,
+        "object": _object_suite,
+        "goal": _goal_suite,
+        "long": _long_suite,
+    }
+    if suite not in builders:
+        raise ValueError(f"unknown suite {suite!r}; expected one of {SUITES}")
+    return tuple(builders[suite]())
+
+
+def get_task(suite: str, task: int) -> TaskSpec:
+    tasks = suite_tasks(suite)
+    if not isinstance(task, int) or not 0 <= task < len(tasks):
+        raise ValueError(
+            f"task must be an int in [0, {len(tasks)}) for suite {suite!r}, got {task!r}"
+        )
+    return tasks[task]
+
+
+# ---------------------------------------------------------------------- initial states
+def _too_close(xy: np.ndarray, spec: TaskSpec) -> bool:
+    """Reject layouts where objects overlap or an open finger (which reaches 0.06 m to
+    either side in y, 0.008 m in x) would land on a neighbour or a basket wall."""
+    for i in range(len(xy)):
+        for j in range(i + 1, len(xy)):
+            d = np.abs(xy[i] - xy[j])
+            if np.linalg.norm(d) < 0.075 or (d[0] < 0.05 and d[1] < 0.1):
+                return True
+        for fx, pos in spec.fixtures:
+            d = np.abs(xy[i] - np.asarray(pos))
+            if fx.kind == "plate" and np.linalg.norm(d) < sc.FIXTURE_HALF["plate"] + 0.035:
+                return True
+            if fx.kind == "basket" and d[0] < 0.087 + 0.04 and d[1] < 0.087 + 0.075:
+                return True
+    return False
+
+
+def init_state_seed(suite: str, task: int, salt: str = "") -> int:
+    """A stable seed per task (crc32, not Python's salted hash)."""
+    return zlib.crc32(f"tabletop/{suite}/{task}/{salt}".encode())
+
+
+def make_init_states(
+    spec: TaskSpec, n: int = N_INIT_STATES, noise: float | None = None, salt: str = ""
+) -> np.ndarray:
+    """``[n, n_objects * 4 + 3]`` float64: (x, y, z, yaw) per object, then the gripper xyz.
+
+    Seeded per task, so index i is the same state for every policy and every run.
+    ``noise`` overrides the task's xy noise (the init-noise probe).
+    """
+    rng = np.random.default_rng(init_state_seed(spec.suite, spec.index, salt))
+    noise = spec.noise if noise is None else float(noise)
+    states = []
+    attempts = 0
+    while len(states) < n:
+        attempts += 1
+        if attempts > 200 * n:
+            raise RuntimeError(
+                f"task {spec.name}: could not sample {n} valid layouts "
+                f"with noise {noise} (too crowded)"
+            )
+        layout = np.asarray(spec.layout, dtype=float)
+        if spec.shuffle_slots:
+            order = rng.permutation(len(OBJECT_SLOTS))[: len(spec.objects)]
+            layout = np.asarray(OBJECT_SLOTS)[order]
+        xy = layout + rng.uniform(-noise, noise, size=layout.shape)
+        yaw = rng.uniform(-0.3, 0.3, size=len(spec.objects))
+        grip = np.asarray(GRIPPER_START) + rng.uniform(-0.03, 0.03, size=3) * (1, 1, 0.5)
+        if _too_close(xy, spec) or np.any(np.abs(xy) > (0.22, 0.29)):
+            continue
+        z = [o.half_height + 0.0005 for o in spec.objects]
+        rows = np.column_stack([xy, z, yaw]).reshape(-1)
+        states.append(np.concatenate([rows, grip]))
+    return np.stack(states)
+
+
+# ------------------------------------------------------------------ success predicates
+def object_pose(physics, name: str) -> np.ndarray:
+    return physics.named.data.xpos[name].copy()
+
+
+def subgoal_done(physics, spec: TaskSpec, goal: Subgoal) -> bool:
+    obj = spec.object(goal.obj)
+    p = object_pose(physics, goal.obj)
+    bottom = p[2] - obj.half_height
+    if goal.kind == "lift":
+        return bool(bottom > 0.1)
+    if goal.kind == "stack":
+        ref = spec.object(goal.ref)
+        q = object_pose(physics, goal.ref)
+        dz = p[2] - q[2] - obj.half_height - ref.half_height
+        return bool(np.linalg.norm(p[:2] - q[:2]) < 0.022 and -0.008 < dz < 0.012)
+    fx, pos = spec.fixture(goal.ref)
+    d = p[:2] - np.asarray(pos)
+    half = sc.FIXTURE_HALF[fx.kind]
+    if goal.kind == "on":
+        return bool(np.linalg.norm(d) < half - 0.01 and -0.006 < bottom - sc.PLATE_TOP < 0.012)
+    if goal.kind == "in":
+        return bool(np.all(np.abs(d) < half - 0.004) and bottom < 0.03)
+    if goal.kind in ("zone", "push"):
+        return bool(np.all(np.abs(d) < half - 0.008) and bottom < 0.01)
+    raise ValueError(f"unknown subgoal kind {goal.kind!r}")
+
+
+# ------------------------------------------------------------------ dm_control task
+def gripper_state(physics) -> np.ndarray:
+    """Proprioception ``[8]``: gripper xyz, finger openings (2), gripper xyz velocity."""
+    q = physics.named.data.qpos
+    v = physics.named.data.qvel
+    return np.array(
+        [q["gx"], q["gy"], q["gz"], q["finger_left"], q["finger_right"], v["gx"], v["gy"], v["gz"]],
+        dtype=np.float64,
+    ).reshape(-1)
+
+
+class TabletopTask(base.Task):
+    """A dm_control task: applies an init state, maps actions to actuator targets, and
+    reports success (terminating the episode) from privileged state.
+
+    Action ``[4]`` in [-1, 1]: target = gripper xyz + action[:3] * MAX_DELTA (clipped to
+    the workspace); action[3] is the gripper command, -1 open and +1 closed.
+    """
+
+    def __init__(self, spec: TaskSpec, goals: tuple[Subgoal, ...] | None = None):
+        super().__init__(random=0)
+        self.spec = spec
+        self.goals = spec.goals if goals is None else goals
+        self.init_state: np.ndarray | None = None
+        self._low = np.array([r[0] for r in sc.GRIPPER_RANGE])
+        self._high = np.array([r[1] for r in sc.GRIPPER_RANGE])
+
+    def action_spec(self, physics):
+        return specs.BoundedArray((ACTION_DIM,), np.float64, -1.0, 1.0, name="action")
+
+    def initialize_episode(self, physics):
+        if self.init_state is None:
+            raise RuntimeError("TabletopTask.init_state must be set before reset")
+        apply_init_state(physics, self.spec, self.init_state)
+
+    def before_step(self, action, physics):
+        action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        pos = gripper_state(physics)[:3]
+        target = np.clip(pos + action[:3] * MAX_DELTA, self._low, self._high)
+        finger = sc.FINGER_OPEN * (1.0 - (action[3] + 1.0) / 2.0)
+        physics.set_control(np.concatenate([target, [finger, finger]]))
+
+    def success(self, physics) -> bool:
+        return all(subgoal_done(physics, self.spec, g) for g in self.goals)
+
+    def get_observation(self, physics):
+        return collections.OrderedDict(
+            state=gripper_state(physics), success=np.array([self.success(physics)])
+        )
+
+    def get_reward(self, physics):
+        return float(self.success(physics))
+
+    def get_termination(self, physics):
+        return 0.0 if self.success(physics) else None
+
+
+def apply_init_state(physics, spec: TaskSpec, state: np.ndarray, settle: int = 20) -> None:
+    """Place the objects and the gripper, open the fingers, settle ``settle`` substeps."""
+    n = len(spec.objects)
+    expected = n * 4 + 3
+    if state.shape != (expected,):
+        raise ValueError(
+            f"init state for {spec.name} must have shape ({expected},), got {tuple(state.shape)}"
+        )
+    rows = state[: n * 4].reshape(n, 4)
+    q = physics.named.data.qpos
+    with physics.reset_context():
+        for obj, (x, y, z, yaw) in zip(spec.objects, rows, strict=True):
+            q[f"{obj.name}_joint"] = [x, y, z, *sc.yaw_quat(yaw)]
+        q["gx"], q["gy"], q["gz"] = state[n * 4 :]
+        q["finger_left"] = q["finger_right"] = sc.FINGER_OPEN
+    physics.set_control(np.concatenate([state[n * 4 :], [sc.FINGER_OPEN] * 2]))
+    for _ in range(settle):
+        physics.step()
+
+
+def make_physics(
+    spec: TaskSpec,
+    look: sc.Look = sc.Look(),
+    image_size: int = 64,
+    extra_objects: tuple[sc.ObjectSpec, ...] = (),
+):
+    from dm_control import mujoco as dm_mujoco
+
+    xml = sc.build_mjcf(
+        list(spec.objects) + list(extra_objects), list(spec.fixtures), look, image_size
+    )
+    return dm_mujoco.Physics.from_xml_string(xml)
+
+
+def make_control_env(physics, task: TabletopTask) -> control.Environment:
+    return control.Environment(physics, task, n_sub_steps=CONTROL_SUBSTEPS, time_limit=float("inf"))
