@@ -438,7 +438,7 @@ def get_task(suite: str, task: int) -> TaskSpec:
 
 
 # ---------------------------------------------------------------------- initial states
-def _too_close(xy: np.ndarray, spec: TaskSpec) -> bool:
+def layout_is_crowded(xy: np.ndarray, spec: TaskSpec) -> bool:
     """Reject layouts where objects overlap or an open finger (which reaches 0.06 m to
     either side in y, 0.008 m in x) would land on a neighbour or a basket wall."""
     for i in range(len(xy)):
@@ -486,7 +486,7 @@ def make_init_states(
         xy = layout + rng.uniform(-noise, noise, size=layout.shape)
         yaw = rng.uniform(-0.3, 0.3, size=len(spec.objects))
         grip = np.asarray(GRIPPER_START) + rng.uniform(-0.03, 0.03, size=3) * (1, 1, 0.5)
-        if _too_close(xy, spec) or np.any(np.abs(xy) > (0.22, 0.29)):
+        if layout_is_crowded(xy, spec) or np.any(np.abs(xy) > (0.22, 0.29)):
             continue
         z = [o.half_height + 0.0005 for o in spec.objects]
         rows = np.column_stack([xy, z, yaw]).reshape(-1)
@@ -599,17 +599,11 @@ def apply_init_state(physics, spec: TaskSpec, state: np.ndarray, settle: int = 2
         physics.step()
 
 
-def make_physics(
-    spec: TaskSpec,
-    look: sc.Look = sc.Look(),
-    image_size: int = 64,
-    extra_objects: tuple[sc.ObjectSpec, ...] = (),
-):
+def make_physics(spec: TaskSpec, look: sc.Look | None = None, image_size: int = 64):
+    """A dm_control ``Physics`` of the task's scene (objects parked until an init state)."""
     from dm_control import mujoco as dm_mujoco
 
-    xml = sc.build_mjcf(
-        list(spec.objects) + list(extra_objects), list(spec.fixtures), look, image_size
-    )
+    xml = sc.build_mjcf(list(spec.objects), list(spec.fixtures), look or sc.Look(), image_size)
     return dm_mujoco.Physics.from_xml_string(xml)
 
 

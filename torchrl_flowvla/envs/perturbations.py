@@ -1,0 +1,137 @@
+"""Perturbation probes in the spirit of LIBERO-Plus and LIBERO-Pro.
+
+Each probe is a named option of :func:`torchrl_flowvla.envs.make_env` and changes one
+thing only:
+
+========================  ==========================================================
+``camera_shift``          the agentview camera pose (the wrist view is unchanged)
+``lighting``              light intensity, direction and ambient (no pose changes)
+``table_texture``         the table's colour and a checker texture
+``object_colour``         swaps the colours of the target (obj0) and obj1; goals stay
+                          on the same bodies
+``distractor``            adds one object the task never mentions, at a free spot
+``init_noise``            object positions drawn with 3x the task's noise
+``paraphrase``            the instruction, reworded
+``swap_positions``        swaps the positions of the target (obj0) and obj1
+``changed_task``          a new goal and instruction for the same scene and states
+========================  ==========================================================
+
+The spatial suite's two blocks are identical, so ``object_colour`` and
+``swap_positions`` would change nothing there; they raise a ``ValueError`` instead.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from torchrl_flowvla.envs import scene as sc
+from torchrl_flowvla.envs.tasks import TaskSpec, init_state_seed, make_init_states
+
+PERTURBATIONS = (
+    "camera_shift",
+    "lighting",
+    "table_texture",
+    "object_colour",
+    "distractor",
+    "init_noise",
+    "paraphrase",
+    "swap_positions",
+    "changed_task",
+)
+DISTRACTOR = sc.ObjectSpec("distractor", "can", "pink")
+
+
+@dataclasses.dataclass(frozen=True)
+class Variant:
+    """What a probe hands the env: the task, its goals, instruction, look and states."""
+
+    spec: TaskSpec
+    goals: tuple
+    instruction: str
+    look: sc.Look
+    init_states: np.ndarray
+
+
+def make_variant(spec: TaskSpec, perturbation: str | None = None, n_init_states: int = 50):
+    """The task as the env should build it under ``perturbation`` (None: unperturbed)."""
+    base = Variant(
+        spec, spec.goals, spec.instruction, sc.Look(), make_init_states(spec, n_init_states)
+    )
+    if perturbation is None:
+        return base
+    if perturbation not in PERTURBATIONS:
+        raise ValueError(f"unknown perturbation {perturbation!r}; expected one of {PERTURBATIONS}")
+    twins = spec.objects[0].colour == spec.objects[1].colour and (
+        spec.objects[0].shape == spec.objects[1].shape
+    )
+    if twins and perturbation in ("object_colour", "swap_positions"):
+        raise ValueError(
+            f"perturbation {perturbation!r} is not defined for {spec.name}: its target and "
+            "obj1 are identical, so it would change nothing"
+        )
+    look = sc.Look()
+    if perturbation == "camera_shift":
+        cam = np.asarray(look.camera_pos) + (-0.04, 0.1, -0.06)
+        tgt = np.asarray(look.camera_target) + (0.0, 0.03, 0.0)
+        return dataclasses.replace(
+            base, look=dataclasses.replace(look, camera_pos=tuple(cam), camera_target=tuple(tgt))
+        )
+    if perturbation == "lighting":
+        return dataclasses.replace(
+            base,
+            look=dataclasses.replace(
+                look, light_diffuse=0.35, light_dir=(0.5, 0.6, -0.8), ambient=0.15
+            ),
+        )
+    if perturbation == "table_texture":
+        return dataclasses.replace(
+            base, look=dataclasses.replace(look, table_rgb=(0.72, 0.72, 0.68), table_checker=True)
+        )
+    if perturbation == "object_colour":
+        a, b = spec.objects[0], spec.objects[1]
+        return dataclasses.replace(
+            base,
+            look=dataclasses.replace(
+                look, colour_override=((a.name, b.colour), (b.name, a.colour))
+            ),
+        )
+    if perturbation == "paraphrase":
+        return dataclasses.replace(base, instruction=spec.paraphrase)
+    if perturbation == "changed_task":
+        instruction, goals = spec.alternate
+        return dataclasses.replace(base, instruction=instruction, goals=goals)
+    if perturbation == "init_noise":
+        return dataclasses.replace(
+            base, init_states=make_init_states(spec, n_init_states, noise=3 * spec.noise)
+        )
+    if perturbation == "swap_positions":
+        states = base.init_states.copy()
+        states[:, 0:2], states[:, 4:6] = base.init_states[:, 4:6], base.init_states[:, 0:2]
+        return dataclasses.replace(base, init_states=states)
+    # distractor: one more object at a seeded free spot, the task's objects untouched
+    states = add_distractor(spec, base.init_states)
+    spec = dataclasses.replace(spec, objects=(*spec.objects, DISTRACTOR))
+    return dataclasses.replace(base, spec=spec, init_states=states)
+
+
+def add_distractor(spec: TaskSpec, states: np.ndarray) -> np.ndarray:
+    """Append (x, y, z, yaw) of :data:`DISTRACTOR` to each state, away from everything."""
+    from torchrl_flowvla.envs.tasks import layout_is_crowded
+
+    rng = np.random.default_rng(init_state_seed(spec.suite, spec.index, "distractor"))
+    probe = dataclasses.replace(spec, objects=(*spec.objects, DISTRACTOR))
+    n = len(spec.objects)
+    out = []
+    for state in states:
+        xy = state[: n * 4].reshape(n, 4)[:, :2]
+        for _ in range(10_000):
+            cand = rng.uniform((-0.2, -0.27), (0.2, 0.27))
+            if not layout_is_crowded(np.vstack([xy, cand]), probe):
+                break
+        else:
+            raise RuntimeError(f"no free spot for a distractor in {spec.name}")
+        row = np.array([*cand, DISTRACTOR.half_height + 0.0005, 0.0])
+        out.append(np.concatenate([state[: n * 4], row, state[n * 4 :]]))
+    return np.stack(out)

@@ -1,0 +1,265 @@
+"""``TabletopEnv``: a TorchRL env over the dm_control tabletop tasks, in LiberoEnv's schema.
+
+Keys (exactly those of :class:`torchrl.envs.libs.libero.LiberoEnv`):
+``("observation", "image")`` uint8 ``[3, S, S]`` (``camera``), ``("observation",
+"wrist_image")`` uint8 ``[3, S, S]`` (``wrist_camera``, omitted when None),
+``("observation", "state")`` float32 ``[8]`` (gripper proprioception only),
+``language_instruction`` (str), ``success`` bool ``[1]``; reward is the binary success,
+episodes terminate on success and truncate at the step limit.
+
+With ``expert=True`` the env also emits ``("expert", "action")`` (the scripted expert's
+action for the current state), ``("expert", "task_id")`` and ``("expert",
+"init_index")``; these are for demo collection and are not part of LiberoEnv's schema.
+
+Rendering reuses one ``mujoco.Renderer`` per env (dm_control's ``physics.render``
+rebuilds its scene on every call).
+"""
+
+from __future__ import annotations
+
+import zlib
+from collections.abc import Sequence
+
+import mujoco
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
+from torchrl.envs import EnvBase
+
+from torchrl_flowvla.envs import tasks as T
+from torchrl_flowvla.envs.experts import ScriptedExpert
+from torchrl_flowvla.envs.perturbations import make_variant
+
+CAMERAS = ("agentview", "wrist")
+INIT_STATE_MODES = ("cycle", "fixed", "random")
+
+
+def task_id(suite: str, task: int) -> int:
+    """A global task id in [0, 40): suite-major."""
+    return T.SUITES.index(suite) * 10 + int(task)
+
+
+class TabletopEnv(EnvBase):
+    """One tabletop task (or a schedule of (suite, task, init_index) jobs, one per episode).
+
+    Args:
+        suite, task: which task (``suite`` in spatial | object | goal | long, ``task`` in
+            [0, 10)).
+
+    Keyword Args:
+        image_size: square render size S (pixels).
+        camera: camera for ``("observation", "image")``.
+        wrist_camera: camera for ``("observation", "wrist_image")``; None drops the key.
+        max_steps: truncation horizon; defaults to the suite's step limit.
+        init_state_mode: ``"cycle"`` (episode k uses state (init_state_index + k) mod N),
+            ``"fixed"`` (always ``init_state_index``) or ``"random"``.
+        init_state_index: the first (cycle) or only (fixed) init state.
+        n_init_states: size of the task's seeded init-state list (>= 50 for LIBERO's
+            protocol).
+        perturbation: a probe name from :data:`~torchrl_flowvla.envs.PERTURBATIONS`.
+        expert: emit the scripted expert's action under ``("expert", "action")``.
+        expert_seed: seeds the expert's randomness (mixed with task and init index).
+        schedule: a list of (suite, task, init_index) jobs run one per episode, in order
+            (after the last, episodes repeat it with ``("expert", "init_index") = -1``).
+            Overrides suite, task and the init-state mode. Used by the demo writer.
+        device: device of the output tensordicts.
+    """
+
+    def __init__(
+        self,
+        suite: str | None = None,
+        task: int | None = None,
+        *,
+        image_size: int = 64,
+        camera: str = "agentview",
+        wrist_camera: str | None = "wrist",
+        max_steps: int | None = None,
+        init_state_mode: str = "cycle",
+        init_state_index: int = 0,
+        n_init_states: int = T.N_INIT_STATES,
+        perturbation: str | None = None,
+        expert: bool = False,
+        expert_seed: int = 0,
+        schedule: Sequence[tuple[str, int, int]] | None = None,
+        device: torch.device | str = "cpu",
+    ):
+        super().__init__(device=device, batch_size=torch.Size([]))
+        if schedule is not None:
+            schedule = [(str(s), int(t), int(i)) for s, t, i in schedule]
+            if not schedule:
+                raise ValueError("schedule must list at least one (suite, task, init) job")
+            suite, task = schedule[0][:2]
+        if suite is None or task is None:
+            raise TypeError("TabletopEnv needs suite and task (or a schedule)")
+        T.get_task(suite, task)  # validates both
+        for name, cam in (("camera", camera), ("wrist_camera", wrist_camera)):
+            if cam is not None and cam not in CAMERAS:
+                raise ValueError(f"{name} must be one of {CAMERAS}, got {cam!r}")
+        if init_state_mode not in INIT_STATE_MODES:
+            raise ValueError(
+                f"init_state_mode must be one of {INIT_STATE_MODES}, got {init_state_mode!r}"
+            )
+        if not isinstance(image_size, int) or not 16 <= image_size <= 1024:
+            raise ValueError(f"image_size must be an int in [16, 1024], got {image_size!r}")
+        if n_init_states < 1:
+            raise ValueError(f"n_init_states must be >= 1, got {n_init_states}")
+        if not 0 <= init_state_index < n_init_states:
+            raise ValueError(
+                f"init_state_index must be in [0, {n_init_states}), got {init_state_index}"
+            )
+        if max_steps is not None and max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+        self.image_size = image_size
+        self.camera, self.wrist_camera = camera, wrist_camera
+        self.init_state_mode, self.init_state_index = init_state_mode, init_state_index
+        self.n_init_states = n_init_states
+        self.perturbation = perturbation
+        self.expert_enabled, self.expert_seed = expert, expert_seed
+        self.schedule = schedule
+        self._max_steps_arg = max_steps
+        self._episode = 0
+        self._rng = np.random.default_rng(0)
+        self._renderer: mujoco.Renderer | None = None
+        self._load(suite, task)
+        self._make_specs()
+
+    # -- task loading ------------------------------------------------------------------
+    def _load(self, suite: str, task: int) -> None:
+        spec = T.get_task(suite, task)
+        variant = make_variant(spec, self.perturbation, self.n_init_states)
+        self.suite, self.task_index = suite, task
+        self.spec, self.goals = variant.spec, variant.goals
+        self.instruction = variant.instruction
+        self.init_states = variant.init_states
+        self.max_steps = self._max_steps_arg or spec.step_limit
+        self.physics = T.make_physics(variant.spec, variant.look, self.image_size)
+        self.dm_task = T.TabletopTask(variant.spec, variant.goals)
+        self.dm_env = T.make_control_env(self.physics, self.dm_task)
+        if self._renderer is not None:
+            self._renderer.close()
+        self._renderer = mujoco.Renderer(
+            self.physics.model.ptr, height=self.image_size, width=self.image_size
+        )
+        self.expert = ScriptedExpert(variant.spec, variant.goals) if self.expert_enabled else None
+
+    def _make_specs(self) -> None:
+        s = self.image_size
+        image = Unbounded(shape=(3, s, s), dtype=torch.uint8, device=self.device)
+        observation = Composite(
+            image=image,
+            state=Unbounded(shape=(T.STATE_DIM,), dtype=torch.float32, device=self.device),
+            shape=(),
+        )
+        if self.wrist_camera is not None:
+            observation["wrist_image"] = image.clone()
+        self.observation_spec = Composite(
+            observation=observation,
+            language_instruction=NonTensor(
+                shape=(), example_data=self.instruction, device=self.device
+            ),
+            success=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
+            shape=(),
+        )
+        if self.expert_enabled:
+            self.observation_spec["expert"] = Composite(
+                action=Unbounded(shape=(T.ACTION_DIM,), dtype=torch.float32, device=self.device),
+                task_id=Unbounded(shape=(1,), dtype=torch.int64, device=self.device),
+                init_index=Unbounded(shape=(1,), dtype=torch.int64, device=self.device),
+                shape=(),
+            )
+        self.action_spec = Bounded(
+            low=-1.0, high=1.0, shape=(T.ACTION_DIM,), dtype=torch.float32, device=self.device
+        )
+        self.reward_spec = Bounded(low=0.0, high=1.0, shape=(1,), device=self.device)
+        self.done_spec = Composite(
+            done=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
+            terminated=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
+            truncated=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
+            shape=(),
+        )
+
+    # -- rendering and observations ----------------------------------------------------
+    def render(self, camera: str) -> np.ndarray:
+        """``[S, S, 3]`` uint8 frame of ``camera``, from the one reused renderer."""
+        self._renderer.update_scene(self.physics.data.ptr, camera=camera)
+        return self._renderer.render()
+
+    def _image(self, camera: str) -> torch.Tensor:
+        return torch.from_numpy(self.render(camera)).permute(2, 0, 1).contiguous()
+
+    def _observe(self, success: bool) -> TensorDict:
+        obs = {
+            "image": self._image(self.camera),
+            "state": torch.as_tensor(T.gripper_state(self.physics), dtype=torch.float32),
+        }
+        if self.wrist_camera is not None:
+            obs["wrist_image"] = self._image(self.wrist_camera)
+        out = {
+            "observation": obs,
+            "language_instruction": self.instruction,
+            "success": torch.tensor([success]),
+        }
+        if self.expert is not None:
+            action = self.expert.act(self.physics)
+            out["expert"] = {
+                "action": torch.as_tensor(action, dtype=torch.float32),
+                "task_id": torch.tensor([task_id(self.suite, self.task_index)]),
+                "init_index": torch.tensor([self._init_index]),
+            }
+        return TensorDict(out, batch_size=[], device=self.device)
+
+    # -- EnvBase API ---------------------------------------------------------------------
+    def _next_init_index(self) -> int:
+        if self.schedule is not None:
+            k = min(self._episode, len(self.schedule) - 1)
+            suite, task, index = self.schedule[k]
+            if (suite, task) != (self.suite, self.task_index):
+                self._load(suite, task)
+            return index if self._episode < len(self.schedule) else -1
+        if self.init_state_mode == "fixed":
+            return self.init_state_index
+        if self.init_state_mode == "cycle":
+            return (self.init_state_index + self._episode) % self.n_init_states
+        return int(self._rng.integers(self.n_init_states))
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        self._init_index = self._next_init_index()
+        state_index = max(self._init_index, 0) % len(self.init_states)
+        self.dm_task.init_state = self.init_states[state_index]
+        self.dm_env.reset()
+        if self.expert is not None:
+            key = f"{self.suite}/{self.task_index}/{state_index}/{self.expert_seed}"
+            self.expert.reset(zlib.crc32(key.encode()))
+        self._episode += 1
+        self._elapsed = 0
+        out = self._observe(self.dm_task.success(self.physics))
+        out.update(self.full_done_spec.zero())
+        return out
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get("action").detach().cpu().numpy().astype(np.float64)
+        self.dm_env.step(action)
+        self._elapsed += 1
+        success = self.dm_task.success(self.physics)
+        truncated = self._elapsed >= self.max_steps and not success
+        out = self._observe(success)
+        out["reward"] = torch.tensor([float(success)], device=self.device)
+        out["terminated"] = torch.tensor([success], device=self.device)
+        out["truncated"] = torch.tensor([truncated], device=self.device)
+        out["done"] = torch.tensor([success or truncated], device=self.device)
+        return out
+
+    def _set_seed(self, seed: int | None) -> None:
+        self._rng = np.random.default_rng(seed)
+
+    def close(self, *, raise_if_closed: bool = True):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        super().close(raise_if_closed=raise_if_closed)
+
+
+def make_env(suite: str, task: int, **kwargs) -> TabletopEnv:
+    """A TorchRL env for ``suite``/``task``; see :class:`TabletopEnv` for the options."""
+    return TabletopEnv(suite, task, **kwargs)
