@@ -1,0 +1,564 @@
+"""Tabletop demonstrations: scripted-expert episodes in a TorchRL replay buffer on disk.
+
+Layout of a dataset directory::
+
+    manifest.json       config, committed step count, one row per episode, failures
+    storage/            LazyMemmapStorage (memmap tensors + storage_metadata.json)
+    norm_stats.json     mean / std / min / max / q01 / q99 of action and state
+    expert_success.md   expert success per task (and .json)
+
+Each stored step (canonical VLA schema; next-step observations are not stored):
+``("observation", "image")`` and ``("observation", "wrist_image")`` uint8 ``[3, S, S]``,
+``("observation", "state")`` float32 ``[8]``, ``action`` float32 ``[4]``, ``("next",
+done | terminated | truncated | success)`` bool ``[1]``, ``("next", "reward")``, and int64
+``episode`` (trajectory id), ``task_id``, ``init_index`` and ``step``. Instructions are
+stored once per task in the manifest (``instructions``), looked up by ``task_id``.
+
+Writing uses both cores: a TorchRL ``MultiSyncCollector`` runs one
+:class:`TabletopEnv` schedule (and a copy of the expert policy) per process; a
+``ParallelEnv`` would step both envs in lockstep through the main process, which
+measured 3.7x slower here. Episodes are committed in order; ``manifest.json`` is
+written atomically after the storage is flushed, so a killed run resumes from the last
+commit without duplicating or losing an episode.
+
+CLI: ``python -m torchrl_flowvla.data.tabletop_demos --out data/tabletop --n 50``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from collections.abc import Sequence
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.collectors.utils import split_trajectories
+from torchrl.data import LazyMemmapStorage, SliceSampler, TensorDictReplayBuffer, TensorStorage
+from torchrl.envs import ActionChunkTransform
+from tqdm.auto import tqdm
+
+from torchrl_flowvla.envs import SUITES, TabletopEnv, get_task, task_id
+from torchrl_flowvla.envs.tasks import ACTION_DIM, N_INIT_STATES, STATE_DIM
+from torchrl_flowvla.evaluation.reports import atomic_write_text, write_json
+
+FORMAT_VERSION = 1
+IMAGE_KEYS = (("observation", "image"), ("observation", "wrist_image"))
+STEP_KEYS = (
+    *IMAGE_KEYS,
+    ("observation", "state"),
+    "action",
+    ("next", "done"),
+    ("next", "terminated"),
+    ("next", "truncated"),
+    ("next", "reward"),
+    ("next", "success"),
+)
+STORE_KEYS = (*STEP_KEYS, ("expert", "task_id"), ("expert", "init_index"))
+
+
+class DatasetError(ValueError):
+    """A tabletop dataset that is missing, corrupt, or not what the caller asked for."""
+
+
+def _jobs(suites: Sequence[str], tasks: Sequence[int], n: int) -> list[tuple[str, int, int]]:
+    return [(s, t, i) for s in suites for t in tasks for i in range(n)]
+
+
+def _config(suites, tasks, n, image_size, expert_seed) -> dict:
+    return {
+        "format_version": FORMAT_VERSION,
+        "suites": list(suites),
+        "tasks": [int(t) for t in tasks],
+        "n_per_task": int(n),
+        "image_size": int(image_size),
+        "expert_seed": int(expert_seed),
+        "state_dim": STATE_DIM,
+        "action_dim": ACTION_DIM,
+    }
+
+
+def _expert_policy() -> TensorDictModule:
+    return TensorDictModule(
+        lambda a: a.clone(), in_keys=[("expert", "action")], out_keys=["action"]
+    )
+
+
+def write_demos(
+    out_dir: str | Path,
+    *,
+    suites: Sequence[str] = SUITES,
+    tasks: Sequence[int] = range(10),
+    n_per_task: int = 50,
+    image_size: int = 64,
+    expert_seed: int = 0,
+    num_workers: int = 2,
+    commit_every: int = 20,
+    stop_after: int | None = None,
+    progress: bool = True,
+) -> dict:
+    """Writes (or resumes) ``n_per_task`` expert demos per task into ``out_dir``.
+
+    ``stop_after`` stops after that many new episodes (as an interruption would). Returns
+    the manifest. Failed expert episodes are recorded, not stored.
+    """
+    suites, tasks = list(suites), [int(t) for t in tasks]
+    for s in suites:
+        for t in tasks:
+            get_task(s, t)  # names the bad suite or task before any work
+    if not 1 <= n_per_task <= N_INIT_STATES:
+        raise ValueError(f"n_per_task must be in [1, {N_INIT_STATES}], got {n_per_task}")
+    if num_workers < 1:
+        raise ValueError(f"num_workers must be >= 1, got {num_workers}")
+    out = Path(out_dir)
+    config = _config(suites, tasks, n_per_task, image_size, expert_seed)
+    manifest_path = out / "manifest.json"
+    if manifest_path.exists():
+        manifest = _read_manifest(out)
+        if manifest["config"] != config:
+            raise DatasetError(
+                f"{out} holds a dataset with another config {manifest['config']}; "
+                f"asked for {config}. Use another --out or delete it."
+            )
+    else:
+        manifest = {
+            "config": config,
+            "committed_steps": 0,
+            "episodes": [],
+            "failed": [],
+            "instructions": {},
+        }
+    done = {(e["suite"], e["task"], e["init_index"]) for e in manifest["episodes"]}
+    done |= {(e["suite"], e["task"], e["init_index"]) for e in manifest["failed"]}
+    todo = [j for j in _jobs(suites, tasks, n_per_task) if j not in done]
+    max_size = sum(get_task(s, t).step_limit for s, t, _ in _jobs(suites, tasks, n_per_task))
+    storage = _open_storage(out / "storage", max_size, manifest["committed_steps"])
+    if not todo:
+        _finalize(out, manifest, storage)
+        return manifest
+
+    workers = max(1, min(num_workers, len(todo)))
+    schedules = [todo[w::workers] for w in range(workers)]
+    factories = [
+        partial(
+            TabletopEnv, schedule=sch, image_size=image_size, expert=True, expert_seed=expert_seed
+        )
+        for sch in schedules
+    ]
+    if workers > 1:  # one env and one policy copy per process; batches come back [W, T]
+        collector = MultiSyncCollector(
+            factories, _expert_policy(), frames_per_batch=128 * workers, total_frames=-1
+        )
+    else:
+        collector = Collector(
+            factories[0](), _expert_policy(), frames_per_batch=128, total_frames=-1
+        )
+    pending: dict[int, list[TensorDict]] = {w: [] for w in range(workers)}
+    remaining = {w: len(s) for w, s in enumerate(schedules)}
+    cursor = manifest["committed_steps"]
+    new_episodes = 0
+    start_time = time.time()
+    bar = tqdm(total=len(todo), desc="demos", unit="ep", disable=not progress)
+    try:
+        for batch in collector:
+            batch = batch.reshape(workers, -1) if workers > 1 else batch.reshape(1, -1)
+            for w in range(workers):
+                row = batch[w]
+                live = row["expert", "init_index"].squeeze(-1) >= 0
+                ends = (row["next", "done"].squeeze(-1) & live).nonzero().squeeze(-1).tolist()
+                start = 0
+                for end in [*ends, None]:
+                    segment = row[start:] if end is None else row[start : end + 1]
+                    segment = segment[live[start:] if end is None else live[start : end + 1]]
+                    if end is None:
+                        if segment.shape[0] and remaining[w]:
+                            pending[w].append(segment.select(*STORE_KEYS))
+                        break
+                    start = end + 1
+                    if remaining[w] == 0:
+                        continue
+                    pending[w].append(segment.select(*STORE_KEYS))
+                    episode = torch.cat(pending[w])
+                    pending[w] = []
+                    remaining[w] -= 1
+                    cursor = _store_episode(storage, manifest, episode, cursor)
+                    new_episodes += 1
+                    bar.update(1)
+                    if new_episodes % commit_every == 0:
+                        _commit(out, manifest, storage, cursor)
+                    if stop_after is not None and new_episodes >= stop_after:
+                        raise _Stop
+            if not any(remaining.values()):
+                break
+    except _Stop:
+        pass
+    finally:
+        bar.close()
+        collector.shutdown()
+    _commit(out, manifest, storage, cursor)
+    manifest["last_run_seconds"] = round(time.time() - start_time, 1)
+    write_json(out / "manifest.json", manifest)
+    if not any(remaining.values()):
+        _finalize(out, manifest, storage)
+    return manifest
+
+
+class _Stop(Exception):
+    pass
+
+
+def _open_storage(path: Path, max_size: int, committed: int) -> LazyMemmapStorage:
+    storage = LazyMemmapStorage(max_size, scratch_dir=path, existsok=True)
+    if committed > 0:
+        meta = path / "storage_metadata.json"
+        if not meta.exists():
+            raise DatasetError(f"{path} lacks storage_metadata.json; the dataset is corrupt")
+        data = json.loads(meta.read_text())
+        data["len"] = committed  # drop anything written after the last commit
+        atomic_write_text(meta, json.dumps(data))
+        storage.loads(path)
+    return storage
+
+
+def _store_episode(storage, manifest: dict, episode: TensorDict, cursor: int) -> int:
+    length = episode.shape[0]
+    success = bool(episode[-1]["next", "success"])
+    first = episode[0]
+    tid = int(first["expert", "task_id"])
+    suite, task = SUITES[tid // 10], tid % 10
+    row = {
+        "suite": suite,
+        "task": task,
+        "task_id": tid,
+        "init_index": int(first["expert", "init_index"]),
+        "length": length,
+    }
+    # from the task, not the stream: collectors do not refresh non-tensor entries
+    manifest["instructions"][str(tid)] = get_task(suite, task).instruction
+    if not success:
+        manifest["failed"].append(row)
+        return cursor
+    ep_id = len(manifest["episodes"])
+    data = episode.select(*STEP_KEYS).clone()
+    data["episode"] = torch.full((length,), ep_id, dtype=torch.int64)
+    data["task_id"] = torch.full((length,), tid, dtype=torch.int64)
+    data["init_index"] = torch.full((length,), row["init_index"], dtype=torch.int64)
+    data["step"] = torch.arange(length, dtype=torch.int64)
+    storage.set(torch.arange(cursor, cursor + length), data)
+    manifest["episodes"].append({**row, "episode": ep_id, "start": cursor})
+    return cursor + length
+
+
+def _commit(out: Path, manifest: dict, storage, cursor: int) -> None:
+    if cursor > 0:
+        storage.dumps(out / "storage")  # flushes the memmaps in place, writes its length
+    manifest["committed_steps"] = cursor
+    write_json(out / "manifest.json", manifest)
+
+
+def _finalize(out: Path, manifest: dict, storage) -> None:
+    n = manifest["committed_steps"]
+    if n == 0:
+        raise DatasetError(f"no successful episode was stored in {out}")
+    data = storage[:n]
+    stats = {
+        "action": _stats(data["action"]),
+        "state": _stats(data["observation", "state"]),
+    }
+    write_json(out / "norm_stats.json", stats)
+    table = expert_success_table(manifest)
+    write_json(out / "expert_success.json", table)
+    atomic_write_text(out / "expert_success.md", expert_success_markdown(table))
+
+
+def _stats(x: torch.Tensor) -> dict:
+    x = x.double()
+    q = torch.quantile(x[:1_000_000], torch.tensor([0.01, 0.99], dtype=x.dtype), dim=0)
+    return {
+        "mean": x.mean(0).tolist(),
+        "std": x.std(0).tolist(),
+        "min": x.min(0).values.tolist(),
+        "max": x.max(0).values.tolist(),
+        "q01": q[0].tolist(),
+        "q99": q[1].tolist(),
+    }
+
+
+def expert_success_table(manifest: dict) -> list[dict]:
+    rows = {}
+    for kind in ("episodes", "failed"):
+        for e in manifest[kind]:
+            r = rows.setdefault(
+                (e["suite"], e["task"]),
+                {"suite": e["suite"], "task": e["task"], "success": 0, "attempts": 0, "steps": []},
+            )
+            r["attempts"] += 1
+            r["success"] += kind == "episodes"
+            r["steps"].append(e["length"])
+    table = []
+    for key in sorted(rows, key=lambda k: (SUITES.index(k[0]), k[1])):
+        r = rows[key]
+        table.append(
+            {
+                "suite": r["suite"],
+                "task": r["task"],
+                "instruction": manifest["instructions"].get(
+                    str(task_id(r["suite"], r["task"])), ""
+                ),
+                "success": r["success"],
+                "attempts": r["attempts"],
+                "success_rate": r["success"] / r["attempts"],
+                "mean_steps": float(np.mean(r["steps"])),
+            }
+        )
+    return table
+
+
+def expert_success_markdown(table: list[dict]) -> str:
+    lines = [
+        "| suite | task | instruction | success | rate | mean steps |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in table:
+        lines.append(
+            f"| {r['suite']} | {r['task']} | {r['instruction']} | "
+            f"{r['success']}/{r['attempts']} | {100 * r['success_rate']:.0f}% | "
+            f"{r['mean_steps']:.0f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+# ------------------------------------------------------------------------------ loading
+def _read_manifest(path: Path) -> dict:
+    file = Path(path) / "manifest.json"
+    if not file.exists():
+        raise DatasetError(
+            f"{path} is not a tabletop dataset: {file} is missing "
+            "(write one with python -m torchrl_flowvla.data.tabletop_demos)"
+        )
+    try:
+        manifest = json.loads(file.read_text())
+    except json.JSONDecodeError as err:
+        raise DatasetError(f"{file} is not valid JSON ({err}); the dataset is corrupt") from err
+    for key in ("config", "committed_steps", "episodes", "failed", "instructions"):
+        if key not in manifest:
+            raise DatasetError(f"{file} lacks the field {key!r}; the dataset is corrupt")
+    return manifest
+
+
+class TabletopDemos:
+    """A validated tabletop dataset: ``storage``, ``manifest``, ``norm_stats``.
+
+    Validation checks the manifest, every stored key's shape and dtype, that state and
+    action are finite, and that each episode occupies its manifest range with ``done``
+    only at its last step. Every failure is a :class:`DatasetError` saying what is wrong.
+    """
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.manifest = _read_manifest(self.path)
+        config = self.manifest["config"]
+        if config.get("format_version") != FORMAT_VERSION:
+            raise DatasetError(
+                f"{self.path}: format_version {config.get('format_version')} "
+                f"is not the supported {FORMAT_VERSION}"
+            )
+        n = int(self.manifest["committed_steps"])
+        if n <= 0:
+            raise DatasetError(f"{self.path} holds no committed steps")
+        storage_dir = self.path / "storage"
+        try:
+            meta = json.loads((storage_dir / "storage_metadata.json").read_text())
+            if meta["len"] != n:
+                raise DatasetError(
+                    f"{storage_dir} holds {meta['len']} steps, the manifest "
+                    f"commits {n}; the dataset is corrupt or unfinished"
+                )
+            memmap = TensorDict.load_memmap(storage_dir)
+            if memmap.shape[0] < n:
+                raise DatasetError(
+                    f"{storage_dir} has room for {memmap.shape[0]} steps, the "
+                    f"manifest commits {n}; the dataset is truncated"
+                )
+        except DatasetError:
+            raise
+        except Exception as err:  # noqa: BLE001 - any read failure is a corrupt dataset
+            raise DatasetError(f"cannot read the storage in {storage_dir}: {err}") from err
+        # the writer's memmaps are preallocated: view exactly the committed steps
+        self.storage = TensorStorage(memmap[:n], max_size=n)
+        self._validate(n, config)
+        stats_file = self.path / "norm_stats.json"
+        if not stats_file.exists():
+            raise DatasetError(
+                f"{stats_file} is missing: the dataset was not finalised "
+                "(rerun the writer with the same arguments to resume)"
+            )
+        self.norm_stats = json.loads(stats_file.read_text())
+        for group, stats in self.norm_stats.items():
+            for name, values in stats.items():
+                if not all(math.isfinite(v) for v in values):
+                    raise DatasetError(f"{stats_file}: {group}.{name} is not finite")
+
+    def _validate(self, n: int, config: dict) -> None:
+        data = self.storage[:n]
+        s = config["image_size"]
+        expected = {
+            ("observation", "image"): ((3, s, s), torch.uint8),
+            ("observation", "wrist_image"): ((3, s, s), torch.uint8),
+            ("observation", "state"): ((config["state_dim"],), torch.float32),
+            "action": ((config["action_dim"],), torch.float32),
+            ("next", "done"): ((1,), torch.bool),
+            "episode": ((), torch.int64),
+        }
+        keys = set(data.keys(True, True))
+        for key, (shape, dtype) in expected.items():
+            if key not in keys:
+                raise DatasetError(f"{self.path}: stored steps lack the key {key}")
+            value = data.get(key)
+            if tuple(value.shape[1:]) != shape or value.dtype != dtype:
+                raise DatasetError(
+                    f"{self.path}: {key} is {value.dtype} {tuple(value.shape[1:])}"
+                    f", expected {dtype} {shape}"
+                )
+        for key in (("observation", "state"), "action"):
+            bad = ~torch.isfinite(data.get(key)).all(-1)
+            if bad.any():
+                raise DatasetError(
+                    f"{self.path}: non-finite values in {key} at step {int(bad.nonzero()[0])}"
+                )
+        episode = data["episode"]
+        done = data["next", "done"].squeeze(-1)
+        for row in self.manifest["episodes"]:
+            a, b = row["start"], row["start"] + row["length"]
+            if b > n or not bool((episode[a:b] == row["episode"]).all()):
+                raise DatasetError(
+                    f"{self.path}: episode {row['episode']} does not occupy "
+                    f"steps [{a}, {b}) as the manifest says"
+                )
+            if not bool(done[b - 1]) or bool(done[a : b - 1].any()):
+                raise DatasetError(
+                    f"{self.path}: episode {row['episode']} has done flags away from its last step"
+                )
+
+    def __len__(self) -> int:
+        return int(self.manifest["committed_steps"])
+
+    @property
+    def num_episodes(self) -> int:
+        return len(self.manifest["episodes"])
+
+    def instruction(self, tid: int) -> str:
+        return self.manifest["instructions"][str(int(tid))]
+
+    def chunk_loader(self, horizon: int, batch_size: int, *, seed: int | None = None):
+        return ChunkLoader(self, horizon, batch_size, seed=seed)
+
+
+class ChunkLoader:
+    """Samples ``batch_size`` steps with their next ``horizon`` actions.
+
+    A ``SliceSampler`` draws ``batch_size`` windows of up to ``horizon`` steps, each
+    within one episode; ``span=(False, True)`` lets a window start at any step, so the
+    last steps of an episode are drawn too (their windows are shorter).
+    ``split_trajectories`` pads the ragged windows to ``[B, H]`` (a window ends at the sampler's
+    ``("next", "truncated")`` mark or at its episode's ``("next", "done")``), and TorchRL's ``ActionChunkTransform``
+    turns each window's actions into the chunk of its first step, cut at ``("next",
+    "done")``, so chunks never run past their episode. Each sample is a ``[B]``
+    tensordict with the step's observation, ``("vla_action", "chunk")`` ``[B, H, 4]``,
+    ``action_is_pad`` ``[B, H]``, ``task_id``, ``episode`` and ``step``.
+    """
+
+    def __init__(
+        self, demos: TabletopDemos, horizon: int, batch_size: int, *, seed: int | None = None
+    ):
+        if horizon < 1 or batch_size < 1:
+            raise ValueError(f"horizon and batch_size must be >= 1, got {horizon}, {batch_size}")
+        self.horizon, self.batch_size = int(horizon), int(batch_size)
+        if seed is not None:
+            torch.manual_seed(seed)
+        self.buffer = TensorDictReplayBuffer(
+            storage=demos.storage,
+            sampler=SliceSampler(
+                slice_len=self.horizon,
+                traj_key="episode",
+                span=(False, True),
+                strict_length=False,
+                cache_values=True,
+            ),
+            batch_size=self.batch_size * self.horizon,
+        )
+        self.chunk = ActionChunkTransform(chunk_size=self.horizon)
+
+    def sample(self) -> TensorDict:
+        rows, have = [], 0
+        while have < self.batch_size:  # a window may come back empty (start past the end)
+            chunked = self._sample_windows()
+            rows.append(chunked)
+            have += chunked.shape[0]
+        return torch.cat(rows)[: self.batch_size]
+
+    def _sample_windows(self) -> TensorDict:
+        flat = self.buffer.sample().exclude("index")
+        # a window ends where the sampler truncated it or where its episode is done
+        flat["next", "window_end"] = flat["next", "truncated"] | flat["next", "done"]
+        windows = split_trajectories(flat, done_key="window_end")  # [B', <=H], zero-padded
+        windows = windows[windows["mask"][:, 0]].exclude("mask")  # drop all-padding rows
+        if windows.shape[1] < self.horizon:  # every window was cut by its episode's end
+            pad = (
+                windows[:, :1]
+                .apply(torch.zeros_like)
+                .expand(windows.shape[0], self.horizon - windows.shape[1])
+                .clone()
+            )
+            windows = torch.cat([windows, pad], dim=1)
+        first = self.chunk(windows)[:, 0]
+        return first.exclude("collector", ("next", "truncated"), ("next", "window_end"))
+
+    def __iter__(self):
+        while True:
+            yield self.sample()
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", required=True, help="dataset directory (resumed if present)")
+    parser.add_argument("--suites", default=",".join(SUITES), help="comma-separated suites")
+    parser.add_argument("--tasks", default="0-9", help="task indices, e.g. 0-9 or 0,3,5")
+    parser.add_argument("--n", type=int, default=50, help="demos per task")
+    parser.add_argument("--image-size", type=int, default=64)
+    parser.add_argument("--expert-seed", type=int, default=0)
+    parser.add_argument("--workers", type=int, default=2)
+    args = parser.parse_args(argv)
+    if "-" in args.tasks:
+        lo, hi = (int(v) for v in args.tasks.split("-"))
+        tasks = list(range(lo, hi + 1))
+    else:
+        tasks = [int(v) for v in args.tasks.split(",")]
+    suites = [s for s in args.suites.split(",") if s]
+    manifest = write_demos(
+        args.out,
+        suites=suites,
+        tasks=tasks,
+        n_per_task=args.n,
+        image_size=args.image_size,
+        expert_seed=args.expert_seed,
+        num_workers=args.workers,
+    )
+    print(
+        f"{len(manifest['episodes'])} episodes, {manifest['committed_steps']} steps, "
+        f"{len(manifest['failed'])} expert failures, "
+        f"{manifest.get('last_run_seconds', 0):.0f} s -> {args.out}"
+    )
+    md = Path(args.out) / "expert_success.md"
+    if md.exists():
+        print(md.read_text())
+
+
+if __name__ == "__main__":
+    main()
