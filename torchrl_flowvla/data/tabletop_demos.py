@@ -169,21 +169,20 @@ def write_demos(
         for batch in collector:
             batch = batch.reshape(workers, -1) if workers > 1 else batch.reshape(1, -1)
             for w in range(workers):
-                row = batch[w]
+                row = batch[w].select(*STORE_KEYS)  # tensors only: no per-step strings
                 live = row["expert", "init_index"].squeeze(-1) >= 0
                 ends = (row["next", "done"].squeeze(-1) & live).nonzero().squeeze(-1).tolist()
                 start = 0
                 for end in [*ends, None]:
-                    segment = row[start:] if end is None else row[start : end + 1]
-                    segment = segment[live[start:] if end is None else live[start : end + 1]]
-                    if end is None:
-                        if segment.shape[0] and remaining[w]:
-                            pending[w].append(segment.select(*STORE_KEYS))
-                        break
-                    start = end + 1
+                    stop = row.shape[0] if end is None else end + 1
+                    segment = row[start:stop][live[start:stop]]
+                    start = stop
                     if remaining[w] == 0:
                         continue
-                    pending[w].append(segment.select(*STORE_KEYS))
+                    if segment.shape[0]:
+                        pending[w].append(segment)
+                    if end is None:
+                        break
                     episode = torch.cat(pending[w])
                     pending[w] = []
                     remaining[w] -= 1

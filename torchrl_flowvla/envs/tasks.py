@@ -466,9 +466,12 @@ def make_init_states(
     """``[n, n_objects * 4 + 3]`` float64: (x, y, z, yaw) per object, then the gripper xyz.
 
     Seeded per task, so index i is the same state for every policy and every run.
-    ``noise`` overrides the task's xy noise (the init-noise probe).
+    ``noise`` overrides the task's xy noise (the init-noise probe); positions come from
+    their own random stream, so a larger noise leaves yaw and the gripper start as they
+    were.
     """
     rng = np.random.default_rng(init_state_seed(spec.suite, spec.index, salt))
+    pose_rng = np.random.default_rng(init_state_seed(spec.suite, spec.index, salt + "/pose"))
     noise = spec.noise if noise is None else float(noise)
     states = []
     attempts = 0
@@ -484,10 +487,10 @@ def make_init_states(
             order = rng.permutation(len(OBJECT_SLOTS))[: len(spec.objects)]
             layout = np.asarray(OBJECT_SLOTS)[order]
         xy = layout + rng.uniform(-noise, noise, size=layout.shape)
-        yaw = rng.uniform(-0.3, 0.3, size=len(spec.objects))
-        grip = np.asarray(GRIPPER_START) + rng.uniform(-0.03, 0.03, size=3) * (1, 1, 0.5)
         if layout_is_crowded(xy, spec) or np.any(np.abs(xy) > (0.22, 0.29)):
             continue
+        yaw = pose_rng.uniform(-0.3, 0.3, size=len(spec.objects))
+        grip = np.asarray(GRIPPER_START) + pose_rng.uniform(-0.03, 0.03, size=3) * (1, 1, 0.5)
         z = [o.half_height + 0.0005 for o in spec.objects]
         rows = np.column_stack([xy, z, yaw]).reshape(-1)
         states.append(np.concatenate([rows, grip]))

@@ -1,0 +1,148 @@
+"""Tabletop env throughput: env steps/s with both cameras, beside its physical limits.
+
+Measured side by side in one run (these machines are noisy, so compare the ratios):
+
+- ``physics``: the dm_control task stepping alone (10 substeps per control step, the
+  action mapping and the success predicate), no rendering;
+- ``render``: a raw ``mujoco.Renderer`` loop drawing both cameras, no physics;
+- ``env x1``: ``TabletopEnv.step`` with both cameras, one process;
+- ``env x2``: two independent processes at once (steps/s per process, and total);
+- ``MultiSyncCollector x2``: the demo writer's setup (one env per worker).
+
+    python benchmarks/env_throughput.py --steps 2000 --image-size 64
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import time
+
+import numpy as np
+import torch
+
+import torchrl_flowvla  # noqa: F401  (sets MUJOCO_GL before torchrl imports mujoco)
+
+
+def _env(suite: str, task: int, image_size: int):
+    from torchrl_flowvla.envs import make_env
+
+    return make_env(suite, task, image_size=image_size)
+
+
+def physics_steps_per_s(suite, task, steps) -> float:
+    env = _env(suite, task, 64)
+    rng = np.random.default_rng(0)
+    env.reset()
+    start = time.perf_counter()
+    for _ in range(steps):
+        env.dm_env.step(rng.uniform(-1, 1, 4))
+    return steps / (time.perf_counter() - start)
+
+
+def render_frames_per_s(suite, task, steps, image_size) -> float:
+    env = _env(suite, task, image_size)
+    env.reset()
+    start = time.perf_counter()
+    for _ in range(steps):
+        env.render("agentview")
+        env.render("wrist")
+    return steps / (time.perf_counter() - start)
+
+
+def env_steps_per_s(suite, task, steps, image_size, queue=None) -> float:
+    torch.set_num_threads(1)
+    env = _env(suite, task, image_size)
+    torch.manual_seed(0)
+    td = env.reset()
+    start = time.perf_counter()
+    for _ in range(steps):
+        td["action"] = env.action_spec.rand()
+        _, td = env.step_and_maybe_reset(td)
+    rate = steps / (time.perf_counter() - start)
+    if queue is not None:
+        queue.put(rate)
+    return rate
+
+
+def two_process_rates(suite, task, steps, image_size) -> list[float]:
+    ctx = mp.get_context("spawn")
+    queue = ctx.Queue()
+    procs = [
+        ctx.Process(target=env_steps_per_s, args=(suite, task + i, steps, image_size, queue))
+        for i in range(2)
+    ]
+    for p in procs:
+        p.start()
+    rates = [queue.get() for _ in procs]
+    for p in procs:
+        p.join()
+    return rates
+
+
+def collector_steps_per_s(suite, steps, image_size) -> float:
+    from functools import partial
+
+    from tensordict.nn import TensorDictModule
+    from torchrl.collectors import MultiSyncCollector
+
+    from torchrl_flowvla.envs import TabletopEnv
+
+    policy = TensorDictModule(
+        lambda a: a.clone(), in_keys=[("expert", "action")], out_keys=["action"]
+    )
+    factories = [
+        partial(TabletopEnv, suite, i, image_size=image_size, expert=True) for i in range(2)
+    ]
+    batch = 200
+    collector = MultiSyncCollector(
+        factories, policy, frames_per_batch=batch, total_frames=batch * (steps // batch + 3)
+    )
+    n, start = 0, None
+    for i, data in enumerate(collector):
+        if i == 2:  # skip the start-up batches
+            start = time.perf_counter()
+        elif start is not None:
+            n += data.numel()
+    rate = n / (time.perf_counter() - start)
+    collector.shutdown()
+    return rate
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=2000)
+    parser.add_argument("--image-size", type=int, default=64)
+    parser.add_argument("--suite", default="goal")
+    parser.add_argument("--task", type=int, default=0)
+    args = parser.parse_args()
+    if args.steps < 100:
+        parser.error(f"--steps must be >= 100, got {args.steps}")
+    s, t, n, size = args.suite, args.task, args.steps, args.image_size
+    torch.set_num_threads(1)
+    phys = physics_steps_per_s(s, t, n)
+    render = render_frames_per_s(s, t, n, size)
+    env1 = env_steps_per_s(s, t, n, size)
+    env2 = two_process_rates(s, t, n, size)
+    coll = collector_steps_per_s(s, n, size)
+    rows = [
+        ("physics (no pixels)", phys, ""),
+        (f"render, 2 cameras {size}x{size}", render, ""),
+        (f"env x1, 2 cameras {size}x{size}", env1, f"{env1 / phys:.2f} of physics"),
+        ("env x2, per process", float(np.mean(env2)), f"{np.mean(env2) / env1:.2f} of x1"),
+        ("env x2, total", float(np.sum(env2)), f"{np.sum(env2) / env1:.2f}x of x1"),
+        ("MultiSyncCollector x2, total", coll, f"{coll / env1:.2f}x of x1"),
+    ]
+    print(f"suite {s}/{t}, {n} steps each, torch threads 1")
+    print(f"{'measure':34s} {'steps/s':>9s}  ratio")
+    for name, rate, ratio in rows:
+        print(f"{name:34s} {rate:9.0f}  {ratio}")
+    budget = 1e3 / phys + 1e3 / render
+    print(
+        f"physics + render alone predict {1e3 / budget:.0f} steps/s; "
+        f"the env reaches {env1 / (1e3 / budget):.2f} of that (the rest is TorchRL overhead)"
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,304 @@
+"""Tabletop suites: specs, determinism, experts, perturbations, demos on disk."""
+
+from __future__ import annotations
+
+import json
+from functools import partial
+
+import numpy as np
+import pytest
+import torch
+from torchrl.envs import ParallelEnv, SerialEnv
+from torchrl.envs.utils import check_env_specs
+
+from torchrl_flowvla.envs import PERTURBATIONS, SUITES, make_env, suite_tasks
+from torchrl_flowvla.envs.experts import ScriptedExpert
+from torchrl_flowvla.envs.tasks import (
+    TabletopTask,
+    get_task,
+    make_control_env,
+    make_init_states,
+    make_physics,
+)
+
+LIBERO_KEYS = {
+    ("observation", "image"),
+    ("observation", "wrist_image"),
+    ("observation", "state"),
+    "language_instruction",
+    "success",
+}
+
+
+def _reset(suite, task, index=0, **kwargs):
+    env = make_env(suite, task, init_state_mode="fixed", init_state_index=index, **kwargs)
+    td = env.reset()
+    return env, td
+
+
+# ------------------------------------------------------------------------ specs / schema
+@pytest.mark.parametrize("suite", SUITES)
+def test_check_env_specs_serial(suite):
+    env = SerialEnv(2, [partial(make_env, suite, 0), partial(make_env, suite, 9)])
+    check_env_specs(env)
+    env.close()
+
+
+def test_check_env_specs_parallel_two_workers_across_suites():
+    # every suite shares one spec, so one 2-worker ParallelEnv can mix them
+    env = ParallelEnv(2, [partial(make_env, "spatial", 3), partial(make_env, "long", 5)])
+    check_env_specs(env)
+    rollout = env.rollout(3)
+    assert rollout["observation", "image"].shape == (2, 3, 3, 64, 64)
+    env.close()
+
+
+def test_keys_match_libero_env():
+    env, td = _reset("object", 2)
+    keys = set(env.observation_spec.keys(True, True))
+    assert keys == LIBERO_KEYS
+    assert td["observation", "image"].dtype == torch.uint8
+    assert td["observation", "image"].shape == (3, 64, 64)
+    assert td["observation", "state"].dtype == torch.float32
+    assert td["success"].shape == (1,) and td["success"].dtype == torch.bool
+    assert td["language_instruction"] == "put the blue ball in the basket"
+    env.close()
+
+
+def test_options_image_size_camera_and_step_limit():
+    env = make_env("goal", 0, image_size=32, wrist_camera=None, max_steps=3)
+    assert ("observation", "wrist_image") not in env.observation_spec.keys(True, True)
+    rollout = env.rollout(10)
+    assert rollout.shape == (3,)
+    assert rollout["observation", "image"].shape == (3, 3, 32, 32)
+    assert bool(rollout[-1]["next", "truncated"])
+    env.close()
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(suite="nope", task=0), "suite"),
+        (dict(suite="goal", task=10), "task"),
+        (dict(suite="goal", task=0, perturbation="wobble"), "perturbation"),
+        (dict(suite="goal", task=0, image_size=3), "image_size"),
+        (dict(suite="goal", task=0, camera="top"), "camera"),
+        (dict(suite="goal", task=0, init_state_index=50), "init_state_index"),
+        (dict(suite="goal", task=0, init_state_mode="shuffle"), "init_state_mode"),
+        (dict(suite="spatial", task=0, perturbation="swap_positions"), "identical"),
+    ],
+)
+def test_bad_arguments_fail_clearly(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        make_env(**kwargs)
+
+
+# ---------------------------------------------------------------------------- init states
+def test_init_states_are_deterministic():
+    for suite in SUITES:
+        for spec in suite_tasks(suite):
+            states = make_init_states(spec)
+            assert states.shape[0] >= 50
+            np.testing.assert_array_equal(states, make_init_states(spec))
+    a_env, a = _reset("spatial", 4, index=7)
+    b_env, b = _reset("spatial", 4, index=7)
+    c_env, c = _reset("spatial", 4, index=8)
+    assert torch.equal(a["observation", "image"], b["observation", "image"])
+    assert torch.equal(a["observation", "wrist_image"], b["observation", "wrist_image"])
+    assert torch.equal(a["observation", "state"], b["observation", "state"])
+    assert not torch.equal(a["observation", "image"], c["observation", "image"])
+    for env in (a_env, b_env, c_env):
+        env.close()
+
+
+def test_cycle_mode_walks_the_init_states():
+    env = make_env("goal", 3, init_state_mode="cycle", init_state_index=48)
+    images = [env.reset()["observation", "image"] for _ in range(3)]
+    _, first = _reset("goal", 3, index=0)
+    assert torch.equal(images[2], first["observation", "image"])  # 48, 49, then 0
+    env.close()
+
+
+# -------------------------------------------------------------------------------- experts
+@pytest.mark.parametrize("suite", SUITES)
+def test_expert_succeeds_on_a_sample_of_init_states(suite):
+    for spec in suite_tasks(suite):
+        physics = make_physics(spec)
+        task = TabletopTask(spec)
+        env = make_control_env(physics, task)
+        for index in (spec.index, 49 - spec.index):
+            task.init_state = make_init_states(spec)[index]
+            env.reset()
+            expert = ScriptedExpert(spec, seed=index)
+            for _ in range(spec.step_limit):
+                if env.step(expert.act(physics)).last():
+                    break
+            assert task.success(physics), f"expert failed {spec.name} init {index}"
+
+
+def test_expert_through_the_torchrl_env():
+    env = make_env("long", 8, expert=True)
+    rollout = env.rollout(400, policy=lambda td: td.set("action", td["expert", "action"]))
+    assert bool(rollout[-1]["next", "success"])
+    assert bool(rollout[-1]["next", "terminated"])
+    assert rollout.shape[0] < env.max_steps
+    env.close()
+
+
+def test_expert_demos_vary_with_the_seed():
+    spec = get_task("goal", 0)
+    runs = []
+    for seed in (0, 1):
+        physics = make_physics(spec)
+        task = TabletopTask(spec)
+        env = make_control_env(physics, task)
+        task.init_state = make_init_states(spec)[0]
+        env.reset()
+        expert = ScriptedExpert(spec, seed=seed)
+        actions = []
+        for _ in range(30):
+            actions.append(expert.act(physics))
+            env.step(actions[-1])
+        runs.append(np.stack(actions))
+    assert not np.allclose(runs[0], runs[1])
+
+
+# -------------------------------------------------------------------------- perturbations
+def _positions(env):
+    return np.stack([env.physics.named.data.xpos[o.name] for o in env.spec.objects[:2]])
+
+
+EXPECTED_CHANGES = {
+    # probe: (agentview changes, wrist changes, instruction changes, object positions change)
+    "camera_shift": (True, False, False, False),
+    "lighting": (True, True, False, False),
+    "table_texture": (True, True, False, False),
+    "object_colour": (True, None, False, False),
+    "distractor": (True, None, False, False),
+    "init_noise": (True, None, False, True),
+    "paraphrase": (False, False, True, False),
+    "swap_positions": (True, None, False, True),
+    "changed_task": (False, False, True, False),
+}
+
+
+@pytest.mark.parametrize("probe", PERTURBATIONS)
+def test_each_probe_changes_what_it_claims_and_nothing_else(probe):
+    agent_changes, wrist_changes, text_changes, pos_changes = EXPECTED_CHANGES[probe]
+    base_env, base = _reset("goal", 4, index=5)
+    env, new = _reset("goal", 4, index=5, perturbation=probe)
+    changed = lambda key: not torch.equal(base[key], new[key])  # noqa: E731
+    assert changed(("observation", "image")) == agent_changes
+    if wrist_changes is not None:
+        assert changed(("observation", "wrist_image")) == wrist_changes
+    assert (base["language_instruction"] != new["language_instruction"]) == text_changes
+    assert torch.equal(base["observation", "state"], new["observation", "state"])
+    moved = not np.allclose(_positions(base_env), _positions(env), atol=1e-6)
+    assert moved == pos_changes
+    if probe == "swap_positions":
+        np.testing.assert_allclose(
+            _positions(env)[::-1, :2], _positions(base_env)[:, :2], atol=2e-3
+        )
+    if probe == "changed_task":
+        assert env.goals != base_env.goals
+    else:
+        assert env.goals == base_env.goals
+    if probe == "distractor":
+        assert len(env.spec.objects) == len(base_env.spec.objects) + 1
+    base_env.close()
+    env.close()
+
+
+# ------------------------------------------------------------------------------ datasets
+def test_dataset_round_trip_resume_and_chunks(tmp_path):
+    from torchrl_flowvla.data.tabletop_demos import TabletopDemos, write_demos
+
+    kwargs = dict(
+        suites=["goal"], tasks=[8, 6], n_per_task=3, progress=False, commit_every=1, num_workers=1
+    )
+    first = write_demos(tmp_path / "a", stop_after=2, **kwargs)
+    assert len(first["episodes"]) == 2
+    resumed = write_demos(tmp_path / "a", **kwargs)
+    fresh = write_demos(tmp_path / "b", **kwargs)
+    rows = lambda m: [(e["task"], e["init_index"], e["length"]) for e in m["episodes"]]  # noqa: E731
+    assert rows(resumed) == rows(fresh) and len(rows(fresh)) == 6
+    a, b = TabletopDemos(tmp_path / "a"), TabletopDemos(tmp_path / "b")
+    assert len(a) == len(b) == resumed["committed_steps"]
+    data_a, data_b = a.storage[: len(a)], b.storage[: len(b)]
+    assert torch.equal(data_a["action"], data_b["action"])
+    assert torch.equal(data_a["observation", "image"], data_b["observation", "image"])
+    # the stored first frame is the env's own reset frame for that init state
+    env, td = _reset("goal", 8, index=0)
+    assert torch.equal(data_a["observation", "image"][0], td["observation", "image"])
+    env.close()
+    stats = json.loads((tmp_path / "a" / "norm_stats.json").read_text())
+    assert len(stats["action"]["mean"]) == 4 and len(stats["state"]["std"]) == 8
+    table = json.loads((tmp_path / "a" / "expert_success.json").read_text())
+    assert [r["success"] for r in table] == [3, 3]
+    batch = a.chunk_loader(horizon=5, batch_size=16, seed=0).sample()
+    assert batch.shape == (16,)
+    assert batch["vla_action", "chunk"].shape == (16, 5, 4)
+    assert batch["action_is_pad"].shape == (16, 5)
+    for i in range(16):  # chunks are the episode's next actions, padded past its end
+        ep = a.manifest["episodes"][int(batch["episode"][i])]
+        step = int(batch["step"][i])
+        for h in range(5):
+            if step + h < ep["length"]:
+                assert not batch["action_is_pad"][i, h]
+                assert torch.equal(
+                    batch["vla_action", "chunk"][i, h], data_a["action"][ep["start"] + step + h]
+                )
+            else:
+                assert batch["action_is_pad"][i, h]
+
+
+@pytest.fixture(scope="module")
+def small_dataset(tmp_path_factory):
+    from torchrl_flowvla.data.tabletop_demos import write_demos
+
+    path = tmp_path_factory.mktemp("demos")
+    write_demos(path, suites=["goal"], tasks=[8], n_per_task=2, progress=False, num_workers=1)
+    return path
+
+
+def _copy(src, dst):
+    import shutil
+
+    shutil.copytree(src, dst)
+    return dst
+
+
+def test_corrupt_datasets_fail_clearly(small_dataset, tmp_path):
+    from torchrl_flowvla.data.tabletop_demos import DatasetError, TabletopDemos
+
+    TabletopDemos(small_dataset)  # the intact one loads
+    with pytest.raises(DatasetError, match="manifest.json is missing"):
+        TabletopDemos(tmp_path)
+    bad = _copy(small_dataset, tmp_path / "json")
+    (bad / "manifest.json").write_text("{not json")
+    with pytest.raises(DatasetError, match="not valid JSON"):
+        TabletopDemos(bad)
+    bad = _copy(small_dataset, tmp_path / "nan")
+    state = np.memmap(bad / "storage" / "observation" / "state.memmap", dtype=np.float32, mode="r+")
+    state[3] = np.nan
+    state.flush()
+    with pytest.raises(DatasetError, match="non-finite values in \\('observation', 'state'\\)"):
+        TabletopDemos(bad)
+    bad = _copy(small_dataset, tmp_path / "short")
+    with open(bad / "storage" / "action.memmap", "r+b") as f:
+        f.truncate(10)
+    with pytest.raises(DatasetError, match="cannot read the storage"):
+        TabletopDemos(bad)
+    bad = _copy(small_dataset, tmp_path / "episodes")
+    manifest = json.loads((bad / "manifest.json").read_text())
+    manifest["episodes"][1]["start"] += 1
+    (bad / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(DatasetError, match="episode 1"):
+        TabletopDemos(bad)
+
+
+def test_writer_refuses_another_config(small_dataset):
+    from torchrl_flowvla.data.tabletop_demos import DatasetError, write_demos
+
+    with pytest.raises(DatasetError, match="another config"):
+        write_demos(small_dataset, suites=["goal"], tasks=[8], n_per_task=3, progress=False)

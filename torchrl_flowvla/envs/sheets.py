@@ -1,0 +1,125 @@
+"""Contact sheets: both cameras for one init state of every task, and one per probe.
+
+``python -m torchrl_flowvla.envs.sheets --out sheets --image-size 64`` writes
+``tasks.png`` (4 suites x 10 tasks, agentview above wrist) and ``probe_<name>.png`` for
+each perturbation (task 1 of each suite: unperturbed beside perturbed, both cameras,
+with the instruction when the probe changes it). Frames are shown at their rendered
+size, upscaled without smoothing, so what you see is what a 64x64 policy sees.
+"""
+
+from __future__ import annotations
+
+import argparse
+import textwrap
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+from torchrl_flowvla.envs.perturbations import PERTURBATIONS  # noqa: E402
+from torchrl_flowvla.envs.tabletop import TabletopEnv  # noqa: E402
+from torchrl_flowvla.envs.tasks import SUITES  # noqa: E402
+from torchrl_flowvla.evaluation.reports import save_figure  # noqa: E402
+
+
+def first_frames(
+    suite: str,
+    task: int,
+    image_size: int,
+    perturbation: str | None = None,
+    init_state_index: int = 0,
+):
+    """(agentview HWC, wrist HWC, instruction) after reset to ``init_state_index``."""
+    env = TabletopEnv(
+        suite,
+        task,
+        image_size=image_size,
+        perturbation=perturbation,
+        init_state_mode="fixed",
+        init_state_index=init_state_index,
+    )
+    td = env.reset()
+    out = (
+        td["observation", "image"].permute(1, 2, 0).numpy(),
+        td["observation", "wrist_image"].permute(1, 2, 0).numpy(),
+        str(td["language_instruction"]),
+    )
+    env.close()
+    return out
+
+
+def _blank(ax, text: str = "") -> None:
+    ax.set_xticks([])
+    ax.set_yticks([])
+    if text:
+        ax.text(0.5, 0.5, text, ha="center", va="center", fontsize=7, transform=ax.transAxes)
+
+
+def task_sheet(out: Path, image_size: int = 64) -> Path:
+    fig, axes = plt.subplots(2 * len(SUITES), 10, figsize=(15, 13))
+    for s, suite in enumerate(SUITES):
+        for t in range(10):
+            agent, wrist, instruction = first_frames(suite, t, image_size)
+            for r, img in enumerate((agent, wrist)):
+                ax = axes[2 * s + r, t]
+                ax.imshow(img, interpolation="nearest")
+                _blank(ax)
+            axes[2 * s, t].set_title(
+                "\n".join(textwrap.wrap(f"{suite}/{t}: {instruction}", 26)), fontsize=5.5
+            )
+        axes[2 * s, 0].set_ylabel(f"{suite}\nagentview", fontsize=8)
+        axes[2 * s + 1, 0].set_ylabel("wrist", fontsize=8)
+    fig.suptitle(f"Tabletop suites, init state 0, {image_size}x{image_size}", fontsize=11)
+    fig.tight_layout()
+    return save_figure(fig, out / "tasks.png")
+
+
+def probe_sheet(out: Path, perturbation: str, image_size: int = 64, task: int = 1) -> Path:
+    fig, axes = plt.subplots(len(SUITES), 4, figsize=(8.5, 10))
+    titles = ("agentview", f"agentview: {perturbation}", "wrist", f"wrist: {perturbation}")
+    for s, suite in enumerate(SUITES):
+        base = first_frames(suite, task, image_size)
+        try:
+            new = first_frames(suite, task, image_size, perturbation)
+        except ValueError as err:
+            new = None
+            reason = str(err).split(":")[0]
+        frames = (
+            base[0],
+            None if new is None else new[0],
+            base[1],
+            None if new is None else new[1],
+        )
+        for c, img in enumerate(frames):
+            ax = axes[s, c]
+            if img is None:
+                _blank(ax, "n/a\n" + "\n".join(textwrap.wrap(reason, 22)))
+            else:
+                ax.imshow(img, interpolation="nearest")
+                _blank(ax)
+            if s == 0:
+                ax.set_title(titles[c], fontsize=8)
+        label = f"{suite}/{task}\n" + "\n".join(textwrap.wrap(base[2], 30))
+        if new is not None and new[2] != base[2]:
+            label += "\n->\n" + "\n".join(textwrap.wrap(new[2], 30))
+        axes[s, 0].set_ylabel(label, fontsize=6)
+    fig.suptitle(f"probe: {perturbation} (left: unperturbed)", fontsize=10)
+    fig.tight_layout()
+    return save_figure(fig, out / f"probe_{perturbation}.png")
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default="sheets")
+    parser.add_argument("--image-size", type=int, default=64)
+    args = parser.parse_args(argv)
+    out = Path(args.out)
+    print(task_sheet(out, args.image_size))
+    for name in PERTURBATIONS:
+        print(probe_sheet(out, name, args.image_size))
+
+
+if __name__ == "__main__":
+    main()
