@@ -351,6 +351,26 @@ def _read_manifest(path: Path) -> dict:
     return manifest
 
 
+def _check_memmap_sizes(directory: Path) -> None:
+    """Every ``<key>.memmap`` must hold the bytes its ``meta.json`` promises."""
+    meta = json.loads((directory / "meta.json").read_text())
+    for name, entry in meta.items():
+        if not isinstance(entry, dict):
+            continue
+        if entry.get("type") == "TensorDict":
+            _check_memmap_sizes(directory / name)
+        elif "shape" in entry and "dtype" in entry:
+            file = directory / f"{name}.memmap"
+            itemsize = torch.empty((), dtype=getattr(torch, entry["dtype"].split(".")[-1]))
+            expected = math.prod(entry["shape"]) * itemsize.element_size()
+            size = file.stat().st_size if file.exists() else 0
+            if size < expected:
+                raise DatasetError(
+                    f"cannot read the storage in {directory}: {file.name} is "
+                    f"{size} bytes, expected {expected}; it is truncated"
+                )
+
+
 class TabletopDemos:
     """A validated tabletop dataset: ``storage``, ``manifest``, ``norm_stats``.
 
@@ -379,6 +399,7 @@ class TabletopDemos:
                     f"{storage_dir} holds {meta['len']} steps, the manifest "
                     f"commits {n}; the dataset is corrupt or unfinished"
                 )
+            _check_memmap_sizes(storage_dir)  # load_memmap would silently zero-extend
             memmap = TensorDict.load_memmap(storage_dir)
             if memmap.shape[0] < n:
                 raise DatasetError(
