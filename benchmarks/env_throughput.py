@@ -2,7 +2,7 @@
 
 Measured side by side in one run (these machines are noisy, so compare the ratios):
 
-- ``physics``: the dm_control task stepping alone (10 substeps per control step, the
+- ``physics`` (each measure in fresh processes): the dm_control task stepping alone (10 substeps per control step, the
   action mapping and the success predicate), no rendering;
 - ``render``: a raw ``mujoco.Renderer`` loop drawing both cameras, no physics;
 - ``env x1``: ``TabletopEnv.step`` with both cameras, one process;
@@ -23,6 +23,8 @@ import torch
 
 import torchrl_flowvla  # noqa: F401  (sets MUJOCO_GL before torchrl imports mujoco)
 
+WARMUP = 100
+
 
 def _env(suite: str, task: int, image_size: int):
     from torchrl_flowvla.envs import make_env
@@ -34,6 +36,8 @@ def physics_steps_per_s(suite, task, steps) -> float:
     env = _env(suite, task, 64)
     rng = np.random.default_rng(0)
     env.reset()
+    for _ in range(WARMUP):
+        env.dm_env.step(rng.uniform(-1, 1, 4))
     start = time.perf_counter()
     for _ in range(steps):
         env.dm_env.step(rng.uniform(-1, 1, 4))
@@ -43,6 +47,8 @@ def physics_steps_per_s(suite, task, steps) -> float:
 def render_frames_per_s(suite, task, steps, image_size) -> float:
     env = _env(suite, task, image_size)
     env.reset()
+    for _ in range(WARMUP):
+        env.render("agentview")
     start = time.perf_counter()
     for _ in range(steps):
         env.render("agentview")
@@ -50,28 +56,28 @@ def render_frames_per_s(suite, task, steps, image_size) -> float:
     return steps / (time.perf_counter() - start)
 
 
-def env_steps_per_s(suite, task, steps, image_size, queue=None) -> float:
-    torch.set_num_threads(1)
+def env_steps_per_s(suite, task, steps, image_size) -> float:
     env = _env(suite, task, image_size)
     torch.manual_seed(0)
     td = env.reset()
-    start = time.perf_counter()
-    for _ in range(steps):
+    for i in range(WARMUP + steps):
+        if i == WARMUP:
+            start = time.perf_counter()
         td["action"] = env.action_spec.rand()
         _, td = env.step_and_maybe_reset(td)
-    rate = steps / (time.perf_counter() - start)
-    if queue is not None:
-        queue.put(rate)
-    return rate
+    return steps / (time.perf_counter() - start)
 
 
-def two_process_rates(suite, task, steps, image_size) -> list[float]:
+def _worker(fn, args, queue) -> None:
+    torch.set_num_threads(1)
+    queue.put(fn(*args))
+
+
+def in_processes(fn, args_list) -> list[float]:
+    """Runs ``fn(*args)`` in one fresh process per entry of ``args_list``, all at once."""
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
-    procs = [
-        ctx.Process(target=env_steps_per_s, args=(suite, task + i, steps, image_size, queue))
-        for i in range(2)
-    ]
+    procs = [ctx.Process(target=_worker, args=(fn, args, queue)) for args in args_list]
     for p in procs:
         p.start()
     rates = [queue.get() for _ in procs]
@@ -120,15 +126,18 @@ def main() -> None:
         parser.error(f"--steps must be >= 100, got {args.steps}")
     s, t, n, size = args.suite, args.task, args.steps, args.image_size
     torch.set_num_threads(1)
-    phys = physics_steps_per_s(s, t, n)
-    render = render_frames_per_s(s, t, n, size)
-    env1 = env_steps_per_s(s, t, n, size)
-    env2 = two_process_rates(s, t, n, size)
+    # each measure runs in fresh processes, so none inherits another's GL contexts
+    (phys,) = in_processes(physics_steps_per_s, [(s, t, n)])
+    (render,) = in_processes(render_frames_per_s, [(s, t, n, size)])
+    (env1,) = in_processes(env_steps_per_s, [(s, t, n, size)])
+    print(f"measured 1 process ({env1:.0f} steps/s); now 2 processes", flush=True)
+    env2 = in_processes(env_steps_per_s, [(s, t, n, size), (s, t + 1, n, size)])
+    print("measured 2 processes; now the collector", flush=True)
     coll = collector_steps_per_s(s, n, size)
     rows = [
         ("physics (no pixels)", phys, ""),
         (f"render, 2 cameras {size}x{size}", render, ""),
-        (f"env x1, 2 cameras {size}x{size}", env1, f"{env1 / phys:.2f} of physics"),
+        (f"env x1, 2 cameras {size}x{size}", env1, ""),
         ("env x2, per process", float(np.mean(env2)), f"{np.mean(env2) / env1:.2f} of x1"),
         ("env x2, total", float(np.sum(env2)), f"{np.sum(env2) / env1:.2f}x of x1"),
         ("MultiSyncCollector x2, total", coll, f"{coll / env1:.2f}x of x1"),

@@ -233,7 +233,7 @@ class TabletopEnv(EnvBase):
             self.expert.reset(zlib.crc32(key.encode()))
         self._episode += 1
         self._elapsed = 0
-        out = self._observe(self.dm_task.success(self.physics))
+        out = self._observe(self.dm_task.last_success)
         out.update(self.full_done_spec.zero())
         return out
 
@@ -241,7 +241,7 @@ class TabletopEnv(EnvBase):
         action = tensordict.get("action").detach().cpu().numpy().astype(np.float64)
         self.dm_env.step(action)
         self._elapsed += 1
-        success = self.dm_task.success(self.physics)
+        success = self.dm_task.last_success
         truncated = self._elapsed >= self.max_steps and not success
         out = self._observe(success)
         out["reward"] = torch.tensor([float(success)], device=self.device)

@@ -498,8 +498,16 @@ def make_init_states(
 
 
 # ------------------------------------------------------------------ success predicates
+def _body_id(physics, name: str) -> int:
+    cache = physics.__dict__.setdefault("_flowvla_body_ids", {})
+    if name not in cache:
+        cache[name] = physics.model.name2id(name, "body")
+    return cache[name]
+
+
 def object_pose(physics, name: str) -> np.ndarray:
-    return physics.named.data.xpos[name].copy()
+    """World position ``[3]`` of body ``name`` (privileged state)."""
+    return physics.data.xpos[_body_id(physics, name)].copy()
 
 
 def subgoal_done(physics, spec: TaskSpec, goal: Subgoal) -> bool:
@@ -528,12 +536,14 @@ def subgoal_done(physics, spec: TaskSpec, goal: Subgoal) -> bool:
 # ------------------------------------------------------------------ dm_control task
 def gripper_state(physics) -> np.ndarray:
     """Proprioception ``[8]``: gripper xyz, finger openings (2), gripper xyz velocity."""
-    q = physics.named.data.qpos
-    v = physics.named.data.qvel
-    return np.array(
-        [q["gx"], q["gy"], q["gz"], q["finger_left"], q["finger_right"], v["gx"], v["gy"], v["gz"]],
-        dtype=np.float64,
-    ).reshape(-1)
+    index = physics.__dict__.get("_flowvla_gripper_index")
+    if index is None:  # slide joints: one qpos and one qvel each
+        names = ("gx", "gy", "gz", "finger_left", "finger_right")
+        ids = [physics.model.name2id(n, "joint") for n in names]
+        index = (physics.model.jnt_qposadr[ids], physics.model.jnt_dofadr[ids[:3]])
+        physics.__dict__["_flowvla_gripper_index"] = index
+    qpos, dof = index
+    return np.concatenate([physics.data.qpos[qpos], physics.data.qvel[dof]])
 
 
 class TabletopTask(base.Task):
@@ -549,6 +559,7 @@ class TabletopTask(base.Task):
         self.spec = spec
         self.goals = spec.goals if goals is None else goals
         self.init_state: np.ndarray | None = None
+        self.last_success = False
         self._low = np.array([r[0] for r in sc.GRIPPER_RANGE])
         self._high = np.array([r[1] for r in sc.GRIPPER_RANGE])
 
@@ -559,6 +570,10 @@ class TabletopTask(base.Task):
         if self.init_state is None:
             raise RuntimeError("TabletopTask.init_state must be set before reset")
         apply_init_state(physics, self.spec, self.init_state)
+        self.last_success = self.success(physics)
+
+    def after_step(self, physics):
+        self.last_success = self.success(physics)  # read by reward, termination, observation
 
     def before_step(self, action, physics):
         action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
@@ -572,14 +587,14 @@ class TabletopTask(base.Task):
 
     def get_observation(self, physics):
         return collections.OrderedDict(
-            state=gripper_state(physics), success=np.array([self.success(physics)])
+            state=gripper_state(physics), success=np.array([self.last_success])
         )
 
     def get_reward(self, physics):
-        return float(self.success(physics))
+        return float(self.last_success)
 
     def get_termination(self, physics):
-        return 0.0 if self.success(physics) else None
+        return 0.0 if self.last_success else None
 
 
 def apply_init_state(physics, spec: TaskSpec, state: np.ndarray, settle: int = 20) -> None:
