@@ -37,7 +37,6 @@ from pathlib import Path
 import numpy as np
 import torch
 from tensordict import TensorDict
-from tensordict.nn import TensorDictModule
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.collectors.utils import split_trajectories
 from torchrl.data import LazyMemmapStorage, SliceSampler, TensorDictReplayBuffer, TensorStorage
@@ -84,10 +83,19 @@ def _config(suites, tasks, n, image_size, expert_seed) -> dict:
     }
 
 
-def _expert_policy() -> TensorDictModule:
-    return TensorDictModule(
-        lambda a: a.clone(), in_keys=[("expert", "action")], out_keys=["action"]
-    )
+def copy_expert_action(td: TensorDict) -> TensorDict:
+    """The demo policy: ``action`` = the env's ``("expert", "action")``.
+
+    A plain function, not an ``nn.Module``: a parameter-free module would make the
+    collector set up a shared-memory weight-sync scheme whose ``__del__`` can hang at
+    interpreter exit after a Ctrl-C (torchrl 0.14).
+    """
+    td["action"] = td["expert", "action"].clone()
+    return td
+
+
+def _expert_policy():
+    return copy_expert_action
 
 
 def write_demos(
@@ -199,7 +207,7 @@ def write_demos(
         pass
     finally:
         bar.close()
-        collector.shutdown()
+        _shutdown(collector)
     _commit(out, manifest, storage, cursor)
     manifest["last_run_seconds"] = round(time.time() - start_time, 1)
     write_json(out / "manifest.json", manifest)
@@ -210,6 +218,17 @@ def write_demos(
 
 class _Stop(Exception):
     pass
+
+
+def _shutdown(collector) -> None:
+    """Stops the workers even when a Ctrl-C lands during the (bounded) shutdown."""
+    try:
+        collector.shutdown(timeout=5.0, raise_on_error=False)
+    except KeyboardInterrupt:
+        for proc in getattr(collector, "procs", ()):
+            if proc.is_alive():
+                proc.kill()
+        raise
 
 
 def _open_storage(path: Path, max_size: int, committed: int) -> LazyMemmapStorage:
