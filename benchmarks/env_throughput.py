@@ -89,14 +89,12 @@ def in_processes(fn, args_list) -> list[float]:
 def collector_steps_per_s(suite, steps, image_size) -> float:
     from functools import partial
 
-    from tensordict.nn import TensorDictModule
     from torchrl.collectors import MultiSyncCollector
 
+    from torchrl_flowvla.data.tabletop_demos import copy_expert_action
     from torchrl_flowvla.envs import TabletopEnv
 
-    policy = TensorDictModule(
-        lambda a: a.clone(), in_keys=[("expert", "action")], out_keys=["action"]
-    )
+    policy = copy_expert_action
     factories = [
         partial(TabletopEnv, suite, i, image_size=image_size, expert=True) for i in range(2)
     ]
