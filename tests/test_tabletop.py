@@ -44,9 +44,10 @@ def test_check_env_specs_serial(suite):
     env.close()
 
 
-def test_check_env_specs_parallel_two_workers_across_suites():
-    # every suite shares one spec, so one 2-worker ParallelEnv can mix them
-    env = ParallelEnv(2, [partial(make_env, "spatial", 3), partial(make_env, "long", 5)])
+@pytest.mark.parametrize("pair", [("spatial", "long"), ("object", "goal")])
+def test_check_env_specs_parallel_two_workers_every_suite(pair):
+    # every suite shares one spec, so each 2-worker ParallelEnv runs two suites
+    env = ParallelEnv(2, [partial(make_env, pair[0], 3), partial(make_env, pair[1], 5)])
     check_env_specs(env)
     rollout = env.rollout(3)
     assert rollout["observation", "image"].shape == (2, 3, 3, 64, 64)
