@@ -59,11 +59,12 @@ def render_frames_per_s(suite, task, steps, image_size) -> float:
 def env_steps_per_s(suite, task, steps, image_size) -> float:
     env = _env(suite, task, image_size)
     torch.manual_seed(0)
+    actions = torch.rand(WARMUP + steps, 4) * 2 - 1  # drawn up front: time the env only
     td = env.reset()
     for i in range(WARMUP + steps):
         if i == WARMUP:
             start = time.perf_counter()
-        td["action"] = env.action_spec.rand()
+        td["action"] = actions[i]
         _, td = env.step_and_maybe_reset(td)
     return steps / (time.perf_counter() - start)
 
