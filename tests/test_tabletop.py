@@ -303,3 +303,22 @@ def test_writer_refuses_another_config(small_dataset):
 
     with pytest.raises(DatasetError, match="another config"):
         write_demos(small_dataset, suites=["goal"], tasks=[8], n_per_task=3, progress=False)
+
+
+def test_torchrl_vla_policy_runs_unchanged():
+    # TorchRL's own LiberoEnv-schema policy, with chunked execution, on a batched env
+    from torchrl.envs import InitTracker, TransformedEnv
+    from torchrl.modules import MultiStepActorWrapper
+    from torchrl.modules.vla import TinyVLA
+
+    torch.manual_seed(0)
+    actor = MultiStepActorWrapper(TinyVLA(action_dim=4, chunk_size=4), n_steps=4, replan_interval=2)
+    env = TransformedEnv(
+        SerialEnv(2, [partial(make_env, "goal", 0), partial(make_env, "object", 3)]),
+        InitTracker(),
+    )
+    rollout = env.rollout(5, policy=actor)
+    assert rollout["action"].shape == (2, 5, 4)
+    assert rollout["vla_action", "chunk"].shape == (2, 5, 4, 4)
+    assert (rollout["action"].abs() <= 1).all()
+    env.close()
