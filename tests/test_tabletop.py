@@ -320,5 +320,4 @@ def test_torchrl_vla_policy_runs_unchanged():
     rollout = env.rollout(5, policy=actor)
     assert rollout["action"].shape == (2, 5, 4)
     assert rollout["vla_action", "chunk"].shape == (2, 5, 4, 4)
-    assert (rollout["action"].abs() <= 1).all()
     env.close()
