@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import zlib
 from functools import partial
 
 import numpy as np
@@ -321,3 +322,24 @@ def test_torchrl_vla_policy_runs_unchanged():
     assert rollout["action"].shape == (2, 5, 4)
     assert rollout["vla_action", "chunk"].shape == (2, 5, 4, 4)
     env.close()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("suite", SUITES)
+def test_expert_succeeds_on_every_init_state(suite):
+    # the >= 98% claim of docs/tabletop_expert_success.md, physics only (~30 s a suite)
+    for spec in suite_tasks(suite):
+        physics = make_physics(spec)
+        task = TabletopTask(spec)
+        env = make_control_env(physics, task)
+        wins = 0
+        for index, state in enumerate(make_init_states(spec)):
+            task.init_state = state
+            env.reset()
+            key = f"{spec.suite}/{spec.index}/{index}/0"  # the demo writer's expert seed
+            expert = ScriptedExpert(spec, seed=zlib.crc32(key.encode()))
+            for _ in range(spec.step_limit):
+                if env.step(expert.act(physics)).last():
+                    break
+            wins += task.success(physics)
+        assert wins >= 49, f"{spec.name}: expert {wins}/50"
