@@ -9,6 +9,7 @@ from functools import partial
 import numpy as np
 import pytest
 import torch
+from torchrl.data.vla import validate_vla_tensordict
 from torchrl.envs import ParallelEnv, SerialEnv
 from torchrl.envs.utils import check_env_specs
 
@@ -239,6 +240,9 @@ def test_dataset_round_trip_resume_and_chunks(tmp_path):
     assert [r["success"] for r in table] == [3, 3]
     batch = a.chunk_loader(horizon=5, batch_size=16, seed=0).sample()
     assert batch.shape == (16,)
+    validate_vla_tensordict(batch)  # canonical VLA schema, instruction included
+    names = {20 + 8: "lift the blue block", 20 + 6: "push the yellow block onto the green mat"}
+    assert list(batch["language_instruction"]) == [names[int(t)] for t in batch["task_id"]]
     assert batch["vla_action", "chunk"].shape == (16, 5, 4)
     assert batch["action_is_pad"].shape == (16, 5)
     for i in range(16):  # chunks are the episode's next actions, padded past its end

@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tensordict import TensorDict
+from tensordict import NonTensorStack, TensorDict
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.collectors.utils import split_trajectories
 from torchrl.data import LazyMemmapStorage, SliceSampler, TensorDictReplayBuffer, TensorStorage
@@ -533,6 +533,7 @@ class ChunkLoader:
             batch_size=self.batch_size * self.horizon,
         )
         self.chunk = ActionChunkTransform(chunk_size=self.horizon)
+        self.instructions = {int(k): v for k, v in demos.manifest["instructions"].items()}
 
     def sample(self) -> TensorDict:
         rows, have = [], 0
@@ -540,7 +541,11 @@ class ChunkLoader:
             chunked = self._sample_windows()
             rows.append(chunked)
             have += chunked.shape[0]
-        return torch.cat(rows)[: self.batch_size]
+        batch = torch.cat(rows)[: self.batch_size]
+        batch["language_instruction"] = NonTensorStack(
+            *(self.instructions[int(t)] for t in batch["task_id"])
+        )
+        return batch
 
     def _sample_windows(self) -> TensorDict:
         flat = self.buffer.sample().exclude("index")
