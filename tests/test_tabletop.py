@@ -123,20 +123,30 @@ def test_cycle_mode_walks_the_init_states():
 
 
 # -------------------------------------------------------------------------------- experts
+def _expert_episodes(spec, indices, seed_of):
+    """Runs the expert (physics only) from each init state; returns the successes."""
+    physics = make_physics(spec)
+    task = TabletopTask(spec)
+    env = make_control_env(physics, task)
+    states = make_init_states(spec)
+    wins = []
+    for index in indices:
+        task.init_state = states[index]
+        env.reset()
+        expert = ScriptedExpert(spec, seed=seed_of(index))
+        for _ in range(spec.step_limit):
+            if env.step(expert.act(physics)).last():
+                break
+        wins.append(task.success(physics))
+    return wins
+
+
 @pytest.mark.parametrize("suite", SUITES)
 def test_expert_succeeds_on_a_sample_of_init_states(suite):
     for spec in suite_tasks(suite):
-        physics = make_physics(spec)
-        task = TabletopTask(spec)
-        env = make_control_env(physics, task)
-        for index in (spec.index, 49 - spec.index):
-            task.init_state = make_init_states(spec)[index]
-            env.reset()
-            expert = ScriptedExpert(spec, seed=index)
-            for _ in range(spec.step_limit):
-                if env.step(expert.act(physics)).last():
-                    break
-            assert task.success(physics), f"expert failed {spec.name} init {index}"
+        indices = (spec.index, 49 - spec.index)
+        wins = _expert_episodes(spec, indices, seed_of=lambda i: i)
+        assert all(wins), f"expert failed {spec.name} on init states {indices}: {wins}"
 
 
 def test_expert_through_the_torchrl_env():
@@ -333,17 +343,7 @@ def test_torchrl_vla_policy_runs_unchanged():
 def test_expert_succeeds_on_every_init_state(suite):
     # the >= 98% claim of docs/tabletop_expert_success.md, physics only (~30 s a suite)
     for spec in suite_tasks(suite):
-        physics = make_physics(spec)
-        task = TabletopTask(spec)
-        env = make_control_env(physics, task)
-        wins = 0
-        for index, state in enumerate(make_init_states(spec)):
-            task.init_state = state
-            env.reset()
-            key = f"{spec.suite}/{spec.index}/{index}/0"  # the demo writer's expert seed
-            expert = ScriptedExpert(spec, seed=zlib.crc32(key.encode()))
-            for _ in range(spec.step_limit):
-                if env.step(expert.act(physics)).last():
-                    break
-            wins += task.success(physics)
+        # the demo writer's expert seed for init state i
+        seed_of = lambda i: zlib.crc32(f"{spec.suite}/{spec.index}/{i}/0".encode())  # noqa: B023, E731
+        wins = sum(_expert_episodes(spec, range(50), seed_of))
         assert wins >= 49, f"{spec.name}: expert {wins}/50"
