@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import zlib
 from functools import partial
 
 import numpy as np
@@ -15,6 +14,7 @@ from torchrl.envs.utils import check_env_specs
 
 from torchrl_flowvla.envs import PERTURBATIONS, SUITES, make_env, suite_tasks
 from torchrl_flowvla.envs.experts import ScriptedExpert
+from torchrl_flowvla.envs.tabletop import expert_episode_seed
 from torchrl_flowvla.envs.tasks import (
     TabletopTask,
     get_task,
@@ -343,7 +343,6 @@ def test_torchrl_vla_policy_runs_unchanged():
 def test_expert_succeeds_on_every_init_state(suite):
     # the >= 98% claim of docs/tabletop_expert_success.md, physics only (~30 s a suite)
     for spec in suite_tasks(suite):
-        # the demo writer's expert seed for init state i
-        seed_of = lambda i: zlib.crc32(f"{spec.suite}/{spec.index}/{i}/0".encode())  # noqa: B023, E731
+        seed_of = partial(expert_episode_seed, spec.suite, spec.index)  # the writer's seeds
         wins = sum(_expert_episodes(spec, range(50), seed_of))
         assert wins >= 49, f"{spec.name}: expert {wins}/50"

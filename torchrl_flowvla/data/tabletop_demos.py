@@ -94,10 +94,6 @@ def copy_expert_action(td: TensorDict) -> TensorDict:
     return td
 
 
-def _expert_policy():
-    return copy_expert_action
-
-
 def write_demos(
     out_dir: str | Path,
     *,
@@ -161,11 +157,11 @@ def write_demos(
     ]
     if workers > 1:  # one env and one policy copy per process; batches come back [W, T]
         collector = MultiSyncCollector(
-            factories, _expert_policy(), frames_per_batch=128 * workers, total_frames=-1
+            factories, copy_expert_action, frames_per_batch=128 * workers, total_frames=-1
         )
     else:
         collector = Collector(
-            factories[0](), _expert_policy(), frames_per_batch=128, total_frames=-1
+            factories[0](), copy_expert_action, frames_per_batch=128, total_frames=-1
         )
     pending: dict[int, list[TensorDict]] = {w: [] for w in range(workers)}
     remaining = {w: len(s) for w, s in enumerate(schedules)}
@@ -208,9 +204,8 @@ def write_demos(
     finally:
         bar.close()
         _shutdown(collector)
-    _commit(out, manifest, storage, cursor)
     manifest["last_run_seconds"] = round(time.time() - start_time, 1)
-    write_json(out / "manifest.json", manifest)
+    _commit(out, manifest, storage, cursor)
     if not any(remaining.values()):
         _finalize(out, manifest, storage)
     return manifest

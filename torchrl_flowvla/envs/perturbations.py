@@ -27,7 +27,12 @@ import dataclasses
 import numpy as np
 
 from torchrl_flowvla.envs import scene as sc
-from torchrl_flowvla.envs.tasks import TaskSpec, init_state_seed, make_init_states
+from torchrl_flowvla.envs.tasks import (
+    TaskSpec,
+    init_state_seed,
+    layout_is_crowded,
+    make_init_states,
+)
 
 PERTURBATIONS = (
     "camera_shift",
@@ -118,8 +123,6 @@ def make_variant(spec: TaskSpec, perturbation: str | None = None, n_init_states:
 
 def add_distractor(spec: TaskSpec, states: np.ndarray) -> np.ndarray:
     """Append (x, y, z, yaw) of :data:`DISTRACTOR` to each state, away from everything."""
-    from torchrl_flowvla.envs.tasks import layout_is_crowded
-
     rng = np.random.default_rng(init_state_seed(spec.suite, spec.index, "distractor"))
     probe = dataclasses.replace(spec, objects=(*spec.objects, DISTRACTOR))
     n = len(spec.objects)

@@ -40,6 +40,11 @@ def task_id(suite: str, task: int) -> int:
     return T.SUITES.index(suite) * 10 + int(task)
 
 
+def expert_episode_seed(suite: str, task: int, init_index: int, expert_seed: int = 0) -> int:
+    """The scripted expert's seed for one episode: stable across runs and processes."""
+    return zlib.crc32(f"{suite}/{int(task)}/{int(init_index)}/{int(expert_seed)}".encode())
+
+
 class TabletopEnv(EnvBase):
     """One tabletop task (or a schedule of (suite, task, init_index) jobs, one per episode).
 
@@ -188,17 +193,18 @@ class TabletopEnv(EnvBase):
     def _image(self, camera: str) -> torch.Tensor:
         return torch.from_numpy(self.render(camera)).permute(2, 0, 1).contiguous()
 
-    def _observe(self, success: bool) -> TensorDict:
+    def _observe(self, time_step) -> TensorDict:
+        """The output tensordict from the dm_control ``TimeStep`` plus the rendered frames."""
         obs = {
             "image": self._image(self.camera),
-            "state": torch.as_tensor(T.gripper_state(self.physics), dtype=torch.float32),
+            "state": torch.as_tensor(time_step.observation["state"], dtype=torch.float32),
         }
         if self.wrist_camera is not None:
             obs["wrist_image"] = self._image(self.wrist_camera)
         out = {
             "observation": obs,
             "language_instruction": self.instruction,
-            "success": torch.tensor([success]),
+            "success": torch.as_tensor(time_step.observation["success"]),
         }
         if self.expert is not None:
             action = self.expert.act(self.physics)
@@ -227,23 +233,24 @@ class TabletopEnv(EnvBase):
         self._init_index = self._next_init_index()
         state_index = max(self._init_index, 0) % len(self.init_states)
         self.dm_task.init_state = self.init_states[state_index]
-        self.dm_env.reset()
+        time_step = self.dm_env.reset()
         if self.expert is not None:
-            key = f"{self.suite}/{self.task_index}/{state_index}/{self.expert_seed}"
-            self.expert.reset(zlib.crc32(key.encode()))
+            self.expert.reset(
+                expert_episode_seed(self.suite, self.task_index, state_index, self.expert_seed)
+            )
         self._episode += 1
         self._elapsed = 0
-        out = self._observe(self.dm_task.last_success)
+        out = self._observe(time_step)
         out.update(self.full_done_spec.zero())
         return out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action").detach().cpu().numpy().astype(np.float64)
-        self.dm_env.step(action)
+        time_step = self.dm_env.step(action)
         self._elapsed += 1
-        success = self.dm_task.last_success
+        success = bool(time_step.observation["success"][0])
         truncated = self._elapsed >= self.max_steps and not success
-        out = self._observe(success)
+        out = self._observe(time_step)
         out["reward"] = torch.tensor([float(success)], device=self.device)
         out["terminated"] = torch.tensor([success], device=self.device)
         out["truncated"] = torch.tensor([truncated], device=self.device)

@@ -189,7 +189,7 @@ def _spatial() -> list[TaskSpec]:
                 (target, twin),
                 (Subgoal("on", "obj0", "plate"),),
                 alternate=(
-                    "pick up the other black block and place it on the plate",
+                    f"pick up the black block that is not {rel} and place it on the plate",
                     (Subgoal("on", "obj1", "plate"),),
                 ),
             )
