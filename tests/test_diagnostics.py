@@ -1,5 +1,3 @@
-import math
-
 import pytest
 import torch
 from tensordict import TensorDict
@@ -133,4 +131,8 @@ def test_velocity_profile_rejects_bad_grid():
     data = TensorDict({"action": torch.zeros(4, 2)}, [4])
     with pytest.raises(ValueError, match="t_grid"):
         velocity_profile(FlowMatchingLoss(velocity), data, [0.5, 1.2])
-    assert not math.isnan(velocity_profile(FlowMatchingLoss(velocity), data, [0.5])["v_mse"].item())
+    # identity velocity on zero data: v = x_t = 0.5 x0 against target -x0, error 2.25 |x0|^2
+    g = torch.Generator().manual_seed(0)
+    out = velocity_profile(FlowMatchingLoss(velocity), data, [0.5], generator=g)
+    x0 = torch.randn(4, 2, generator=torch.Generator().manual_seed(0))
+    assert out["v_mse"].item() == pytest.approx(2.25 * x0.pow(2).sum(-1).mean().item(), rel=1e-5)

@@ -22,13 +22,25 @@ class ElementwiseHead(nn.Module):
         return self.w * x_t + self.b * t.view(-1, 1, 1)
 
 
-def make_loss(seed=0, **kwargs):
+def draws(seed=0):
+    """Fixed ``t`` ([B]) and ``x0`` ([B, H, A]) for a test, independent of the loss's draw order."""
+    g = torch.Generator().manual_seed(100 + seed)
+    return torch.rand(B, generator=g), torch.randn(B, H, A, generator=g)
+
+
+def make_loss(seed=0, fixed=True, **kwargs):
+    """The loss under test. With ``fixed``, its time and noise draws are :func:`draws`."""
     torch.manual_seed(seed)
     head = ElementwiseHead()
     velocity = TensorDictModule(head, in_keys=[SAMPLE, FLOW_TIME], out_keys=[VELOCITY])
-    return FlowMatchingLoss(
+    loss = FlowMatchingLoss(
         velocity, "uniform", generator=torch.Generator().manual_seed(seed), **kwargs
     )
+    if fixed:
+        t, x0 = draws(seed)
+        loss.sample_time = lambda td: t
+        loss.sample_noise = lambda x1: x0
+    return loss
 
 
 def batch(seed=1, pad=None):
@@ -40,14 +52,10 @@ def batch(seed=1, pad=None):
 
 
 def manual_se(loss, td, seed=0):
-    """Recompute the squared errors with the loss's own noise/time draws."""
-    g = torch.Generator().manual_seed(seed)
-    t = torch.rand(B, generator=g)
-    x0 = torch.randn(B, H, A, generator=g)
-    x1 = td["action"]
-    x_t = t.view(B, 1, 1) * x1 + (1 - t.view(B, 1, 1)) * x0
-    v = loss.flow_network(TensorDict({SAMPLE: x_t, FLOW_TIME: t}, [B]))[VELOCITY]
-    return (v - (x1 - x0)) ** 2
+    """Unmasked squared errors ``(v - (x1 - x0))^2`` at the draws of :func:`draws`."""
+    t, x0 = draws(seed)
+    v = loss.predict(td, t, x0)[VELOCITY]
+    return (v - (td["action"] - x0)) ** 2
 
 
 def test_loss_is_v_mse_and_reports_time_stats():
@@ -55,11 +63,19 @@ def test_loss_is_v_mse_and_reports_time_stats():
     td = batch()
     out = loss(td)
     assert torch.allclose(out["loss_flow"], manual_se(make_loss(), td).mean(), atol=1e-6)
-    t = torch.rand(B, generator=torch.Generator().manual_seed(0))
+    t, _ = draws()
     assert torch.allclose(out["flow_time_mean"], t.mean())
     assert out["flow_time_min"] >= 0 and out["flow_time_max"] <= 1
     out["loss_flow"].backward()
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in loss.parameters())
+
+
+def test_loss_draws_from_its_generator():
+    # the real draws: same generator seed -> same loss; the time stats match a fresh sampler
+    td = batch()
+    a, b = make_loss(fixed=False)(td), make_loss(fixed=False)(td)
+    assert torch.equal(a["loss_flow"], b["loss_flow"])
+    assert 0 <= a["flow_time_min"] <= a["flow_time_max"] <= 1
 
 
 def test_loss_mask_excludes_padded_dims():
@@ -151,8 +167,9 @@ def test_reductions_and_bad_masks():
 
 def test_same_seed_same_loss():
     td = batch()
-    assert torch.equal(make_loss(3)(td)["loss_flow"], make_loss(3)(td)["loss_flow"])
-    assert not torch.equal(make_loss(3)(td)["loss_flow"], make_loss(4)(td)["loss_flow"])
+    same = make_loss(3, fixed=False)(td)["loss_flow"], make_loss(3, fixed=False)(td)["loss_flow"]
+    assert torch.equal(*same)
+    assert not torch.equal(same[0], make_loss(4, fixed=False)(td)["loss_flow"])
 
 
 def test_condition_encoder_parameters_are_trained():

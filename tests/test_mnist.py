@@ -111,12 +111,13 @@ def test_ce_term_uses_x1_hat_at_the_sampled_time():
         velocity, embedding, "uniform", generator=torch.Generator().manual_seed(3)
     )
     tokens = torch.randint(VOCAB_SIZE, (b, SEQ_LEN))
-    out = loss(TensorDict({"tokens": tokens}, [b]))
-    # redo the draws: t then x0 from the same generator
+    # fix the loss's draws, whatever order it takes them in
     g = torch.Generator().manual_seed(3)
-    t = torch.rand(b, generator=g)
+    t, x0 = torch.rand(b, generator=g), torch.randn(b, SEQ_LEN, d, generator=g)
+    loss.sample_time = lambda td: t
+    loss.sample_noise = lambda x1: x0
+    out = loss(TensorDict({"tokens": tokens}, [b]))
     x1 = embedding(tokens)
-    x0 = torch.randn(x1.shape, generator=g)
     tt = t.view(b, 1, 1)
     x_t = tt * x1 + (1 - tt) * x0
     v = head(x_t, t)

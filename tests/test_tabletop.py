@@ -101,8 +101,9 @@ def test_init_states_are_deterministic():
     for suite in SUITES:
         for spec in suite_tasks(suite):
             states = make_init_states(spec)
-            assert states.shape[0] >= 50
             np.testing.assert_array_equal(states, make_init_states(spec))
+            # 50 distinct states: no two init states of a task coincide
+            assert len({s.tobytes() for s in states}) == states.shape[0] == 50
     a_env, a = _reset("spatial", 4, index=7)
     b_env, b = _reset("spatial", 4, index=7)
     c_env, c = _reset("spatial", 4, index=8)
@@ -145,7 +146,8 @@ def _expert_episodes(spec, indices, seed_of):
 def test_expert_succeeds_on_a_sample_of_init_states(suite):
     for spec in suite_tasks(suite):
         indices = (spec.index, 49 - spec.index)
-        wins = _expert_episodes(spec, indices, seed_of=lambda i: i)
+        seed_of = partial(expert_episode_seed, spec.suite, spec.index)  # the writer's seeds
+        wins = _expert_episodes(spec, indices, seed_of)
         assert all(wins), f"expert failed {spec.name} on init states {indices}: {wins}"
 
 
@@ -248,7 +250,13 @@ def test_dataset_round_trip_resume_and_chunks(tmp_path):
     assert len(stats["action"]["mean"]) == 4 and len(stats["state"]["std"]) == 8
     table = json.loads((tmp_path / "a" / "expert_success.json").read_text())
     assert [r["success"] for r in table] == [3, 3]
+    state = torch.get_rng_state()
     batch = a.chunk_loader(horizon=5, batch_size=16, seed=0).sample()
+    assert torch.equal(torch.get_rng_state(), state)  # the loader owns its generator
+    again = a.chunk_loader(horizon=5, batch_size=16, seed=0).sample()
+    assert torch.equal(again["step"], batch["step"]) and torch.equal(
+        again["episode"], batch["episode"]
+    )
     assert batch.shape == (16,)
     validate_vla_tensordict(batch)  # canonical VLA schema, instruction included
     names = {20 + 8: "lift the blue block", 20 + 6: "push the yellow block onto the green mat"}
@@ -332,9 +340,20 @@ def test_torchrl_vla_policy_runs_unchanged():
         SerialEnv(2, [partial(make_env, "goal", 0), partial(make_env, "object", 3)]),
         InitTracker(),
     )
-    rollout = env.rollout(5, policy=actor)
-    assert rollout["action"].shape == (2, 5, 4)
-    assert rollout["vla_action", "chunk"].shape == (2, 5, 4, 4)
+    r, steps = 2, 5
+    rollout = env.rollout(steps, policy=actor)
+    assert rollout["action"].shape == (2, steps, 4)
+    chunks = rollout["vla_action", "chunk"]
+    assert chunks.shape == (2, steps, 4, 4)
+    counter = rollout["counter"].reshape(2, steps)
+    # a replan every r steps: the counter runs 1..r, and the chunk only changes on a replan
+    assert (counter == torch.arange(steps) % r + 1).all()
+    for k in range(1, steps):
+        same = torch.equal(chunks[:, k], chunks[:, k - 1])
+        assert same == (k % r != 0), f"step {k}: chunk changed={not same}"
+    # the executed actions are the chunk's actions, in order
+    for k in range(steps):
+        assert torch.equal(rollout["action"][:, k], chunks[:, k, k % r])
     env.close()
 
 

@@ -1,5 +1,7 @@
 import math
+import re
 
+import numpy as np
 import pytest
 import torch
 from omegaconf import OmegaConf
@@ -36,7 +38,9 @@ CASES = {
         stats.logistic.ppf(shift_u(t, 0.5))
     ),
     "logit_normal(0.5, 0.8)": lambda t: stats.norm(0.5, 0.8).cdf(stats.logistic.ppf(t)),
-    "openpi(beta(1.5, 1))": stats.beta(1, 1.5).cdf,
+    "openpi(beta(1.5, 1), 1, 0)": stats.beta(1, 1.5).cdf,
+    # OpenPI's exact default: t_op = 0.001 + 0.999 u, u ~ Beta(1.5, 1); t = 1 - t_op
+    "openpi()": lambda t: 1 - stats.beta(1.5, 1).cdf(np.clip((1 - t - 0.001) / 0.999, 0, 1)),
 }
 
 
@@ -54,12 +58,23 @@ def test_ks_check_can_fail():
 
 
 @pytest.mark.parametrize(
-    "spec", ["uniform", "shift(3)", "logit_normal(0.5, 0.8)", "openpi(logit_normal(0, 1))"]
+    "spec",
+    [
+        "uniform",
+        "shift(3)",
+        "logit_normal(0.5, 0.8)",
+        "openpi(logit_normal(0, 1), 1, 0)",
+        "openpi(logit_normal(0, 1))",
+    ],
 )
 def test_closed_form_cdf_matches_reference(spec):
     t = torch.linspace(0.01, 0.99, 50, dtype=torch.float64)
     ref = {
-        "openpi(logit_normal(0, 1))": lambda t: 1 - stats.norm.cdf(stats.logistic.ppf(1 - t)),
+        "openpi(logit_normal(0, 1), 1, 0)": lambda t: 1 - stats.norm.cdf(stats.logistic.ppf(1 - t)),
+        "openpi(logit_normal(0, 1))": lambda t: (
+            1
+            - stats.norm.cdf(stats.logistic.ppf(np.clip((1 - t - 0.001) / 0.999, 1e-12, 1 - 1e-12)))
+        ),
     }.get(spec, CASES.get(spec))
     got = make_time_sampler(spec).cdf(t).numpy()
     assert got == pytest.approx(ref(t.numpy()), abs=1e-6)
@@ -73,7 +88,8 @@ def test_closed_form_cdf_matches_reference(spec):
         "beta(2, 5)",
         "shift(4, beta(1, 1.5))",
         "logit_normal(0, 1)",
-        "openpi(beta(1.5, 1))",
+        "openpi(beta(1.5, 1), 1, 0)",
+        "openpi()",
     ],
 )
 def test_density_integrates_to_one_and_matches_histogram(spec):
@@ -130,10 +146,29 @@ def test_openpi_conversion_round_trips():
     assert torch.equal(from_openpi_time(to_openpi_time(t)), t)
     assert torch.allclose(to_openpi_time(from_openpi_time(t)), t)
     assert to_openpi_time(torch.tensor(0.0)) == 1.0  # paper noise endpoint is OpenPI's t_op=1
-    # OpenPI's Beta(1.5, 1) in its coordinate has the same law as Beta(1, 1.5) in ours
-    s = make_time_sampler("openpi(beta(1.5, 1))")
+    # OpenPI's Beta(1.5, 1) in its coordinate, unsqueezed, has the law of Beta(1, 1.5) in ours
+    s = make_time_sampler("openpi(beta(1.5, 1), 1, 0)")
     grid = torch.linspace(0.01, 0.99, 21, dtype=torch.float64)
     assert torch.allclose(s.density(grid), BetaTime(1, 1.5).density(grid), atol=1e-9)
+
+
+def test_openpi_default_is_openpis_squeezed_draw():
+    # OpenPI draws t_op = Beta(1.5, 1) * 0.999 + 0.001, so t = 1 - t_op never exceeds 0.999
+    default = make_time_sampler("openpi()")
+    assert default.spec == make_time_sampler("openpi(beta(1.5, 1))").spec
+    assert default.spec == "openpi(beta(1.5, 1.0), 0.999, 0.001)"
+    assert make_time_sampler(default.spec).spec == default.spec
+    assert make_time_sampler(default.to_config()).spec == default.spec
+    g = torch.Generator().manual_seed(0)
+    t = default.sample((1_000_000,), generator=g, dtype=torch.float64)
+    assert t.max().item() <= 0.999 + 1e-12 and t.min().item() >= 0
+    # the unsqueezed form does reach past 0.999 (about 31 in 1e6 draws)
+    raw = make_time_sampler("openpi(beta(1.5, 1), 1, 0)").sample(
+        (1_000_000,), generator=torch.Generator().manual_seed(0), dtype=torch.float64
+    )
+    assert (raw > 0.999).sum().item() > 5
+    with pytest.raises(ValueError, match="offset \\+ scale <= 1"):
+        make_time_sampler("openpi(uniform, 0.999, 0.01)")
 
 
 @pytest.mark.parametrize(
@@ -181,9 +216,8 @@ def test_forward_writes_flow_time_and_is_reproducible():
     ],
 )
 def test_invalid_parameters_name_the_value(spec, needle):
-    with pytest.raises(ValueError, match=None) as err:
+    with pytest.raises(ValueError, match=re.escape(needle)):
         make_time_sampler(spec)
-    assert needle in str(err.value)
 
 
 def test_unknown_name_lists_known():
@@ -198,4 +232,5 @@ def test_density_of_shift_is_jacobian_correct():
     h = 1e-6
     numeric = (s.cdf(t + h) - s.cdf(t - h)) / (2 * h)
     assert s.density(t).item() == pytest.approx(numeric.item(), rel=1e-5)
-    assert not math.isnan(s.density(torch.tensor([0.0])).item())
+    # at t = 0 the Jacobian is alpha and the uniform base density is 1
+    assert s.density(torch.tensor([0.0], dtype=torch.float64)).item() == pytest.approx(3.0)

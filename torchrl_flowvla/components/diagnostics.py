@@ -22,7 +22,19 @@ __all__ = [
     "mixture_trace_variance",
     "mixture_velocity_variance",
     "gaussian_mixture_velocity_loss",
+    "check_t_grid",
 ]
+
+
+def check_t_grid(t_grid, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """A flat, non-empty grid of finite times inside ``[0, 1]`` (paper coordinate), ``[T]``."""
+    try:
+        grid = torch.as_tensor(t_grid, dtype=dtype).flatten()
+    except (TypeError, ValueError, RuntimeError):
+        raise TypeError(f"t_grid must be a sequence or tensor of numbers, got {t_grid!r}") from None
+    if grid.numel() == 0 or not torch.isfinite(grid).all() or (grid < 0).any() or (grid > 1).any():
+        raise ValueError(f"t_grid must be non-empty, finite and inside [0, 1], got {grid.tolist()}")
+    return grid
 
 
 @torch.no_grad()
@@ -48,9 +60,7 @@ def velocity_profile(
         raise ValueError(
             f"data must have one batch dim [N], got batch_size={tuple(data.batch_size)}"
         )
-    t_grid = torch.as_tensor(t_grid, dtype=torch.float32).flatten()
-    if t_grid.numel() == 0 or (t_grid < 0).any() or (t_grid > 1).any():
-        raise ValueError(f"t_grid must be non-empty and inside [0, 1], got {t_grid.tolist()}")
+    t_grid = check_t_grid(t_grid, torch.float32)
     was_training = model.training
     model.eval()
     try:
@@ -140,9 +150,7 @@ def gaussian_mixture_velocity_loss(
     n_cond = weights.shape[0]
     d = means.shape[1]
     s2 = float(std) ** 2
-    t_grid = torch.as_tensor(t_grid, dtype=torch.float64).flatten()
-    if (t_grid < 0).any() or (t_grid > 1).any():
-        raise ValueError(f"t_grid must be inside [0, 1], got {t_grid.tolist()}")
+    t_grid = check_t_grid(t_grid, torch.float64)
     if condition_probs is None:
         condition_probs = torch.full((n_cond,), 1.0 / n_cond, dtype=torch.float64)
     condition_probs = torch.as_tensor(condition_probs, dtype=torch.float64)

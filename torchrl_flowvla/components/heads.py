@@ -59,8 +59,20 @@ class MLPVelocityHead(nn.Module):
         self.event_shape = torch.Size(
             [event_shape] if isinstance(event_shape, int) else event_shape
         )
-        if depth < 1:
-            raise ValueError(f"depth must be >= 1, got {depth}")
+        for name, value, low in (
+            ("depth", depth, 1),
+            ("hidden_dim", hidden_dim, 1),
+            ("time_dim", time_dim, 2),
+            ("condition_dim", condition_dim, 0),
+        ):
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise ValueError(
+                    f"MLPVelocityHead: {name} must be an integer >= {low}, got {name}={value!r}"
+                )
+        if len(self.event_shape) == 0 or min(self.event_shape) < 1:
+            raise ValueError(
+                f"MLPVelocityHead: event_shape must be non-empty with dims >= 1, got {tuple(self.event_shape)}"
+            )
         self.condition_dim = condition_dim
         event_numel = self.event_shape.numel()
         self.time_embed = nn.Sequential(

@@ -20,7 +20,7 @@ from torchrl_flowvla.components.keys import ACTION_IS_PAD, FLOW_TIME, NOISE, SAM
 from torchrl_flowvla.components.paths import LinearPath
 from torchrl_flowvla.components.time_samplers import TimeSampler, make_time_sampler
 
-__all__ = ["FlowMatchingLoss", "TokenFlowMatchingLoss"]
+__all__ = ["FlowMatchingLoss", "TokenFlowMatchingLoss", "check_loss_mask"]
 
 
 def _time_stats(t: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -33,6 +33,42 @@ def _time_stats(t: torch.Tensor) -> dict[str, torch.Tensor]:
         "flow_time_min": t.min(),
         "flow_time_max": t.max(),
     }
+
+
+def check_loss_mask(loss_mask) -> torch.Tensor:
+    """Validates a per-dimension loss mask: 1-D, finite, values in ``[0, 1]``, one dim > 0.
+
+    Returns it as a float tensor (1 = supervised, 0 = ignored, fractions = soft weights).
+    """
+    if isinstance(loss_mask, str | bytes) or not (
+        isinstance(loss_mask, torch.Tensor) or isinstance(loss_mask, Sequence)
+    ):
+        raise TypeError(
+            "loss_mask must be a tensor or a sequence of bools/numbers over the target's last "
+            f"dim, got {type(loss_mask).__name__} {loss_mask!r}"
+        )
+    try:
+        mask = torch.as_tensor(loss_mask)
+    except (TypeError, ValueError, RuntimeError) as err:
+        raise TypeError(f"loss_mask must be numeric, got {loss_mask!r} ({err})") from None
+    if mask.ndim != 1 or mask.numel() == 0:
+        raise ValueError(
+            f"loss_mask must be a non-empty 1-D mask over the target's last dim, "
+            f"got shape {tuple(mask.shape)}"
+        )
+    if mask.is_complex():
+        raise TypeError(f"loss_mask must be bool or real, got dtype {mask.dtype}")
+    mask = mask.double()
+    if not torch.isfinite(mask).all() or (mask < 0).any() or (mask > 1).any():
+        raise ValueError(
+            f"loss_mask values must be finite and in [0, 1] (1 = supervised), got {mask.tolist()}"
+        )
+    if not (mask > 0).any():
+        raise ValueError(
+            f"loss_mask supervises no dimension (all zero): {mask.tolist()}; "
+            "at least one entry must be > 0"
+        )
+    return mask.float()
 
 
 class FlowMatchingLoss(LossModule):
@@ -97,13 +133,7 @@ class FlowMatchingLoss(LossModule):
         )
         self.convert_to_functional(network, "flow_network")
         self.time_sampler = make_time_sampler(time_sampler)
-        if loss_mask is not None:
-            loss_mask = torch.as_tensor(loss_mask)
-            if loss_mask.ndim != 1:
-                raise ValueError(
-                    f"loss_mask must be 1-D over the target's last dim, got shape {tuple(loss_mask.shape)}"
-                )
-            loss_mask = loss_mask.float()
+        loss_mask = None if loss_mask is None else check_loss_mask(loss_mask)
         self.register_buffer("loss_mask", loss_mask)
         self.reduction = reduction
         self.use_pad_mask = use_pad_mask
@@ -147,15 +177,9 @@ class FlowMatchingLoss(LossModule):
         """Runs the network at time ``t`` (``[*B]``) and returns a work tensordict holding
         ``noise`` (x0), ``sample`` (x_t), ``time`` (t) and ``velocity``, all under the set keys."""
         keys = self.tensor_keys
-        x1 = tensordict.get(keys.target)
-        batch = tensordict.batch_size
-        if x1.shape[: len(batch)] != batch or x1.ndim == len(batch):
-            raise ValueError(
-                f"target {keys.target!r} has shape {tuple(x1.shape)}; expected [*batch, *event] "
-                f"with batch {tuple(batch)}"
-            )
+        x1 = self.masked_target(tensordict)
         if x0 is None:
-            x0 = torch.randn(x1.shape, generator=self.generator, device=x1.device, dtype=x1.dtype)
+            x0 = self.sample_noise(x1)
         t = t.to(device=x1.device, dtype=x1.dtype)
         work = tensordict.select(*self.in_keys, strict=False)
         work.set(keys.noise, x0)
@@ -165,9 +189,47 @@ class FlowMatchingLoss(LossModule):
             work = self.flow_network(work)
         return work
 
+    def get_target(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The target ``x1`` (``[*B, *event]``, floating point), checked before any work."""
+        key = self.tensor_keys.target
+        x1 = tensordict.get(key, None)
+        if x1 is None:
+            present = sorted(str(k) for k in tensordict.keys(include_nested=True, leaves_only=True))
+            raise ValueError(
+                f"the flow-matching target {key!r} is missing from the tensordict; keys present: "
+                f"{present}. Set another key with loss.set_keys(target=...)"
+            )
+        if not isinstance(x1, torch.Tensor) or not x1.is_floating_point():
+            dtype = getattr(x1, "dtype", type(x1).__name__)
+            raise TypeError(
+                f"the flow-matching target {key!r} must be a floating-point tensor, got {dtype}; "
+                "cast it (e.g. .float()) or embed discrete tokens first"
+            )
+        batch = tensordict.batch_size
+        if x1.shape[: len(batch)] != batch or x1.ndim == len(batch):
+            raise ValueError(
+                f"target {key!r} has shape {tuple(x1.shape)}; expected [*batch, *event] "
+                f"with batch {tuple(batch)}"
+            )
+        return x1
+
+    def masked_target(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The target with every masked element (``loss_mask`` 0 or padded step) set to 0.
+
+        Padded chunk steps past an episode's end may hold anything, NaN included; zeroing them
+        with ``torch.where`` before ``x_t`` and the square keeps the loss and gradients finite.
+        """
+        x1 = self.get_target(tensordict)
+        weight = self.element_weights(tensordict, x1)
+        return x1 if weight is None else torch.where(weight > 0, x1, torch.zeros_like(x1))
+
+    def sample_noise(self, x1: torch.Tensor) -> torch.Tensor:
+        """Draws ``x0 ~ N(0, I)`` shaped like the target ``x1`` (``[*B, *event]``)."""
+        return torch.randn(x1.shape, generator=self.generator, device=x1.device, dtype=x1.dtype)
+
     def sample_time(self, tensordict: TensorDictBase) -> torch.Tensor:
         """Draws ``t`` of shape ``tensordict.batch_size`` from the time sampler."""
-        target = tensordict.get(self.tensor_keys.target)
+        target = self.get_target(tensordict)
         return self.time_sampler.sample(
             tensordict.batch_size,
             generator=self.generator,
@@ -206,11 +268,13 @@ class FlowMatchingLoss(LossModule):
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """``(v - (x1 - x0))^2`` times the element weights (``[*B, *event]``), and the weights."""
         keys = self.tensor_keys
-        x1 = tensordict.get(keys.target)
+        x1 = self.masked_target(tensordict)
         target_v = self.path.target_velocity(work.get(keys.noise), x1)
         se = (work.get(keys.velocity) - target_v).pow(2)
         weight = self.element_weights(tensordict, x1)
-        return (se if weight is None else se * weight), weight
+        if weight is None:
+            return se, None
+        return torch.where(weight > 0, se * weight, torch.zeros_like(se)), weight
 
     def reduce(self, se: torch.Tensor, weight: torch.Tensor | None) -> torch.Tensor:
         """Applies ``reduction``: ``"mean"`` over supervised elements, ``"sum"`` or ``"none"``."""
@@ -218,8 +282,10 @@ class FlowMatchingLoss(LossModule):
             return se
         if self.reduction == "sum":
             return se.sum()
-        denom = se.new_tensor(se.numel()) if weight is None else weight.sum().clamp_min(1.0)
-        return se.sum() / denom
+        if weight is None:
+            return se.sum() / se.numel()
+        denom = weight.sum()
+        return torch.where(denom > 0, se.sum() / denom.clamp_min(1e-12), se.sum() * 0)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict = self.prepare(tensordict)
@@ -274,8 +340,18 @@ class TokenFlowMatchingLoss(FlowMatchingLoss):
 
     def prepare(self, tensordict: TensorDictBase) -> TensorDictBase:
         """A shallow copy of ``tensordict`` with ``x1 = embedding(tokens)`` at the target key."""
+        tokens = tensordict.get(self.tensor_keys.tokens, None)
+        if tokens is None:
+            raise ValueError(
+                f"the token target {self.tensor_keys.tokens!r} is missing from the tensordict; "
+                f"keys present: {sorted(str(k) for k in tensordict.keys(True, True))}"
+            )
+        if tokens.is_floating_point():
+            raise TypeError(
+                f"tokens {self.tensor_keys.tokens!r} must be integer ids, got {tokens.dtype}"
+            )
         out = tensordict.copy()
-        out.set(self.tensor_keys.target, self.embedding(tensordict.get(self.tensor_keys.tokens)))
+        out.set(self.tensor_keys.target, self.embedding(tokens))
         return out
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

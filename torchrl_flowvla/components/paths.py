@@ -14,8 +14,11 @@ __all__ = ["LinearPath", "expand_time"]
 
 def expand_time(t: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
     """Reshapes ``t`` of shape ``[*B]`` to ``[*B, 1, ..., 1]`` so it broadcasts against ``like``."""
-    if t.ndim > like.ndim:
-        raise ValueError(f"time has shape {tuple(t.shape)}, more dims than x {tuple(like.shape)}")
+    if t.ndim > like.ndim or t.shape != like.shape[: t.ndim]:
+        raise ValueError(
+            f"time t has shape {tuple(t.shape)}, which is not the batch prefix [*B] of x's shape "
+            f"{tuple(like.shape)}"
+        )
     return t.reshape(*t.shape, *([1] * (like.ndim - t.ndim)))
 
 

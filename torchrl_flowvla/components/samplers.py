@@ -17,7 +17,7 @@ from tensordict.utils import NestedKey
 
 from torchrl_flowvla.components.keys import FLOW_TIME, NOISE, SAMPLE, TRAJECTORY, VELOCITY
 
-__all__ = ["EulerSampler", "check_flow_steps"]
+__all__ = ["EulerSampler", "check_event_shape", "check_flow_steps"]
 
 
 def check_flow_steps(fs) -> int:
@@ -25,6 +25,21 @@ def check_flow_steps(fs) -> int:
     if isinstance(fs, bool) or not isinstance(fs, numbers.Integral) or fs < 1:
         raise ValueError(f"fs (flow steps) must be an integer >= 1, got fs={fs!r}")
     return int(fs)
+
+
+def check_event_shape(event_shape) -> torch.Size:
+    """Validates the shape of one target: a non-empty sequence of integers ``>= 1``."""
+    if isinstance(event_shape, numbers.Integral) and not isinstance(event_shape, bool):
+        event_shape = (event_shape,)
+    if isinstance(event_shape, str | bytes) or not isinstance(event_shape, Sequence):
+        raise TypeError(f"event_shape must be a sequence of ints, got {event_shape!r}")
+    if len(event_shape) == 0 or any(
+        isinstance(d, bool) or not isinstance(d, numbers.Integral) or d < 1 for d in event_shape
+    ):
+        raise ValueError(
+            f"event_shape must be a non-empty sequence of integers >= 1, got {tuple(event_shape)!r}"
+        )
+    return torch.Size(int(d) for d in event_shape)
 
 
 def _as_list(keys) -> list:
@@ -69,9 +84,20 @@ class EulerSampler(TensorDictModuleBase):
         dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
+        for name, module in (
+            ("velocity_network", velocity_network),
+            ("condition_encoder", condition_encoder),
+        ):
+            if module is None and name == "condition_encoder":
+                continue
+            if not isinstance(module, TensorDictModuleBase):
+                raise TypeError(
+                    f"{name} must be a TensorDict module (e.g. a TensorDictModule wrapping an "
+                    f"nn.Module), got {type(module).__name__}"
+                )
         self.velocity_network = velocity_network
         self.condition_encoder = condition_encoder
-        self.event_shape = torch.Size(event_shape)
+        self.event_shape = check_event_shape(event_shape)
         self.fs = check_flow_steps(fs)
         self.sample_key, self.time_key = sample_key, time_key
         self.velocity_key, self.noise_key = velocity_key, noise_key
@@ -124,7 +150,13 @@ class EulerSampler(TensorDictModuleBase):
             t = torch.full(batch, k * dt, device=x.device, dtype=x.dtype)
             work.set(self.sample_key, x)
             work.set(self.time_key, t)
-            v = self.velocity_network(work).get(self.velocity_key)
+            v = self.velocity_network(work).get(self.velocity_key, None)
+            if k == 0 and (v is None or v.shape != x.shape):
+                got = None if v is None else tuple(v.shape)
+                raise ValueError(
+                    f"the velocity network wrote {self.velocity_key!r} with shape {got}; "
+                    f"expected {tuple(x.shape)} ([*batch, *event_shape])"
+                )
             x = x + dt * v
             if states is not None:
                 states.append(x)

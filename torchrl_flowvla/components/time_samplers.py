@@ -38,6 +38,7 @@ __all__ = [
     "make_time_sampler",
     "to_openpi_time",
     "from_openpi_time",
+    "check_sample_shape",
 ]
 
 
@@ -51,7 +52,13 @@ def from_openpi_time(t_op: torch.Tensor) -> torch.Tensor:
     return 1.0 - t_op
 
 
+def _refuse_bool(name: str, value: Any, sampler: str) -> None:
+    if isinstance(value, bool):
+        raise TypeError(f"{sampler}: {name} must be a number, not a boolean, got {name}={value!r}")
+
+
 def _positive(name: str, value: Any, sampler: str) -> float:
+    _refuse_bool(name, value, sampler)
     try:
         value = float(value)
     except (TypeError, ValueError):
@@ -62,6 +69,7 @@ def _positive(name: str, value: Any, sampler: str) -> float:
 
 
 def _finite(name: str, value: Any, sampler: str) -> float:
+    _refuse_bool(name, value, sampler)
     try:
         value = float(value)
     except (TypeError, ValueError):
@@ -69,6 +77,28 @@ def _finite(name: str, value: Any, sampler: str) -> float:
     if not math.isfinite(value):
         raise ValueError(f"{sampler}: {name} must be finite, got {name}={value!r}")
     return value
+
+
+def check_sample_shape(shape) -> tuple[int, ...]:
+    """Validates the shape asked of :meth:`TimeSampler.sample`: integers ``>= 0``."""
+    if isinstance(shape, int) and not isinstance(shape, bool):
+        shape = (shape,)
+    try:
+        dims = tuple(shape)
+    except TypeError:
+        raise TypeError(f"shape must be a sequence of ints, got {shape!r}") from None
+    if any(isinstance(d, bool) or not isinstance(d, int | torch.SymInt) or d < 0 for d in dims):
+        raise ValueError(f"shape must hold integers >= 0, got shape={dims!r}")
+    return dims
+
+
+def _base_sampler(base: Any, sampler: str) -> TimeSampler:
+    if not isinstance(base, TimeSampler | str | Mapping):
+        raise TypeError(
+            f"{sampler}: base must be a time schedule (a name such as 'uniform', a spec such as "
+            f"'beta(1, 1.5)' or a mapping), got base={base!r}"
+        )
+    return make_time_sampler(base)
 
 
 def _fmt(x: float) -> str:
@@ -138,7 +168,9 @@ class UniformTime(TimeSampler):
     name = "uniform"
 
     def sample(self, shape, *, generator=None, device=None, dtype=torch.float32):
-        return torch.rand(tuple(shape), generator=generator, device=device, dtype=dtype)
+        return torch.rand(
+            check_sample_shape(shape), generator=generator, device=device, dtype=dtype
+        )
 
     def density(self, t):
         return ((t >= 0) & (t <= 1)).to(t.dtype)
@@ -167,7 +199,7 @@ class BetaTime(TimeSampler):
 
     def sample(self, shape, *, generator=None, device=None, dtype=torch.float32):
         conc = torch.tensor([self.a, self.b], dtype=torch.float64, device=device)
-        conc = conc.expand(*tuple(shape), 2).contiguous()
+        conc = conc.expand(*check_sample_shape(shape), 2).contiguous()
         # Beta(a, b) is the first coordinate of Dirichlet(a, b): torch's own Beta does this.
         return torch._sample_dirichlet(conc, generator=generator)[..., 0].to(dtype)
 
@@ -205,7 +237,7 @@ class ShiftedTime(TimeSampler):
     ) -> None:
         super().__init__(out_key=out_key)
         self.alpha = _positive("alpha", alpha, "shift")
-        self.base = make_time_sampler("uniform" if base is None else base)
+        self.base = _base_sampler("uniform" if base is None else base, "shift")
         self.has_density = self.base.has_density
 
     def _forward_map(self, u: torch.Tensor) -> torch.Tensor:
@@ -215,7 +247,9 @@ class ShiftedTime(TimeSampler):
         return self.alpha * t / (1.0 + (self.alpha - 1.0) * t)
 
     def sample(self, shape, *, generator=None, device=None, dtype=torch.float32):
-        u = self.base.sample(shape, generator=generator, device=device, dtype=dtype)
+        u = self.base.sample(
+            check_sample_shape(shape), generator=generator, device=device, dtype=dtype
+        )
         return self._forward_map(u)
 
     def density(self, t):
@@ -244,7 +278,7 @@ class LogitNormalTime(TimeSampler):
         self.s = _positive("s", s, "logit_normal")
 
     def sample(self, shape, *, generator=None, device=None, dtype=torch.float32):
-        z = torch.randn(tuple(shape), generator=generator, device=device, dtype=dtype)
+        z = torch.randn(check_sample_shape(shape), generator=generator, device=device, dtype=dtype)
         return torch.sigmoid(self.m + self.s * z)
 
     def density(self, t):
@@ -277,7 +311,7 @@ class PureNoiseTime(TimeSampler):
     has_density = False
 
     def sample(self, shape, *, generator=None, device=None, dtype=torch.float32):
-        return torch.zeros(tuple(shape), device=device, dtype=dtype)
+        return torch.zeros(check_sample_shape(shape), device=device, dtype=dtype)
 
     def cdf(self, t):
         return (t >= 0).to(t.dtype)
@@ -291,35 +325,60 @@ class PureNoiseTime(TimeSampler):
 
 
 class OpenPITime(TimeSampler):
-    """A base schedule given in OpenPI's coordinate: draws ``t_op ~ base``, returns ``t = 1 - t_op``.
+    """A schedule given in OpenPI's coordinate, with OpenPI's affine squeeze.
 
-    ``openpi(beta(1.5, 1))`` is OpenPI's default and equals ``beta(1, 1.5)`` in distribution.
+    Draws ``u ~ base`` and sets ``t_op = offset + scale * u`` (OpenPI's coordinate, ``t_op = 1``
+    noise), then returns ``t = 1 - t_op`` (paper coordinate). The defaults are exactly OpenPI's
+    pi0/pi05 draw, ``Beta(1.5, 1) * 0.999 + 0.001``: ``openpi()`` (or ``openpi(beta(1.5, 1))``)
+    is OpenPI's default, and ``t`` stays in ``[0, 0.999]``. ``openpi(beta(1.5, 1), 1, 0)`` is
+    the unsqueezed ``beta(1, 1.5)`` of the paper coordinate.
     """
 
     name = "openpi"
 
-    def __init__(self, base: TimeSampler | str | Mapping, *, out_key: NestedKey = FLOW_TIME):
+    def __init__(
+        self,
+        base: TimeSampler | str | Mapping | None = None,
+        scale: float = 0.999,
+        offset: float = 0.001,
+        *,
+        out_key: NestedKey = FLOW_TIME,
+    ):
         super().__init__(out_key=out_key)
-        self.base = make_time_sampler(base)
+        self.base = _base_sampler("beta(1.5, 1)" if base is None else base, "openpi")
+        self.scale = _positive("scale", scale, "openpi")
+        self.offset = _finite("offset", offset, "openpi")
+        if self.offset < 0 or self.offset + self.scale > 1 + 1e-12:
+            raise ValueError(
+                "openpi: need offset >= 0 and offset + scale <= 1 so that t_op stays in [0, 1], "
+                f"got scale={self.scale!r}, offset={self.offset!r}"
+            )
         self.has_density = self.base.has_density
 
     def sample(self, shape, *, generator=None, device=None, dtype=torch.float32):
-        return from_openpi_time(
-            self.base.sample(shape, generator=generator, device=device, dtype=dtype)
+        u = self.base.sample(
+            check_sample_shape(shape), generator=generator, device=device, dtype=dtype
         )
+        return from_openpi_time(self.offset + self.scale * u)
 
     def density(self, t):
-        return self.base.density(to_openpi_time(t))
+        return self.base.density((to_openpi_time(t) - self.offset) / self.scale) / self.scale
 
     def cdf(self, t):
-        return 1.0 - self.base.cdf(to_openpi_time(t))
+        # P(T <= t) = P(t_op >= 1 - t) = 1 - F_base((1 - t - offset) / scale)
+        return 1.0 - self.base.cdf(((to_openpi_time(t) - self.offset) / self.scale).clamp(0, 1))
 
     @property
     def spec(self):
-        return f"openpi({self.base.spec})"
+        return f"openpi({self.base.spec}, {_fmt(self.scale)}, {_fmt(self.offset)})"
 
     def to_config(self):
-        return {"name": "openpi", "base": self.base.to_config()}
+        return {
+            "name": "openpi",
+            "base": self.base.to_config(),
+            "scale": self.scale,
+            "offset": self.offset,
+        }
 
 
 #: name -> (class, ordered parameter names)
@@ -329,7 +388,7 @@ TIME_SAMPLERS: dict[str, tuple[type[TimeSampler], tuple[str, ...]]] = {
     "shift": (ShiftedTime, ("alpha", "base")),
     "logit_normal": (LogitNormalTime, ("m", "s")),
     "pure_noise": (PureNoiseTime, ()),
-    "openpi": (OpenPITime, ("base",)),
+    "openpi": (OpenPITime, ("base", "scale", "offset")),
 }
 
 
@@ -359,8 +418,17 @@ def _parse_spec(text: str) -> dict:
             for pname, arg in zip(params, n.args, strict=False):
                 cfg[pname] = convert(arg)
             for kw in n.keywords:
+                if kw.arg is None:
+                    raise ValueError(f"'**' is not allowed in time schedule {text!r}")
+                if kw.arg in cfg:
+                    raise ValueError(
+                        f"time schedule {name!r} got argument {kw.arg!r} both by position and by "
+                        f"name in {text!r}"
+                    )
                 cfg[kw.arg] = convert(kw.value)
             return cfg
+        if isinstance(n, ast.Constant) and isinstance(n.value, bool):
+            raise ValueError(f"booleans are not numbers: {n.value!r} in time schedule {text!r}")
         if isinstance(n, ast.Constant) and isinstance(n.value, int | float):
             return n.value
         if isinstance(n, ast.UnaryOp) and isinstance(n.op, ast.USub | ast.UAdd):

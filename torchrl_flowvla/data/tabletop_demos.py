@@ -514,8 +514,12 @@ class ChunkLoader:
         if horizon < 1 or batch_size < 1:
             raise ValueError(f"horizon and batch_size must be >= 1, got {horizon}, {batch_size}")
         self.horizon, self.batch_size = int(horizon), int(batch_size)
+        # the loader owns its RNG: the caller's global torch RNG is never touched
+        self.generator = torch.Generator()
         if seed is not None:
-            torch.manual_seed(seed)
+            self.generator.manual_seed(int(seed))
+        else:
+            self.generator.seed()
         self.buffer = TensorDictReplayBuffer(
             storage=demos.storage,
             sampler=SliceSampler(
@@ -526,6 +530,7 @@ class ChunkLoader:
                 cache_values=True,
             ),
             batch_size=self.batch_size * self.horizon,
+            generator=self.generator,
         )
         self.chunk = ActionChunkTransform(chunk_size=self.horizon)
         self.instructions = {int(k): v for k, v in demos.manifest["instructions"].items()}
