@@ -14,13 +14,17 @@ from torchrl.envs.utils import check_env_specs
 
 from torchrl_flowvla.envs import PERTURBATIONS, SUITES, make_env, suite_tasks
 from torchrl_flowvla.envs.experts import ScriptedExpert
+from torchrl_flowvla.envs.perturbations import make_variant
 from torchrl_flowvla.envs.tabletop import expert_episode_seed
 from torchrl_flowvla.envs.tasks import (
+    SETTLE_STEPS,
     TabletopTask,
     get_task,
+    in_zone,
     make_control_env,
     make_init_states,
     make_physics,
+    subgoal_pose_done,
 )
 
 LIBERO_KEYS = {
@@ -138,7 +142,7 @@ def _expert_episodes(spec, indices, seed_of):
         for _ in range(spec.step_limit):
             if env.step(expert.act(physics)).last():
                 break
-        wins.append(task.success(physics))
+        wins.append(task.last_success)
     return wins
 
 
@@ -188,7 +192,7 @@ EXPECTED_CHANGES = {
     "camera_shift": (True, False, False, False),
     "lighting": (True, True, False, False),
     "table_texture": (True, True, False, False),
-    "object_colour": (True, None, False, False),
+    "object_colour": (True, None, True, False),
     "distractor": (True, None, False, False),
     "init_noise": (True, None, False, True),
     "paraphrase": (False, False, True, False),
@@ -224,6 +228,106 @@ def test_each_probe_changes_what_it_claims_and_nothing_else(probe):
     env.close()
 
 
+def _run_expert(spec, goals, expert_goals, index, look=None, init_states=None):
+    """Runs the expert for ``expert_goals`` while success is judged on ``goals``; returns
+    whether the episode succeeded. Stops a few steps after the expert is done."""
+    physics = make_physics(spec, look)
+    task = TabletopTask(spec, goals)
+    env = make_control_env(physics, task)
+    states = make_init_states(spec) if init_states is None else init_states
+    task.init_state = states[index]
+    env.reset()
+    expert = ScriptedExpert(
+        spec, expert_goals, seed=expert_episode_seed(spec.suite, spec.index, index)
+    )
+    idle = 0
+    for _ in range(spec.step_limit):
+        if env.step(expert.act(physics)).last():
+            return True
+        idle = idle + 1 if expert.done else 0
+        if idle > 10:
+            break
+    return task.last_success
+
+
+@pytest.mark.parametrize("suite", SUITES)
+def test_changed_task_is_not_solved_by_the_original_behaviour(suite):
+    for spec in suite_tasks(suite):
+        variant = make_variant(spec, "changed_task")
+        # the original task's expert, judged on the changed task: never succeeds
+        assert not _run_expert(spec, variant.goals, spec.goals, spec.index), spec.name
+        # ... while the changed task is solvable in the same scene
+        assert _run_expert(spec, variant.goals, variant.goals, spec.index), spec.name
+
+
+def test_object_colour_instruction_names_the_recoloured_bodies():
+    for suite in ("object", "goal", "long"):
+        for spec in suite_tasks(suite):
+            variant = make_variant(spec, "object_colour")
+            colours = dict(variant.look.colour_override)
+            a, b = spec.objects[0], spec.objects[1]
+            assert colours == {a.name: b.colour, b.name: a.colour}
+            looks = {f"{colours.get(o.name, o.colour)} {o.shape}" for o in spec.objects}
+            named = {o.noun for o in spec.objects if o.noun in spec.instruction}
+            # every object the original names is named again, by the colour it now shows
+            for obj in (a, b):
+                if obj.noun in named:
+                    new = f"{colours[obj.name]} {obj.shape}"
+                    assert new in variant.instruction, (spec.name, variant.instruction)
+                    assert new in looks
+            assert variant.goals == spec.goals
+    spec = get_task("goal", 0)
+    assert make_variant(spec, "object_colour").instruction == "put the blue block on the plate"
+    # the expert (goals on the same bodies) still solves the recoloured scene
+    variant = make_variant(spec, "object_colour")
+    assert _run_expert(spec, spec.goals, spec.goals, 3, look=variant.look)
+
+
+def test_distractor_stays_off_the_mat_and_every_fixture():
+    for suite, index in (("goal", 6), ("goal", 7), ("long", 4), ("long", 8)):
+        spec = get_task(suite, index)
+        variant = make_variant(spec, "distractor")
+        n = len(spec.objects)
+        for state in variant.init_states:
+            xy = state[n * 4 : n * 4 + 2]
+            assert not in_zone(xy, spec), (spec.name, xy)
+
+
+def test_demo_init_states_are_disjoint_from_evaluation_states():
+    for suite in SUITES:
+        for spec in suite_tasks(suite):
+            eval_states = make_variant(spec, None, 50, "eval").init_states
+            demo_states = make_variant(spec, None, 50, "demo").init_states
+            assert np.array_equal(eval_states, make_init_states(spec))
+            dist = np.abs(eval_states[:, None, :] - demo_states[None, :, :]).max(-1)
+            assert dist.min() > 1e-6, spec.name
+    with pytest.raises(ValueError, match="init_set must be one of.*'test'"):
+        make_env("goal", 0, init_set="test")
+
+
+def test_success_needs_release_and_contact():
+    # the expert's success step comes after it opened the gripper, with the object resting
+    spec = get_task("goal", 0)
+    physics = make_physics(spec)
+    task = TabletopTask(spec)
+    env = make_control_env(physics, task)
+    task.init_state = make_init_states(spec)[0]
+    env.reset()
+    expert = ScriptedExpert(spec, seed=0)
+    commands, held_in_air = [], 0
+    for _ in range(spec.step_limit):
+        action = expert.act(physics)
+        commands.append(action[3])
+        if env.step(action).last():
+            break
+        if subgoal_pose_done(physics, spec, spec.goals[0]) and not task.success(physics):
+            held_in_air += 1  # the pose predicate alone would have fired here
+    assert task.last_success
+    assert commands[-1] == -1.0 and 1.0 in commands  # closed to carry, open at the end
+    assert held_in_air > 0
+    assert task.streak >= SETTLE_STEPS
+
+
 # ------------------------------------------------------------------------------ datasets
 def test_dataset_round_trip_resume_and_chunks(tmp_path):
     from torchrl_flowvla.data.tabletop_demos import TabletopDemos, write_demos
@@ -242,10 +346,17 @@ def test_dataset_round_trip_resume_and_chunks(tmp_path):
     data_a, data_b = a.storage[: len(a)], b.storage[: len(b)]
     assert torch.equal(data_a["action"], data_b["action"])
     assert torch.equal(data_a["observation", "image"], data_b["observation", "image"])
-    # the stored first frame is the env's own reset frame for that init state
-    env, td = _reset("goal", 8, index=0)
+    # the stored first frame is the env's own reset frame for that demo init state ...
+    env, td = _reset("goal", 8, index=0, init_set="demo")
     assert torch.equal(data_a["observation", "image"][0], td["observation", "image"])
     env.close()
+    # ... which is none of the evaluation states
+    env, td = _reset("goal", 8, index=0)
+    assert not torch.equal(data_a["observation", "image"][0], td["observation", "image"])
+    env.close()
+    # finalised memmaps hold exactly the committed steps (not the sum of step limits)
+    action_file = tmp_path / "a" / "storage" / "action.memmap"
+    assert action_file.stat().st_size == len(a) * 4 * 4
     stats = json.loads((tmp_path / "a" / "norm_stats.json").read_text())
     assert len(stats["action"]["mean"]) == 4 and len(stats["state"]["std"]) == 8
     table = json.loads((tmp_path / "a" / "expert_success.json").read_text())
@@ -259,6 +370,15 @@ def test_dataset_round_trip_resume_and_chunks(tmp_path):
     )
     assert batch.shape == (16,)
     validate_vla_tensordict(batch)  # canonical VLA schema, instruction included
+    # sampling="steps" (default): each task's share of samples is its share of the steps
+    uniform = a.chunk_loader(horizon=1, batch_size=4096, seed=1)
+    drawn = torch.cat([uniform.sample()["task_id"] for _ in range(5)])
+    stored = data_a["task_id"]
+    for tid in (26, 28):
+        share = (stored == tid).double().mean().item()
+        assert abs((drawn == tid).double().mean().item() - share) < 0.02
+    steps = a.chunk_loader(horizon=5, batch_size=16, seed=0, sampling="episodes").sample()
+    assert steps.shape == (16,) and steps["vla_action", "chunk"].shape == (16, 5, 4)
     names = {20 + 8: "lift the blue block", 20 + 6: "push the yellow block onto the green mat"}
     assert list(batch["language_instruction"]) == [names[int(t)] for t in batch["task_id"]]
     assert batch["vla_action", "chunk"].shape == (16, 5, 4)
@@ -319,6 +439,40 @@ def test_corrupt_datasets_fail_clearly(small_dataset, tmp_path):
     (bad / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(DatasetError, match="episode 1"):
         TabletopDemos(bad)
+
+    def edited(name, edit):
+        bad = _copy(small_dataset, tmp_path / name)
+        manifest = json.loads((bad / "manifest.json").read_text())
+        edit(manifest)
+        (bad / "manifest.json").write_text(json.dumps(manifest))
+        return bad
+
+    bad = _copy(small_dataset, tmp_path / "utf8")
+    (bad / "manifest.json").write_bytes(b'{"config": "\xff\xfe"}')
+    with pytest.raises(DatasetError, match="not valid UTF-8"):
+        TabletopDemos(bad)
+    with pytest.raises(DatasetError, match="'episodes' is None, not a list"):
+        TabletopDemos(edited("null", lambda m: m.update(episodes=None)))
+    with pytest.raises(DatasetError, match="'committed_steps' is 'x'"):
+        TabletopDemos(edited("steps", lambda m: m.update(committed_steps="x")))
+    with pytest.raises(DatasetError, match=r"episodes\[0\].length is '7'"):
+        TabletopDemos(edited("length", lambda m: m["episodes"][0].update(length="7")))
+    # a stored task_id the manifest does not know is refused at open time, not in sample()
+    bad = _copy(small_dataset, tmp_path / "task_id")
+    tid = np.memmap(bad / "storage" / "task_id.memmap", dtype=np.int64, mode="r+")
+    tid[2] = 99
+    tid.flush()
+    with pytest.raises(DatasetError, match=r"stored task_id \[99\]"):
+        TabletopDemos(bad)
+    # a flipped byte in an image passes the structural checks but not verify=True
+    bad = _copy(small_dataset, tmp_path / "flip")
+    image = np.memmap(bad / "storage" / "observation" / "image.memmap", dtype=np.uint8, mode="r+")
+    image[1000] ^= 0xFF
+    image.flush()
+    TabletopDemos(bad)
+    with pytest.raises(DatasetError, match="do not match their checksum"):
+        TabletopDemos(bad, verify=True)
+    TabletopDemos(small_dataset, verify=True)
 
 
 def test_writer_refuses_another_config(small_dataset):

@@ -27,8 +27,10 @@ CLI: ``python -m torchrl_flowvla.data.tabletop_demos --out data/tabletop --n 50`
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
+import shutil
 import time
 from collections.abc import Sequence
 from functools import partial
@@ -39,7 +41,13 @@ import torch
 from tensordict import NonTensorStack, TensorDict
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.collectors.utils import split_trajectories
-from torchrl.data import LazyMemmapStorage, SliceSampler, TensorDictReplayBuffer, TensorStorage
+from torchrl.data import (
+    LazyMemmapStorage,
+    RandomSampler,
+    SliceSampler,
+    TensorDictReplayBuffer,
+    TensorStorage,
+)
 from torchrl.envs import ActionChunkTransform
 from tqdm.auto import tqdm
 
@@ -47,7 +55,9 @@ from torchrl_flowvla.envs import SUITES, TabletopEnv, get_task, task_id
 from torchrl_flowvla.envs.tasks import ACTION_DIM, N_INIT_STATES, STATE_DIM
 from torchrl_flowvla.evaluation.reports import atomic_write_text, write_json
 
-FORMAT_VERSION = 1
+#: 2: success needs contact and release, demos start from the "demo" init-state stream,
+#: memmaps trimmed to the committed steps, per-commit checksums
+FORMAT_VERSION = 2
 IMAGE_KEYS = (("observation", "image"), ("observation", "wrist_image"))
 STEP_KEYS = (
     *IMAGE_KEYS,
@@ -78,6 +88,7 @@ def _config(suites, tasks, n, image_size, expert_seed) -> dict:
         "n_per_task": int(n),
         "image_size": int(image_size),
         "expert_seed": int(expert_seed),
+        "init_set": "demo",
         "state_dim": STATE_DIM,
         "action_dim": ACTION_DIM,
     }
@@ -141,6 +152,8 @@ def write_demos(
     done = {(e["suite"], e["task"], e["init_index"]) for e in manifest["episodes"]}
     done |= {(e["suite"], e["task"], e["init_index"]) for e in manifest["failed"]}
     todo = [j for j in _jobs(suites, tasks, n_per_task) if j not in done]
+    if manifest.get("finalized"):
+        return manifest  # complete, stats written and memmaps trimmed
     max_size = sum(get_task(s, t).step_limit for s, t, _ in _jobs(suites, tasks, n_per_task))
     storage = _open_storage(out / "storage", max_size, manifest["committed_steps"])
     if not todo:
@@ -151,7 +164,12 @@ def write_demos(
     schedules = [todo[w::workers] for w in range(workers)]
     factories = [
         partial(
-            TabletopEnv, schedule=sch, image_size=image_size, expert=True, expert_seed=expert_seed
+            TabletopEnv,
+            schedule=sch,
+            image_size=image_size,
+            init_set="demo",
+            expert=True,
+            expert_seed=expert_seed,
         )
         for sch in schedules
     ]
@@ -269,8 +287,14 @@ def _store_episode(storage, manifest: dict, episode: TensorDict, cursor: int) ->
 
 
 def _commit(out: Path, manifest: dict, storage, cursor: int) -> None:
+    previous = manifest["committed_steps"]
     if cursor > 0:
         storage.dumps(out / "storage")  # flushes the memmaps in place, writes its length
+    if cursor > previous:  # a checksum per committed chunk of steps
+        chunk = storage[previous:cursor]
+        manifest.setdefault("checksums", []).append(
+            {"start": previous, "stop": cursor, "blake2b": content_checksum(chunk)}
+        )
     manifest["committed_steps"] = cursor
     write_json(out / "manifest.json", manifest)
 
@@ -288,6 +312,24 @@ def _finalize(out: Path, manifest: dict, storage) -> None:
     table = expert_success_table(manifest)
     write_json(out / "expert_success.json", table)
     atomic_write_text(out / "expert_success.md", expert_success_markdown(table))
+    _trim_storage(out / "storage", storage, n)
+    manifest["finalized"] = True
+    write_json(out / "manifest.json", manifest)
+
+
+def _trim_storage(path: Path, storage, n: int) -> None:
+    """Rewrites the preallocated memmaps (room for every step limit) at exactly ``n`` steps."""
+    trim = path.with_name(path.name + ".trim")
+    if trim.exists():
+        shutil.rmtree(trim)
+    storage[:n].memmap(prefix=trim, copy_existing=True)
+    meta = json.loads((path / "storage_metadata.json").read_text())
+    meta["len"] = n
+    atomic_write_text(trim / "storage_metadata.json", json.dumps(meta))
+    old = path.with_name(path.name + ".untrimmed")
+    path.rename(old)
+    trim.rename(path)
+    shutil.rmtree(old)
 
 
 def _stats(x: torch.Tensor) -> dict:
@@ -348,6 +390,61 @@ def expert_success_markdown(table: list[dict]) -> str:
 
 
 # ------------------------------------------------------------------------------ loading
+def _is_int(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+EPISODE_FIELDS = {"suite": str, "task": int, "task_id": int, "init_index": int, "length": int}
+
+
+def _check_manifest(file: Path, manifest) -> dict:
+    """Every field of a manifest has the type the loader relies on."""
+
+    def bad(what: str):
+        return DatasetError(f"{file}: {what}; the dataset is corrupt")
+
+    if not isinstance(manifest, dict):
+        raise bad(f"the manifest is a {type(manifest).__name__}, not an object")
+    for key in ("config", "committed_steps", "episodes", "failed", "instructions"):
+        if key not in manifest:
+            raise bad(f"it lacks the field {key!r}")
+    if not isinstance(manifest["config"], dict):
+        raise bad(f"'config' is {manifest['config']!r}, not an object")
+    steps = manifest["committed_steps"]
+    if not _is_int(steps) or steps < 0:
+        raise bad(f"'committed_steps' is {steps!r}, not an integer >= 0")
+    for kind in ("episodes", "failed"):
+        rows = manifest[kind]
+        if not isinstance(rows, list):
+            raise bad(f"{kind!r} is {rows!r}, not a list")
+        fields = dict(EPISODE_FIELDS)
+        if kind == "episodes":
+            fields |= {"episode": int, "start": int}
+        for i, row in enumerate(rows):
+            if not isinstance(row, dict):
+                raise bad(f"{kind}[{i}] is {row!r}, not an object")
+            for name, typ in fields.items():
+                value = row.get(name)
+                ok = _is_int(value) and value >= 0 if typ is int else isinstance(value, typ)
+                if not ok:
+                    raise bad(f"{kind}[{i}].{name} is {value!r}, expected {typ.__name__}")
+    instructions = manifest["instructions"]
+    if not isinstance(instructions, dict) or not all(
+        isinstance(k, str) and k.isdigit() and isinstance(v, str) for k, v in instructions.items()
+    ):
+        raise bad("'instructions' must map task ids to instruction strings")
+    checksums = manifest.get("checksums", [])
+    if not isinstance(checksums, list) or not all(
+        isinstance(c, dict)
+        and _is_int(c.get("start"))
+        and _is_int(c.get("stop"))
+        and isinstance(c.get("blake2b"), str)
+        for c in checksums
+    ):
+        raise bad("'checksums' must be a list of {start, stop, blake2b}")
+    return manifest
+
+
 def _read_manifest(path: Path) -> dict:
     file = Path(path) / "manifest.json"
     if not file.exists():
@@ -356,13 +453,21 @@ def _read_manifest(path: Path) -> dict:
             "(write one with python -m torchrl_flowvla.data.tabletop_demos)"
         )
     try:
-        manifest = json.loads(file.read_text())
+        manifest = json.loads(file.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as err:
+        raise DatasetError(f"{file} is not valid UTF-8 ({err}); the dataset is corrupt") from err
     except json.JSONDecodeError as err:
         raise DatasetError(f"{file} is not valid JSON ({err}); the dataset is corrupt") from err
-    for key in ("config", "committed_steps", "episodes", "failed", "instructions"):
-        if key not in manifest:
-            raise DatasetError(f"{file} lacks the field {key!r}; the dataset is corrupt")
-    return manifest
+    return _check_manifest(file, manifest)
+
+
+def content_checksum(data: TensorDict) -> str:
+    """blake2b of every stored key's bytes (keys sorted), for ``verify=True``."""
+    digest = hashlib.blake2b(digest_size=16)
+    for key in sorted(data.keys(True, True), key=str):
+        digest.update(str(key).encode())
+        digest.update(data.get(key).contiguous().view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()
 
 
 def _check_memmap_sizes(directory: Path) -> None:
@@ -388,12 +493,15 @@ def _check_memmap_sizes(directory: Path) -> None:
 class TabletopDemos:
     """A validated tabletop dataset: ``storage``, ``manifest``, ``norm_stats``.
 
-    Validation checks the manifest, every stored key's shape and dtype, that state and
-    action are finite, and that each episode occupies its manifest range with ``done``
-    only at its last step. Every failure is a :class:`DatasetError` saying what is wrong.
+    Validation checks every manifest field's type, every stored key's shape and dtype (and
+    that no key is missing or extra), that state and action are finite, that every stored
+    ``task_id`` is one the manifest knows, and that each episode occupies its manifest range
+    with ``done`` only at its last step. ``verify=True`` also recomputes the checksum of each
+    committed chunk, so a flipped byte anywhere (images included) is caught. Every failure is
+    a :class:`DatasetError` saying what is wrong.
     """
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, *, verify: bool = False):
         self.path = Path(path)
         self.manifest = _read_manifest(self.path)
         config = self.manifest["config"]
@@ -427,6 +535,8 @@ class TabletopDemos:
         # the writer's memmaps are preallocated: view exactly the committed steps
         self.storage = TensorStorage(memmap[:n], max_size=n)
         self._validate(n, config)
+        if verify:
+            self.verify()
         stats_file = self.path / "norm_stats.json"
         if not stats_file.exists():
             raise DatasetError(
@@ -441,16 +551,34 @@ class TabletopDemos:
 
     def _validate(self, n: int, config: dict) -> None:
         data = self.storage[:n]
-        s = config["image_size"]
+        s = config.get("image_size")
+        if (
+            not _is_int(s)
+            or not _is_int(config.get("state_dim"))
+            or not _is_int(config.get("action_dim"))
+        ):
+            raise DatasetError(f"{self.path}: config lacks integer image_size/state_dim/action_dim")
         expected = {
             ("observation", "image"): ((3, s, s), torch.uint8),
             ("observation", "wrist_image"): ((3, s, s), torch.uint8),
             ("observation", "state"): ((config["state_dim"],), torch.float32),
             "action": ((config["action_dim"],), torch.float32),
             ("next", "done"): ((1,), torch.bool),
+            ("next", "terminated"): ((1,), torch.bool),
+            ("next", "truncated"): ((1,), torch.bool),
+            ("next", "success"): ((1,), torch.bool),
+            ("next", "reward"): ((1,), torch.float32),
             "episode": ((), torch.int64),
+            "task_id": ((), torch.int64),
+            "init_index": ((), torch.int64),
+            "step": ((), torch.int64),
         }
         keys = set(data.keys(True, True))
+        extra = keys - set(expected)
+        if extra:
+            raise DatasetError(
+                f"{self.path}: stored steps hold unexpected keys {sorted(map(str, extra))}"
+            )
         for key, (shape, dtype) in expected.items():
             if key not in keys:
                 raise DatasetError(f"{self.path}: stored steps lack the key {key}")
@@ -460,6 +588,13 @@ class TabletopDemos:
                     f"{self.path}: {key} is {value.dtype} {tuple(value.shape[1:])}"
                     f", expected {dtype} {shape}"
                 )
+        known = {int(k) for k in self.manifest["instructions"]}
+        stored = set(torch.unique(data["task_id"]).tolist())
+        if not stored <= known:
+            raise DatasetError(
+                f"{self.path}: stored task_id {sorted(stored - known)} are not in the manifest's "
+                f"instructions (known: {sorted(known)}); the dataset is corrupt"
+            )
         for key in (("observation", "state"), "action"):
             bad = ~torch.isfinite(data.get(key)).all(-1)
             if bad.any():
@@ -480,6 +615,25 @@ class TabletopDemos:
                     f"{self.path}: episode {row['episode']} has done flags away from its last step"
                 )
 
+    def verify(self) -> None:
+        """Recomputes each committed chunk's checksum; raises :class:`DatasetError` on a mismatch."""
+        checksums = self.manifest.get("checksums", [])
+        covered = 0
+        for entry in checksums:
+            a, b = entry["start"], entry["stop"]
+            if a != covered or b > len(self):
+                raise DatasetError(f"{self.path}: checksum ranges do not tile the committed steps")
+            if content_checksum(self.storage[a:b]) != entry["blake2b"]:
+                raise DatasetError(
+                    f"{self.path}: steps [{a}, {b}) do not match their checksum; the stored data "
+                    "was modified or is corrupt"
+                )
+            covered = b
+        if covered != len(self):
+            raise DatasetError(
+                f"{self.path}: checksums cover {covered} of {len(self)} committed steps"
+            )
+
     def __len__(self) -> int:
         return int(self.manifest["committed_steps"])
 
@@ -490,62 +644,107 @@ class TabletopDemos:
     def instruction(self, tid: int) -> str:
         return self.manifest["instructions"][str(int(tid))]
 
-    def chunk_loader(self, horizon: int, batch_size: int, *, seed: int | None = None):
-        return ChunkLoader(self, horizon, batch_size, seed=seed)
+    def chunk_loader(
+        self, horizon: int, batch_size: int, *, seed: int | None = None, sampling: str = "steps"
+    ) -> ChunkLoader:
+        return ChunkLoader(self, horizon, batch_size, seed=seed, sampling=sampling)
+
+
+SAMPLING_MODES = ("steps", "episodes")
 
 
 class ChunkLoader:
     """Samples ``batch_size`` steps with their next ``horizon`` actions.
 
-    A ``SliceSampler`` draws ``batch_size`` windows of up to ``horizon`` steps, each
-    within one episode; ``span=(False, True)`` lets a window start at any step, so the
-    last steps of an episode are drawn too (their windows are shorter).
-    ``split_trajectories`` pads the ragged windows to ``[B, H]`` (a window ends at the sampler's
-    ``("next", "truncated")`` mark or at its episode's ``("next", "done")``), and TorchRL's ``ActionChunkTransform``
-    turns each window's actions into the chunk of its first step, cut at ``("next",
-    "done")``, so chunks never run past their episode. Each sample is a ``[B]``
-    tensordict with the step's observation, ``("vla_action", "chunk")`` ``[B, H, 4]``,
-    ``action_is_pad`` ``[B, H]``, ``task_id``, ``episode`` and ``step``.
+    ``sampling="steps"`` (default, as LeRobot does): every stored step is equally likely. A
+    TorchRL ``RandomSampler`` draws the steps; each chunk gathers the step's next ``horizon``
+    actions inside its episode, repeating the last action past the episode's end (as
+    TorchRL's ``ActionChunkTransform`` pads) and flagging those entries in ``action_is_pad``.
+
+    ``sampling="episodes"``: a ``SliceSampler`` picks an episode uniformly, then a window in
+    it (``span=(False, True)``, so the last steps are drawn too), and ``ActionChunkTransform``
+    turns the window into the chunk of its first step. Short episodes are then over-sampled
+    (goal/6 holds 37% of the steps of a goal/6 + goal/8 set and gets 50% of the samples).
+
+    Each sample is a ``[B]`` tensordict with the step's observation, ``("vla_action",
+    "chunk")`` ``[B, H, A]``, ``action_is_pad`` ``[B, H]``, ``language_instruction``,
+    ``task_id``, ``episode`` and ``step``. The loader owns a ``torch.Generator``
+    (:attr:`generator`; its state can be checkpointed) and never touches the global RNG.
     """
 
     def __init__(
-        self, demos: TabletopDemos, horizon: int, batch_size: int, *, seed: int | None = None
+        self,
+        demos: TabletopDemos,
+        horizon: int,
+        batch_size: int,
+        *,
+        seed: int | None = None,
+        sampling: str = "steps",
     ):
-        if horizon < 1 or batch_size < 1:
-            raise ValueError(f"horizon and batch_size must be >= 1, got {horizon}, {batch_size}")
-        self.horizon, self.batch_size = int(horizon), int(batch_size)
-        # the loader owns its RNG: the caller's global torch RNG is never touched
+        if not _is_int(horizon) or not _is_int(batch_size) or horizon < 1 or batch_size < 1:
+            raise ValueError(
+                f"horizon and batch_size must be integers >= 1, got {horizon!r}, {batch_size!r}"
+            )
+        if sampling not in SAMPLING_MODES:
+            raise ValueError(f"sampling must be one of {SAMPLING_MODES}, got {sampling!r}")
+        self.horizon, self.batch_size, self.sampling = int(horizon), int(batch_size), sampling
         self.generator = torch.Generator()
         if seed is not None:
             self.generator.manual_seed(int(seed))
         else:
             self.generator.seed()
-        self.buffer = TensorDictReplayBuffer(
-            storage=demos.storage,
-            sampler=SliceSampler(
-                slice_len=self.horizon,
-                traj_key="episode",
-                span=(False, True),
-                strict_length=False,
-                cache_values=True,
-            ),
-            batch_size=self.batch_size * self.horizon,
-            generator=self.generator,
-        )
-        self.chunk = ActionChunkTransform(chunk_size=self.horizon)
+        self.storage = demos.storage
         self.instructions = {int(k): v for k, v in demos.manifest["instructions"].items()}
+        if sampling == "steps":
+            end = torch.zeros(len(demos), dtype=torch.int64)
+            for row in demos.manifest["episodes"]:
+                end[row["start"] : row["start"] + row["length"]] = row["start"] + row["length"]
+            self._episode_end = end
+            self._actions = demos.storage[: len(demos)]["action"]
+            self.buffer = TensorDictReplayBuffer(
+                storage=demos.storage,
+                sampler=RandomSampler(),
+                batch_size=self.batch_size,
+                generator=self.generator,
+            )
+        else:
+            self.buffer = TensorDictReplayBuffer(
+                storage=demos.storage,
+                sampler=SliceSampler(
+                    slice_len=self.horizon,
+                    traj_key="episode",
+                    span=(False, True),
+                    strict_length=False,
+                    cache_values=True,
+                ),
+                batch_size=self.batch_size * self.horizon,
+                generator=self.generator,
+            )
+            self.chunk = ActionChunkTransform(chunk_size=self.horizon)
 
     def sample(self) -> TensorDict:
-        rows, have = [], 0
-        while have < self.batch_size:  # a window may come back empty (start past the end)
-            chunked = self._sample_windows()
-            rows.append(chunked)
-            have += chunked.shape[0]
-        batch = torch.cat(rows)[: self.batch_size]
+        if self.sampling == "steps":
+            batch = self._sample_steps()
+        else:
+            rows, have = [], 0
+            while have < self.batch_size:  # a window may come back empty (start past the end)
+                chunked = self._sample_windows()
+                rows.append(chunked)
+                have += chunked.shape[0]
+            batch = torch.cat(rows)[: self.batch_size]
         batch["language_instruction"] = NonTensorStack(
             *(self.instructions[int(t)] for t in batch["task_id"])
         )
         return batch
+
+    def _sample_steps(self) -> TensorDict:
+        batch = self.buffer.sample()
+        index = batch.pop("index")
+        offsets = index.unsqueeze(-1) + torch.arange(self.horizon)  # [B, H]
+        last = (self._episode_end[index] - 1).unsqueeze(-1)
+        batch["action_is_pad"] = offsets > last
+        batch["vla_action", "chunk"] = self._actions[torch.minimum(offsets, last)]
+        return batch.exclude(("next", "truncated"))
 
     def _sample_windows(self) -> TensorDict:
         flat = self.buffer.sample().exclude("index")

@@ -8,12 +8,15 @@ thing only:
 ``lighting``              light intensity, direction and ambient (no pose changes)
 ``table_texture``         the table's colour and a checker texture
 ``object_colour``         swaps the colours of the target (obj0) and obj1; goals stay
-                          on the same bodies
-``distractor``            adds one object the task never mentions, at a free spot
+                          on the same bodies and the instruction names each of them by
+                          its new colour ("the red block" -> "the blue block")
+``distractor``            adds one object the task never mentions, at a free spot (clear
+                          of every object, fixture and the mat)
 ``init_noise``            object positions drawn with 3x the task's noise
 ``paraphrase``            the instruction, reworded
 ``swap_positions``        swaps the positions of the target (obj0) and obj1
-``changed_task``          a new goal and instruction for the same scene and states
+``changed_task``          a new goal and instruction for the same scene and states, one
+                          the original task's behaviour does not achieve
 ========================  ==========================================================
 
 The spatial suite's two blocks are identical, so ``object_colour`` and
@@ -23,12 +26,14 @@ The spatial suite's two blocks are identical, so ``object_colour`` and
 from __future__ import annotations
 
 import dataclasses
+import re
 
 import numpy as np
 
 from torchrl_flowvla.envs import scene as sc
 from torchrl_flowvla.envs.tasks import (
     TaskSpec,
+    in_zone,
     init_state_seed,
     layout_is_crowded,
     make_init_states,
@@ -46,6 +51,14 @@ PERTURBATIONS = (
     "changed_task",
 )
 DISTRACTOR = sc.ObjectSpec("distractor", "can", "pink")
+#: init-state streams: evaluation states, and the disjoint stream demonstrations start from
+INIT_SETS = {"eval": "", "demo": "demo"}
+
+
+def init_state_salt(init_set: str) -> str:
+    if init_set not in INIT_SETS:
+        raise ValueError(f"init_set must be one of {sorted(INIT_SETS)}, got {init_set!r}")
+    return INIT_SETS[init_set]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,10 +72,24 @@ class Variant:
     init_states: np.ndarray
 
 
-def make_variant(spec: TaskSpec, perturbation: str | None = None, n_init_states: int = 50):
-    """The task as the env should build it under ``perturbation`` (None: unperturbed)."""
+def make_variant(
+    spec: TaskSpec,
+    perturbation: str | None = None,
+    n_init_states: int = 50,
+    init_set: str = "eval",
+):
+    """The task as the env should build it under ``perturbation`` (None: unperturbed).
+
+    ``init_set`` picks the init-state stream: ``"eval"`` (the evaluation protocol's states)
+    or ``"demo"`` (a disjoint stream the demonstrations start from).
+    """
+    salt = init_state_salt(init_set)
     base = Variant(
-        spec, spec.goals, spec.instruction, sc.Look(), make_init_states(spec, n_init_states)
+        spec,
+        spec.goals,
+        spec.instruction,
+        sc.Look(),
+        make_init_states(spec, n_init_states, salt=salt),
     )
     if perturbation is None:
         return base
@@ -98,6 +125,7 @@ def make_variant(spec: TaskSpec, perturbation: str | None = None, n_init_states:
         a, b = spec.objects[0], spec.objects[1]
         return dataclasses.replace(
             base,
+            instruction=recolour_instruction(spec.instruction, a, b),
             look=dataclasses.replace(
                 look, colour_override=((a.name, b.colour), (b.name, a.colour))
             ),
@@ -109,7 +137,8 @@ def make_variant(spec: TaskSpec, perturbation: str | None = None, n_init_states:
         return dataclasses.replace(base, instruction=instruction, goals=goals)
     if perturbation == "init_noise":
         return dataclasses.replace(
-            base, init_states=make_init_states(spec, n_init_states, noise=3 * spec.noise)
+            base,
+            init_states=make_init_states(spec, n_init_states, noise=3 * spec.noise, salt=salt),
         )
     if perturbation == "swap_positions":
         states = base.init_states.copy()
@@ -119,6 +148,15 @@ def make_variant(spec: TaskSpec, perturbation: str | None = None, n_init_states:
     states = add_distractor(spec, base.init_states)
     spec = dataclasses.replace(spec, objects=(*spec.objects, DISTRACTOR))
     return dataclasses.replace(base, spec=spec, init_states=states)
+
+
+def recolour_instruction(text: str, a: sc.ObjectSpec, b: sc.ObjectSpec) -> str:
+    """``text`` after ``a`` and ``b`` swap colours: each is named by its NEW colour, so the
+    instruction still names the bodies the goals are on (e.g. "the red block" -> "the blue
+    block" when the red block is painted blue)."""
+    new = {a.noun: f"{b.colour} {a.shape}", b.noun: f"{a.colour} {b.shape}"}
+    pattern = re.compile("|".join(re.escape(k) for k in sorted(new, key=len, reverse=True)))
+    return pattern.sub(lambda m: new[m.group(0)], text)
 
 
 def add_distractor(spec: TaskSpec, states: np.ndarray) -> np.ndarray:
@@ -131,7 +169,7 @@ def add_distractor(spec: TaskSpec, states: np.ndarray) -> np.ndarray:
         xy = state[: n * 4].reshape(n, 4)[:, :2]
         for _ in range(10_000):
             cand = rng.uniform((-0.2, -0.27), (0.2, 0.27))
-            if not layout_is_crowded(np.vstack([xy, cand]), probe):
+            if not layout_is_crowded(np.vstack([xy, cand]), probe) and not in_zone(cand, spec):
                 break
         else:
             raise RuntimeError(f"no free spot for a distractor in {spec.name}")

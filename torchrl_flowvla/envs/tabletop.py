@@ -29,7 +29,7 @@ from torchrl.envs import EnvBase
 
 from torchrl_flowvla.envs import tasks as T
 from torchrl_flowvla.envs.experts import ScriptedExpert
-from torchrl_flowvla.envs.perturbations import make_variant
+from torchrl_flowvla.envs.perturbations import init_state_salt, make_variant
 
 CAMERAS = ("agentview", "wrist")
 INIT_STATE_MODES = ("cycle", "fixed", "random")
@@ -58,10 +58,16 @@ class TabletopEnv(EnvBase):
         wrist_camera: camera for ``("observation", "wrist_image")``; None drops the key.
         max_steps: truncation horizon; defaults to the suite's step limit.
         init_state_mode: ``"cycle"`` (episode k uses state (init_state_index + k) mod N),
-            ``"fixed"`` (always ``init_state_index``) or ``"random"``.
+            ``"fixed"`` (always ``init_state_index``) or ``"random"`` (a state drawn per
+            episode from a generator seeded with 0: every env draws the same sequence until
+            ``env.set_seed(seed)`` is called; a ``ParallelEnv.set_seed(seed)`` gives worker i
+            ``seed + i``).
         init_state_index: the first (cycle) or only (fixed) init state.
         n_init_states: size of the task's seeded init-state list (>= 50 for LIBERO's
             protocol).
+        init_set: ``"eval"`` (the evaluation states, default) or ``"demo"``: a disjoint seeded
+            stream that the demonstrations start from, so no demo starts where an evaluation
+            episode does.
         perturbation: a probe name from :data:`~torchrl_flowvla.envs.PERTURBATIONS`.
         expert: emit the scripted expert's action under ``("expert", "action")``.
         expert_seed: seeds the expert's randomness (mixed with task and init index).
@@ -83,6 +89,7 @@ class TabletopEnv(EnvBase):
         init_state_mode: str = "cycle",
         init_state_index: int = 0,
         n_init_states: int = T.N_INIT_STATES,
+        init_set: str = "eval",
         perturbation: str | None = None,
         expert: bool = False,
         expert_seed: int = 0,
@@ -119,6 +126,8 @@ class TabletopEnv(EnvBase):
         self.camera, self.wrist_camera = camera, wrist_camera
         self.init_state_mode, self.init_state_index = init_state_mode, init_state_index
         self.n_init_states = n_init_states
+        init_state_salt(init_set)  # validates it
+        self.init_set = init_set
         self.perturbation = perturbation
         self.expert_enabled, self.expert_seed = expert, expert_seed
         self.schedule = schedule
@@ -132,7 +141,7 @@ class TabletopEnv(EnvBase):
     # -- task loading ------------------------------------------------------------------
     def _load(self, suite: str, task: int) -> None:
         spec = T.get_task(suite, task)
-        variant = make_variant(spec, self.perturbation, self.n_init_states)
+        variant = make_variant(spec, self.perturbation, self.n_init_states, self.init_set)
         self.suite, self.task_index = suite, task
         self.spec, self.goals = variant.spec, variant.goals
         self.instruction = variant.instruction

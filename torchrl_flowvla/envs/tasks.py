@@ -387,7 +387,7 @@ def _long_suite() -> list[TaskSpec]:
         )
         instr = text.format(*names)
         para = instr.replace("put the", "place the").replace(" and then ", ", then ")
-        first = subgoals[0]
+        alternate = _long_alternate(names, subgoals)
         tasks.append(
             TaskSpec(
                 "long",
@@ -398,14 +398,24 @@ def _long_suite() -> list[TaskSpec]:
                 fixtures,
                 layout,
                 subgoals,
-                alternate=(tasks_alt_text(names, first), (first,)),
+                alternate=alternate,
             )
         )
     return tasks
 
 
+def _long_alternate(names: list[str], goals: tuple[Subgoal, ...]) -> tuple[str, tuple[Subgoal]]:
+    """The long suite's changed task: move an object the original task never touches, so the
+    original behaviour cannot succeed on it (its first subgoal would: the episode ends there)."""
+    used = {g.obj for g in goals} | {g.ref for g in goals if g.kind == "stack"}
+    free = next(f"obj{i}" for i in range(len(names)) if f"obj{i}" not in used)
+    uses_plate = any(g.ref == "plate" for g in goals)
+    goal = Subgoal("in", free, "basket") if uses_plate else Subgoal("on", free, "plate")
+    return tasks_alt_text(names, goal), (goal,)
+
+
 def tasks_alt_text(names: list[str], goal: Subgoal) -> str:
-    """Instruction of a single subgoal (the long suite's changed-task probe keeps one)."""
+    """Instruction of a single subgoal (the long suite's changed-task probe)."""
     obj = names[int(goal.obj[3:])]
     if goal.kind == "stack":
         return f"stack the {obj} on the {names[int(goal.ref[3:])]}"
@@ -438,10 +448,22 @@ def get_task(suite: str, task: int) -> TaskSpec:
 
 
 # ---------------------------------------------------------------------- initial states
-def layout_is_crowded(xy: np.ndarray, spec: TaskSpec) -> bool:
+def in_zone(xy: np.ndarray, spec: TaskSpec, margin: float = 0.03) -> bool:
+    """Whether a point is within ``margin`` of a zone fixture (the green mat, a goal region)."""
+    for fx, pos in spec.fixtures:
+        if fx.kind == "mat":
+            if np.all(np.abs(np.asarray(xy) - np.asarray(pos)) < sc.FIXTURE_HALF["mat"] + margin):
+                return True
+    return False
+
+
+def layout_is_crowded(xy: np.ndarray, spec: TaskSpec, nominal: np.ndarray | None = None) -> bool:
     """Reject layouts where objects overlap or an open finger (which reaches 0.06 m to
-    either side in y, 0.008 m in x) would land on a neighbour or a basket wall."""
+    either side in y, 0.008 m in x) would land on a neighbour or a basket wall, or where an
+    object whose ``nominal`` spot is off the mat lands on it (a goal region)."""
     for i in range(len(xy)):
+        if nominal is not None and not in_zone(nominal[i], spec) and in_zone(xy[i], spec):
+            return True
         for j in range(i + 1, len(xy)):
             d = np.abs(xy[i] - xy[j])
             if np.linalg.norm(d) < 0.075 or (d[0] < 0.05 and d[1] < 0.1):
@@ -487,7 +509,7 @@ def make_init_states(
             order = rng.permutation(len(OBJECT_SLOTS))[: len(spec.objects)]
             layout = np.asarray(OBJECT_SLOTS)[order]
         xy = layout + rng.uniform(-noise, noise, size=layout.shape)
-        if layout_is_crowded(xy, spec) or np.any(np.abs(xy) > (0.22, 0.29)):
+        if layout_is_crowded(xy, spec, nominal=layout) or np.any(np.abs(xy) > (0.22, 0.29)):
             continue
         yaw = pose_rng.uniform(-0.3, 0.3, size=len(spec.objects))
         grip = np.asarray(GRIPPER_START) + pose_rng.uniform(-0.03, 0.03, size=3) * (1, 1, 0.5)
@@ -510,7 +532,47 @@ def object_pose(physics, name: str) -> np.ndarray:
     return physics.data.xpos[_body_id(physics, name)].copy()
 
 
-def subgoal_done(physics, spec: TaskSpec, goal: Subgoal) -> bool:
+#: control steps a placement must hold (object resting on its support, released) to count
+SETTLE_STEPS = 3
+#: subgoal kinds that mean "placed": the object must touch its support and not the gripper
+PLACE_KINDS = ("on", "in", "stack", "zone", "push")
+GRIPPER_GEOMS = ("finger_left_geom", "finger_right_geom", "palm")
+
+
+def _geom_ids(physics, names: tuple[str, ...]) -> frozenset[int]:
+    cache = physics.__dict__.setdefault("_flowvla_geom_ids", {})
+    if names not in cache:
+        cache[names] = frozenset(int(physics.model.name2id(n, "geom")) for n in names)
+    return cache[names]
+
+
+def support_geoms(spec: TaskSpec, goal: Subgoal) -> tuple[str, ...]:
+    """Names of the geoms a placed object must touch: the plate, the basket (floor or walls),
+    the object below (stack) or the table (the mat is a zone painted on it, with no collision)."""
+    if goal.kind == "stack":
+        return (f"{goal.ref}_geom",)
+    fx, _ = spec.fixture(goal.ref)
+    if fx.kind == "plate":
+        return (f"{fx.name}_geom",)
+    if fx.kind == "basket":
+        return (f"{fx.name}_floor", *(f"{fx.name}_wall{i}" for i in range(4)))
+    return ("table",)
+
+
+def contact_pairs(physics) -> set[frozenset[int]]:
+    """The geom-id pairs in contact now (``physics.data.contact[:ncon]``)."""
+    con = physics.data.contact
+    n = int(physics.data.ncon)
+    return {frozenset((int(a), int(b))) for a, b in zip(con.geom1[:n], con.geom2[:n], strict=True)}
+
+
+def _touches(pairs: set[frozenset[int]], geom: int, others: frozenset[int]) -> bool:
+    """Whether ``geom`` is in contact with any geom of ``others``."""
+    return any(geom in pair and not pair.isdisjoint(others - {geom}) for pair in pairs)
+
+
+def subgoal_pose_done(physics, spec: TaskSpec, goal: Subgoal) -> bool:
+    """The pose part of a subgoal: where the object is, from privileged state."""
     obj = spec.object(goal.obj)
     p = object_pose(physics, goal.obj)
     bottom = p[2] - obj.half_height
@@ -533,6 +595,21 @@ def subgoal_done(physics, spec: TaskSpec, goal: Subgoal) -> bool:
     raise ValueError(f"unknown subgoal kind {goal.kind!r}")
 
 
+def subgoal_done(physics, spec: TaskSpec, goal: Subgoal, pairs=None) -> bool:
+    """One subgoal now. Place-type subgoals (:data:`PLACE_KINDS`) also need the object to touch
+    its support and no part of the gripper (released), as LIBERO's contact predicates do."""
+    if not subgoal_pose_done(physics, spec, goal):
+        return False
+    if goal.kind not in PLACE_KINDS:
+        return True
+    pairs = contact_pairs(physics) if pairs is None else pairs
+    obj = _geom_ids(physics, (f"{goal.obj}_geom",))
+    (obj_id,) = obj
+    support = _geom_ids(physics, support_geoms(spec, goal))
+    gripper = _geom_ids(physics, GRIPPER_GEOMS)
+    return _touches(pairs, obj_id, support) and not _touches(pairs, obj_id, gripper)
+
+
 # ------------------------------------------------------------------ dm_control task
 def gripper_state(physics) -> np.ndarray:
     """Proprioception ``[8]``: gripper xyz, finger openings (2), gripper xyz velocity."""
@@ -549,6 +626,9 @@ def gripper_state(physics) -> np.ndarray:
 class TabletopTask(base.Task):
     """A dm_control task: applies an init state, maps actions to actuator targets, and
     reports success (terminating the episode) from privileged state.
+
+    Success: every subgoal holds (a placed object touches its support and not the gripper)
+    for :data:`SETTLE_STEPS` consecutive control steps.
 
     Action ``[4]`` in [-1, 1]: target = gripper xyz + action[:3] * MAX_DELTA (clipped to
     the workspace); action[3] is the gripper command, -1 open and +1 closed.
@@ -570,10 +650,13 @@ class TabletopTask(base.Task):
         if self.init_state is None:
             raise RuntimeError("TabletopTask.init_state must be set before reset")
         apply_init_state(physics, self.spec, self.init_state)
-        self.last_success = self.success(physics)
+        self.streak = 0
+        self.last_success = False
 
     def after_step(self, physics):
-        self.last_success = self.success(physics)  # read by reward, termination, observation
+        # success = every subgoal holds for SETTLE_STEPS consecutive control steps
+        self.streak = self.streak + 1 if self.success(physics) else 0
+        self.last_success = self.streak >= SETTLE_STEPS  # read by reward, termination, obs
 
     def before_step(self, action, physics):
         action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
@@ -583,7 +666,10 @@ class TabletopTask(base.Task):
         physics.set_control(np.concatenate([target, [finger, finger]]))
 
     def success(self, physics) -> bool:
-        return all(subgoal_done(physics, self.spec, g) for g in self.goals)
+        """Every subgoal holds now (placed objects resting and released); the episode's
+        success (:attr:`last_success`) also needs it to hold for :data:`SETTLE_STEPS` steps."""
+        pairs = contact_pairs(physics)
+        return all(subgoal_done(physics, self.spec, g, pairs) for g in self.goals)
 
     def get_observation(self, physics):
         return collections.OrderedDict(
