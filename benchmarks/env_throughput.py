@@ -6,6 +6,8 @@ Measured side by side in one run (these machines are noisy, so compare the ratio
   action mapping and the success predicate), no rendering;
 - ``render``: a raw ``mujoco.Renderer`` loop drawing both cameras, no physics;
 - ``env x1``: ``TabletopEnv.step`` with both cameras, one process;
+- ``env x1, rendering stubbed``: the same with a constant frame, so its gap to ``physics`` is
+  the per-step cost of the env wrapper and TorchRL's ``step_and_maybe_reset``;
 - ``env x2``: two independent processes at once (steps/s per process, and total);
 - ``MultiSyncCollector x2``: the demo writer's setup (one env per worker).
 
@@ -56,8 +58,11 @@ def render_frames_per_s(suite, task, steps, image_size) -> float:
     return steps / (time.perf_counter() - start)
 
 
-def env_steps_per_s(suite, task, steps, image_size) -> float:
+def env_steps_per_s(suite, task, steps, image_size, stub_render=False) -> float:
     env = _env(suite, task, image_size)
+    if stub_render:  # the same frame every step: times the env without its rendering
+        frame = env.render("agentview")
+        env.render = lambda camera: frame
     torch.manual_seed(0)
     actions = torch.rand(WARMUP + steps, 4) * 2 - 1  # drawn up front: time the env only
     td = env.reset()
@@ -129,6 +134,7 @@ def main() -> None:
     (phys,) = in_processes(physics_steps_per_s, [(s, t, n)])
     (render,) = in_processes(render_frames_per_s, [(s, t, n, size)])
     (env1,) = in_processes(env_steps_per_s, [(s, t, n, size)])
+    (stub,) = in_processes(env_steps_per_s, [(s, t, n, size, True)])
     print(f"measured 1 process ({env1:.0f} steps/s); now 2 processes", flush=True)
     env2 = in_processes(env_steps_per_s, [(s, t, n, size), (s, t + 1, n, size)])
     print("measured 2 processes; now the collector", flush=True)
@@ -137,6 +143,7 @@ def main() -> None:
         ("physics (no pixels)", phys, ""),
         (f"render, 2 cameras {size}x{size}", render, ""),
         (f"env x1, 2 cameras {size}x{size}", env1, ""),
+        ("env x1, rendering stubbed", stub, ""),
         ("env x2, per process", float(np.mean(env2)), f"{np.mean(env2) / env1:.2f} of x1"),
         ("env x2, total", float(np.sum(env2)), f"{np.sum(env2) / env1:.2f}x of x1"),
         ("MultiSyncCollector x2, total", coll, f"{coll / env1:.2f}x of x1"),
@@ -146,9 +153,15 @@ def main() -> None:
     for name, rate, ratio in rows:
         print(f"{name:34s} {rate:9.0f}  {ratio}")
     budget = 1e3 / phys + 1e3 / render
+    overhead = 1e3 / stub - 1e3 / phys  # ms per step of the wrapper and TorchRL
+    step_ms = 1e3 / env1
     print(
         f"physics + render alone predict {1e3 / budget:.0f} steps/s; "
-        f"the env reaches {env1 / (1e3 / budget):.2f} of that (the rest is TorchRL overhead)"
+        f"the env reaches {env1 / (1e3 / budget):.2f} of that (env/budget ratio)"
+    )
+    print(
+        f"per-step cost outside physics and rendering: {overhead:.2f} ms of a {step_ms:.2f} ms "
+        f"step; the env reaches {1 - overhead / step_ms:.2f} of an overhead-free env"
     )
 
 

@@ -23,7 +23,7 @@ from collections.abc import Sequence
 import mujoco
 import numpy as np
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import NonTensorData, TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase
 
@@ -203,7 +203,12 @@ class TabletopEnv(EnvBase):
         return torch.from_numpy(self.render(camera)).permute(2, 0, 1).contiguous()
 
     def _observe(self, time_step) -> TensorDict:
-        """The output tensordict from the dm_control ``TimeStep`` plus the rendered frames."""
+        """The output tensordict from the dm_control ``TimeStep`` plus the rendered frames.
+
+        Built with ``TensorDict._new_unsafe``: every entry is made here with the spec's
+        shape and dtype, so the per-entry validation of the public constructor is skipped
+        (it was a measurable share of the per-step overhead)."""
+        unsafe = TensorDict._new_unsafe
         obs = {
             "image": self._image(self.camera),
             "state": torch.as_tensor(time_step.observation["state"], dtype=torch.float32),
@@ -211,18 +216,25 @@ class TabletopEnv(EnvBase):
         if self.wrist_camera is not None:
             obs["wrist_image"] = self._image(self.wrist_camera)
         out = {
-            "observation": obs,
-            "language_instruction": self.instruction,
+            "observation": unsafe(obs, batch_size=_SCALAR, device=_CPU),
+            "language_instruction": NonTensorData(
+                self.instruction, batch_size=_SCALAR, device=_CPU
+            ),
             "success": torch.as_tensor(time_step.observation["success"]),
         }
         if self.expert is not None:
             action = self.expert.act(self.physics)
-            out["expert"] = {
-                "action": torch.as_tensor(action, dtype=torch.float32),
-                "task_id": torch.tensor([task_id(self.suite, self.task_index)]),
-                "init_index": torch.tensor([self._init_index]),
-            }
-        return TensorDict(out, batch_size=[], device=self.device)
+            out["expert"] = TensorDict(
+                {
+                    "action": torch.as_tensor(action, dtype=torch.float32),
+                    "task_id": torch.tensor([task_id(self.suite, self.task_index)]),
+                    "init_index": torch.tensor([self._init_index]),
+                },
+                batch_size=_SCALAR,
+                device=_CPU,
+            )
+        td = unsafe(out, batch_size=_SCALAR, device=_CPU)
+        return td if self.device == _CPU else td.to(self.device)
 
     # -- EnvBase API ---------------------------------------------------------------------
     def _next_init_index(self) -> int:
@@ -260,10 +272,15 @@ class TabletopEnv(EnvBase):
         success = bool(time_step.observation["success"][0])
         truncated = self._elapsed >= self.max_steps and not success
         out = self._observe(time_step)
-        out["reward"] = torch.tensor([float(success)], device=self.device)
-        out["terminated"] = torch.tensor([success], device=self.device)
-        out["truncated"] = torch.tensor([truncated], device=self.device)
-        out["done"] = torch.tensor([success or truncated], device=self.device)
+        flags = torch.tensor([[success], [truncated], [success or truncated]])  # one tensor
+        out.update(
+            {
+                "reward": flags[0].float(),
+                "terminated": flags[0],
+                "truncated": flags[1],
+                "done": flags[2],
+            }
+        )
         return out
 
     def _set_seed(self, seed: int | None) -> None:
@@ -274,6 +291,10 @@ class TabletopEnv(EnvBase):
             self._renderer.close()
             self._renderer = None
         super().close(raise_if_closed=raise_if_closed)
+
+
+_SCALAR = torch.Size([])
+_CPU = torch.device("cpu")
 
 
 def make_env(suite: str, task: int, **kwargs) -> TabletopEnv:

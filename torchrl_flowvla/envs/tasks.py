@@ -640,6 +640,8 @@ class TabletopTask(base.Task):
         self.goals = spec.goals if goals is None else goals
         self.init_state: np.ndarray | None = None
         self.last_success = False
+        self.streak = 0
+        self._proprio_cache: np.ndarray | None = None
         self._low = np.array([r[0] for r in sc.GRIPPER_RANGE])
         self._high = np.array([r[1] for r in sc.GRIPPER_RANGE])
 
@@ -650,30 +652,42 @@ class TabletopTask(base.Task):
         if self.init_state is None:
             raise RuntimeError("TabletopTask.init_state must be set before reset")
         apply_init_state(physics, self.spec, self.init_state)
+        self._proprio_cache = None
         self.streak = 0
         self.last_success = False
 
     def after_step(self, physics):
+        self._proprio_cache = None  # the physics moved
         # success = every subgoal holds for SETTLE_STEPS consecutive control steps
         self.streak = self.streak + 1 if self.success(physics) else 0
         self.last_success = self.streak >= SETTLE_STEPS  # read by reward, termination, obs
 
     def before_step(self, action, physics):
         action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
-        pos = gripper_state(physics)[:3]
+        pos = self._proprio(physics)[:3]
         target = np.clip(pos + action[:3] * MAX_DELTA, self._low, self._high)
         finger = sc.FINGER_OPEN * (1.0 - (action[3] + 1.0) / 2.0)
         physics.set_control(np.concatenate([target, [finger, finger]]))
 
     def success(self, physics) -> bool:
         """Every subgoal holds now (placed objects resting and released); the episode's
-        success (:attr:`last_success`) also needs it to hold for :data:`SETTLE_STEPS` steps."""
+        success (:attr:`last_success`) also needs it to hold for :data:`SETTLE_STEPS` steps.
+        Contacts are read only once every pose predicate holds (the cheap check first)."""
+        if not all(subgoal_pose_done(physics, self.spec, g) for g in self.goals):
+            return False
         pairs = contact_pairs(physics)
         return all(subgoal_done(physics, self.spec, g, pairs) for g in self.goals)
 
+    def _proprio(self, physics) -> np.ndarray:
+        """The gripper state, read once per physics state (before_step and the observation
+        both need it; nothing moves between the observation and the next action)."""
+        if self._proprio_cache is None:
+            self._proprio_cache = gripper_state(physics)
+        return self._proprio_cache
+
     def get_observation(self, physics):
         return collections.OrderedDict(
-            state=gripper_state(physics), success=np.array([self.last_success])
+            state=self._proprio(physics), success=np.array([self.last_success])
         )
 
     def get_reward(self, physics):
