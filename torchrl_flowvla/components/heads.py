@@ -18,7 +18,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-__all__ = ["SinusoidalTimeEmbedding", "MLPVelocityHead", "TransformerVelocityHead"]
+__all__ = ["SinusoidalTimeEmbedding", "MLPVelocityHead", "TransformerVelocityHead", "SimVLAHead"]
 
 
 class SinusoidalTimeEmbedding(nn.Module):
@@ -152,3 +152,134 @@ class TransformerVelocityHead(nn.Module):
             h = torch.cat([self.cond_proj(c), h], dim=1)
         out = self.norm(self.blocks(h)[:, -self.target_len :])
         return self.out_proj(out).reshape(*batch, self.target_len, self.target_dim)
+
+
+class _Block(nn.Module):
+    """Pre-LN transformer block with explicit keys and values, so a prefix can be cached."""
+
+    def __init__(self, d_model: int, heads: int, mlp_dim: int, dropout: float) -> None:
+        super().__init__()
+        self.heads = heads
+        self.norm1 = nn.LayerNorm(d_model)
+        self.qkv = nn.Linear(d_model, 3 * d_model)
+        self.out = nn.Linear(d_model, d_model)
+        self.norm2 = nn.LayerNorm(d_model)
+        self.mlp = nn.Sequential(
+            nn.Linear(d_model, mlp_dim), nn.GELU(), nn.Dropout(dropout), nn.Linear(mlp_dim, d_model)
+        )
+        self.dropout = nn.Dropout(dropout)
+        self.p = dropout
+
+    def _split(self, x: torch.Tensor) -> torch.Tensor:  # [B, N, D] -> [B, h, N, D/h]
+        return x.unflatten(-1, (self.heads, -1)).transpose(1, 2)
+
+    def qkv_of(self, h: torch.Tensor):
+        q, k, v = self.qkv(self.norm1(h)).chunk(3, dim=-1)
+        return q, k, v
+
+    def attend(self, h, q, k, v, allowed: torch.Tensor) -> torch.Tensor:
+        """``allowed``: bool ``[B, 1 | Nq, Nk]`` (True = may attend)."""
+        p = self.p if self.training else 0.0
+        a = nn.functional.scaled_dot_product_attention(
+            self._split(q),
+            self._split(k),
+            self._split(v),
+            attn_mask=allowed.unsqueeze(1),
+            dropout_p=p,
+        )
+        h = h + self.dropout(self.out(a.transpose(1, 2).flatten(-2)))
+        return h + self.dropout(self.mlp(self.norm2(h)))
+
+
+class SimVLAHead(nn.Module):
+    """SimVLA-style action head: a pre-LN bidirectional transformer over
+    ``[prefix tokens (condition + state), action+time tokens]``.
+
+    Paper coordinate: ``t = 0`` is noise. Each action token is
+    ``action_time_mlp([W x_t[h], time_embedding(t)]) + pos[h]`` (as OpenPI's
+    ``action_time_mlp``). The prefix attends only to itself (padded prefix slots masked out);
+    the action tokens attend to the prefix and to each other. The prefix's keys and values
+    therefore do not depend on ``x_t`` or ``t``: :meth:`encode_prefix` computes them once per
+    query and :meth:`cached_velocity` reuses them on every Euler step, so an extra step costs
+    only the ``H`` action tokens. :meth:`velocity` runs the whole sequence (no cache); both
+    agree to float precision.
+
+    Shapes: prefix ``[B, Np, D]`` with mask ``[B, Np]`` (True = real token); ``x_t``
+    ``[B, H, A]``; ``t`` ``[B]``; keys/values cache ``[B, depth, Np, D]`` each.
+    """
+
+    def __init__(
+        self,
+        horizon: int,
+        action_dim: int,
+        *,
+        d_model: int = 256,
+        depth: int = 4,
+        heads: int = 8,
+        mlp_dim: int = 1024,
+        dropout: float = 0.0,
+    ) -> None:
+        super().__init__()
+        if d_model % heads:
+            raise ValueError(f"d_model={d_model} must be divisible by heads={heads}")
+        self.horizon, self.action_dim, self.d_model = horizon, action_dim, d_model
+        self.action_in = nn.Linear(action_dim, d_model)
+        self.time_embed = SinusoidalTimeEmbedding(d_model)
+        self.action_time_mlp = nn.Sequential(
+            nn.Linear(2 * d_model, d_model), nn.SiLU(), nn.Linear(d_model, d_model)
+        )
+        self.pos = nn.Parameter(torch.randn(horizon, d_model) * 0.02)
+        self.blocks = nn.ModuleList(_Block(d_model, heads, mlp_dim, dropout) for _ in range(depth))
+        self.norm = nn.LayerNorm(d_model)
+        self.action_out = nn.Linear(d_model, action_dim)
+
+    def _suffix(self, x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        time = self.time_embed(t).to(x_t.dtype).unsqueeze(1).expand(-1, self.horizon, -1)
+        return self.action_time_mlp(torch.cat([self.action_in(x_t), time], dim=-1)) + self.pos
+
+    @staticmethod
+    def _prefix_allowed(mask: torch.Tensor) -> torch.Tensor:
+        """Prefix rows attend to the real prefix tokens; a fully padded row attends to itself."""
+        allowed = mask.unsqueeze(1).expand(-1, mask.shape[1], -1).clone()
+        eye = torch.eye(mask.shape[1], dtype=torch.bool, device=mask.device)
+        return allowed | (eye & ~mask.unsqueeze(-1))
+
+    def encode_prefix(self, prefix: torch.Tensor, mask: torch.Tensor):
+        """Runs the prefix through every block; returns its keys and values ``[B, depth, Np, D]``."""
+        keys, values = [], []
+        h = prefix
+        allowed = self._prefix_allowed(mask)
+        for block in self.blocks:
+            q, k, v = block.qkv_of(h)
+            keys.append(k)
+            values.append(v)
+            h = block.attend(h, q, k, v, allowed)
+        return torch.stack(keys, 1), torch.stack(values, 1)
+
+    def cached_velocity(self, x_t, t, keys, values, mask) -> torch.Tensor:
+        """``v(x_t, t)`` ``[B, H, A]`` from the cached prefix keys/values."""
+        s = self._suffix(x_t, t)
+        allowed = torch.cat([mask, mask.new_ones(mask.shape[0], self.horizon)], dim=1).unsqueeze(1)
+        for i, block in enumerate(self.blocks):
+            q, k, v = block.qkv_of(s)
+            k = torch.cat([keys[:, i], k], dim=1)
+            v = torch.cat([values[:, i], v], dim=1)
+            s = block.attend(s, q, k, v, allowed)
+        return self.action_out(self.norm(s))
+
+    def velocity(self, x_t, t, prefix, mask) -> torch.Tensor:
+        """``v(x_t, t)`` ``[B, H, A]`` from the whole sequence, no cache (the reference)."""
+        s = self._suffix(x_t, t)
+        n = prefix.shape[1]
+        h = torch.cat([prefix, s], dim=1)
+        full = torch.cat([mask, mask.new_ones(mask.shape[0], self.horizon)], dim=1)
+        allowed = full.unsqueeze(1).expand(-1, n + self.horizon, -1).clone()
+        allowed[:, :n, n:] = False  # the prefix never sees the action tokens
+        allowed[:, :n, :n] = self._prefix_allowed(mask)
+        for block in self.blocks:
+            q, k, v = block.qkv_of(h)
+            h = block.attend(h, q, k, v, allowed)
+        return self.action_out(self.norm(h[:, n:]))
+
+    def forward(self, x_t, t, prefix, mask) -> torch.Tensor:
+        return self.velocity(x_t, t, prefix, mask)

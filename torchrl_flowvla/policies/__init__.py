@@ -1,1 +1,21 @@
-"""torchrl_flowvla.policies."""
+"""Flow-matching VLA policies: :class:`FlowVLAConfig`, :class:`FlowVLAPolicy`, :func:`make_actor`."""
+
+from torchrl_flowvla.policies.config import CAMERA_KEYS, COMPONENTS, FlowVLAConfig
+from torchrl_flowvla.policies.flow_vla import (
+    FlowVLALoss,
+    FlowVLAPolicy,
+    SchemaError,
+    actor_transforms,
+    make_actor,
+)
+
+__all__ = [
+    "CAMERA_KEYS",
+    "COMPONENTS",
+    "FlowVLAConfig",
+    "FlowVLALoss",
+    "FlowVLAPolicy",
+    "SchemaError",
+    "actor_transforms",
+    "make_actor",
+]

@@ -1,0 +1,199 @@
+"""``FlowVLAConfig``: every knob of a :class:`~torchrl_flowvla.policies.FlowVLAPolicy`.
+
+Checked in ``__post_init__`` (each error names the field), saved inside every checkpoint,
+and round-tripped through plain dicts (``to_dict`` / ``from_dict``), so Hydra configs work.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import numbers
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+from torchrl_flowvla.components.time_samplers import make_time_sampler
+
+__all__ = ["FlowVLAConfig", "CAMERA_KEYS", "COMPONENTS", "NORMALIZATIONS"]
+
+#: camera name -> canonical observation key (LiberoEnv's schema)
+CAMERA_KEYS = {"image": ("observation", "image"), "wrist_image": ("observation", "wrist_image")}
+#: condition components that ``drop`` (train without) and ``mask`` (evaluate without) accept
+COMPONENTS = ("image", "wrist", "language", "state")
+#: component of each camera, for ``drop``
+CAMERA_COMPONENT = {"image": "image", "wrist_image": "wrist"}
+NORMALIZATIONS = ("quantile", "zscore")
+
+
+def _int(name: str, value: Any, low: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low:
+        raise ValueError(f"FlowVLAConfig.{name} must be an integer >= {low}, got {name}={value!r}")
+    return int(value)
+
+
+@dataclasses.dataclass(frozen=True)
+class FlowVLAConfig:
+    """The policy's configuration. Paper coordinate for the schedule (``t = 0`` noise).
+
+    Attributes:
+        H: chunk length (actions predicted per query).
+        action_dim: the env's physical action width (4 for the tabletop, 7 for LIBERO).
+        model_action_dim: the padded width the head works in (32, as OpenPI); padded dims
+            are zero in the normalized space and dropped on output.
+        supervise_padded: False = loss on the physical dims only (the paper's "Mask"
+            recipe); True = on all ``model_action_dim`` dims ("Full32").
+        state_dim: proprioception width.
+        cameras: which cameras to read (``"image"``, ``"wrist_image"``).
+        image_size: square image side S the cameras deliver.
+        encoder_width: CNN width per camera; tokens_per_camera: its token budget (a square).
+        language_layers: transformer layers over the word embeddings (0-2);
+            max_instruction_len: words kept per instruction.
+        d_model, depth, heads, mlp_dim, dropout: the action head.
+        schedule: training time schedule spec (``"shift(4)"``, ``"uniform"``, ...).
+        fs: default number of Euler steps per query.
+        normalization: ``"quantile"`` (q01/q99 -> [-1, 1], OpenPI pi05) or ``"zscore"``.
+        drop: condition components left out of the model (``image``, ``wrist``,
+            ``language``, ``state``): they contribute no tokens at all.
+        vocab: the word vocabulary (built from the training instructions).
+        action_low, action_high: the env's action bounds; outputs are clipped to them.
+        prefix_cache: decode with the cached prefix (True) or rerun it every step.
+    """
+
+    H: int = 10
+    action_dim: int = 4
+    model_action_dim: int = 32
+    supervise_padded: bool = False
+    state_dim: int = 8
+    cameras: tuple[str, ...] = ("image", "wrist_image")
+    image_size: int = 64
+    encoder_width: int = 16
+    tokens_per_camera: int = 16
+    language_layers: int = 1
+    max_instruction_len: int = 24
+    d_model: int = 64
+    depth: int = 3
+    heads: int = 4
+    mlp_dim: int = 256
+    dropout: float = 0.0
+    schedule: str = "shift(4)"
+    fs: int = 1
+    normalization: str = "quantile"
+    drop: tuple[str, ...] = ()
+    vocab: tuple[str, ...] = ()
+    action_low: float = -1.0
+    action_high: float = 1.0
+    prefix_cache: bool = True
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        for name, low in (
+            ("H", 1),
+            ("action_dim", 1),
+            ("model_action_dim", 1),
+            ("state_dim", 1),
+            ("image_size", 8),
+            ("encoder_width", 1),
+            ("tokens_per_camera", 1),
+            ("language_layers", 0),
+            ("max_instruction_len", 1),
+            ("d_model", 2),
+            ("depth", 1),
+            ("heads", 1),
+            ("mlp_dim", 1),
+            ("fs", 1),
+        ):
+            set_(self, name, _int(name, getattr(self, name), low))
+        if self.model_action_dim < self.action_dim:
+            raise ValueError(
+                f"FlowVLAConfig.model_action_dim ({self.model_action_dim}) must be >= "
+                f"action_dim ({self.action_dim})"
+            )
+        if self.language_layers > 2:
+            raise ValueError(
+                f"FlowVLAConfig.language_layers must be 0, 1 or 2, got {self.language_layers}"
+            )
+        if self.d_model % self.heads or (self.d_model // self.heads) % 2:
+            raise ValueError(
+                f"FlowVLAConfig.d_model ({self.d_model}) must be divisible by heads "
+                f"({self.heads}) with an even width per head"
+            )
+        side = math.isqrt(self.tokens_per_camera)
+        if side * side != self.tokens_per_camera:
+            raise ValueError(
+                "FlowVLAConfig.tokens_per_camera must be a perfect square, got "
+                f"{self.tokens_per_camera}"
+            )
+        for name in ("cameras", "drop", "vocab"):
+            value = getattr(self, name)
+            if isinstance(value, str) or not isinstance(value, Sequence):
+                raise TypeError(f"FlowVLAConfig.{name} must be a list of strings, got {value!r}")
+            set_(self, name, tuple(str(v) for v in value))
+        unknown = [c for c in self.cameras if c not in CAMERA_KEYS]
+        if unknown or not self.cameras or len(set(self.cameras)) != len(self.cameras):
+            raise ValueError(
+                f"FlowVLAConfig.cameras must be distinct names from {sorted(CAMERA_KEYS)}, "
+                f"got {list(self.cameras)}"
+            )
+        bad = [c for c in self.drop if c not in COMPONENTS]
+        if bad:
+            raise ValueError(
+                f"FlowVLAConfig.drop names unknown components {bad}; known: {list(COMPONENTS)}"
+            )
+        if not self.components:
+            raise ValueError(f"FlowVLAConfig.drop={list(self.drop)} leaves no condition component")
+        if self.normalization not in NORMALIZATIONS:
+            raise ValueError(
+                f"FlowVLAConfig.normalization must be one of {NORMALIZATIONS}, got "
+                f"{self.normalization!r}"
+            )
+        if not isinstance(self.dropout, numbers.Real) or not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"FlowVLAConfig.dropout must be in [0, 1), got {self.dropout!r}")
+        try:
+            set_(self, "schedule", make_time_sampler(self.schedule).spec)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"FlowVLAConfig.schedule={self.schedule!r}: {err}") from None
+        if not float(self.action_low) < float(self.action_high):
+            raise ValueError(
+                f"FlowVLAConfig.action_low ({self.action_low}) must be < action_high "
+                f"({self.action_high})"
+            )
+        set_(self, "action_low", float(self.action_low))
+        set_(self, "action_high", float(self.action_high))
+        for name in ("supervise_padded", "prefix_cache"):
+            if not isinstance(getattr(self, name), bool):
+                raise TypeError(f"FlowVLAConfig.{name} must be a bool, got {getattr(self, name)!r}")
+
+    # -- derived ---------------------------------------------------------------------------
+    @property
+    def components(self) -> tuple[str, ...]:
+        """The condition components the model has (``COMPONENTS`` minus ``drop``)."""
+        have = [CAMERA_COMPONENT[c] for c in self.cameras] + ["language", "state"]
+        return tuple(c for c in COMPONENTS if c in have and c not in self.drop)
+
+    @property
+    def model_cameras(self) -> tuple[str, ...]:
+        """The cameras the model encodes (``cameras`` minus dropped ones)."""
+        return tuple(c for c in self.cameras if CAMERA_COMPONENT[c] not in self.drop)
+
+    # -- dict round trip -------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        out = dataclasses.asdict(self)
+        for name in ("cameras", "drop", "vocab"):
+            out[name] = list(out[name])
+        return out
+
+    @classmethod
+    def from_dict(cls, data: Mapping) -> FlowVLAConfig:
+        data = dict(data)
+        unknown = sorted(set(data) - {f.name for f in dataclasses.fields(cls)})
+        if unknown:
+            raise ValueError(f"FlowVLAConfig got unknown fields {unknown}")
+        return cls(**data)
+
+    def replace(self, **changes) -> FlowVLAConfig:
+        return dataclasses.replace(self, **changes)
+
+    def diff(self, other: FlowVLAConfig) -> dict[str, tuple[Any, Any]]:
+        """Fields whose values differ: ``{name: (self's, other's)}``."""
+        a, b = self.to_dict(), other.to_dict()
+        return {k: (a[k], b[k]) for k in a if a[k] != b[k]}
