@@ -16,7 +16,7 @@ from pathlib import Path
 
 import torch
 from tensordict import NonTensorData, NonTensorStack, TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
+from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.data import Composite, Unbounded
@@ -181,22 +181,56 @@ def _instructions(value, n: int) -> list[str]:
     return texts
 
 
-class _PrefixCache(nn.Module):
-    def __init__(self, head: SimVLAHead) -> None:
+class CachedPrefixEncoder(TensorDictModuleBase):
+    """The condition encoder followed by the head's prefix pass: writes the prefix tokens,
+    mask and the cached keys/values ``("vla_prefix", "keys" | "values")``
+    ``[B, depth, Np, D]``, once per query."""
+
+    def __init__(self, encoder: FlowVLAEncoder, head: SimVLAHead) -> None:
         super().__init__()
-        self.head = head
+        self.encoder, self.head = encoder, head
+        self.in_keys = list(encoder.in_keys)
+        self.out_keys = [PREFIX_TOKENS, PREFIX_MASK, PREFIX_KEYS, PREFIX_VALUES]
 
-    def forward(self, tokens, mask):
-        return self.head.encode_prefix(tokens, mask)
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict = self.encoder(tensordict)
+        keys, values = self.head.encode_prefix(
+            tensordict.get(PREFIX_TOKENS), tensordict.get(PREFIX_MASK)
+        )
+        tensordict.set(PREFIX_KEYS, keys)
+        tensordict.set(PREFIX_VALUES, values)
+        return tensordict
 
 
-class _CachedVelocity(nn.Module):
-    def __init__(self, head: SimVLAHead) -> None:
+class VelocityModule(TensorDictModuleBase):
+    """``v(x_t, t | prefix)`` ``[B, H, model_action_dim]`` (paper coordinate, ``t = 0`` noise),
+    from the cached keys/values (``cached=True``) or from the whole sequence."""
+
+    def __init__(self, head: SimVLAHead, cached: bool) -> None:
         super().__init__()
-        self.head = head
+        self.head, self.cached = head, cached
+        prefix = (
+            [PREFIX_KEYS, PREFIX_VALUES, PREFIX_MASK] if cached else [PREFIX_TOKENS, PREFIX_MASK]
+        )
+        self.in_keys = [SAMPLE, FLOW_TIME, *prefix]
+        self.out_keys = [VELOCITY]
 
-    def forward(self, x_t, t, keys, values, mask):
-        return self.head.cached_velocity(x_t, t, keys, values, mask)
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        x_t, t = tensordict.get(SAMPLE), tensordict.get(FLOW_TIME)
+        if self.cached:
+            v = self.head.cached_velocity(
+                x_t,
+                t,
+                tensordict.get(PREFIX_KEYS),
+                tensordict.get(PREFIX_VALUES),
+                tensordict.get(PREFIX_MASK),
+            )
+        else:
+            v = self.head.velocity(
+                x_t, t, tensordict.get(PREFIX_TOKENS), tensordict.get(PREFIX_MASK)
+            )
+        tensordict.set(VELOCITY, v)
+        return tensordict
 
 
 class FlowVLAPolicy(VLAWrapperBase):
@@ -272,29 +306,12 @@ class FlowVLAPolicy(VLAWrapperBase):
     def condition_encoder(self, prefix_cache: bool | None = None) -> TensorDictModuleBase:
         """Canonical keys -> prefix tokens (and, with the cache, the prefix keys/values)."""
         cache = self.config.prefix_cache if prefix_cache is None else prefix_cache
-        if not cache:
-            return self.encoder
-        return TensorDictSequential(
-            self.encoder,
-            TensorDictModule(
-                _PrefixCache(self.head),
-                in_keys=[PREFIX_TOKENS, PREFIX_MASK],
-                out_keys=[PREFIX_KEYS, PREFIX_VALUES],
-            ),
-        )
+        return CachedPrefixEncoder(self.encoder, self.head) if cache else self.encoder
 
-    def velocity_network(self, prefix_cache: bool | None = None) -> TensorDictModule:
+    def velocity_network(self, prefix_cache: bool | None = None) -> VelocityModule:
         """``(x_t, t, prefix) -> v`` ``[B, H, model_action_dim]``, paper coordinate."""
         cache = self.config.prefix_cache if prefix_cache is None else prefix_cache
-        if cache:
-            return TensorDictModule(
-                _CachedVelocity(self.head),
-                in_keys=[SAMPLE, FLOW_TIME, PREFIX_KEYS, PREFIX_VALUES, PREFIX_MASK],
-                out_keys=[VELOCITY],
-            )
-        return TensorDictModule(
-            self.head, in_keys=[SAMPLE, FLOW_TIME, PREFIX_TOKENS, PREFIX_MASK], out_keys=[VELOCITY]
-        )
+        return VelocityModule(self.head, cached=cache)
 
     def sampler(self, prefix_cache: bool | None = None) -> EulerSampler:
         """The Euler sampler over the normalized padded chunk (``t = 0`` noise -> ``t = 1``)."""
@@ -359,9 +376,8 @@ class FlowVLAPolicy(VLAWrapperBase):
         """Raises :class:`SchemaError` naming what does not fit: a missing key, an image of
         the wrong size or dtype, a state of the wrong width."""
         cfg = self.config
-        keys = set(tensordict.keys(True, True))
         for key in self.encoder.in_keys:
-            if key not in keys and key not in tensordict.keys(True):
+            if tensordict.get(key, None) is None:
                 raise SchemaError(
                     f"the observation lacks {key!r}; the policy reads {self.encoder.in_keys}"
                 )
@@ -491,13 +507,19 @@ class FlowVLAPolicy(VLAWrapperBase):
 
 @contextlib.contextmanager
 def _eval_mode(module: nn.Module):
-    modes = {m: m.training for m in module.modules()}
-    module.eval()
+    """Puts every submodule in eval mode for the block and restores each one's own mode.
+    Only the modules in training mode are touched (a query on an eval policy costs nothing)."""
+    modules = module.__dict__.get("_all_modules")
+    if modules is None:  # cached: walking ~100 submodules every query costs ~0.3 ms
+        modules = module.__dict__["_all_modules"] = tuple(module.modules())
+    training = [m for m in modules if m.training]
+    for m in training:
+        m.__dict__["training"] = False
     try:
         yield
     finally:
-        for m, mode in modes.items():
-            m.training = mode
+        for m in training:
+            m.__dict__["training"] = True
 
 
 class FlowVLALoss(FlowMatchingLoss):
