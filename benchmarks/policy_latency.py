@@ -105,6 +105,7 @@ def measure(size: str, b: int, reps: int) -> dict:
     row["ratio_plumbing"] = row["query_fs1"] / bare
     row["ratio_10_over_1"] = row["query_fs10"] / row["query_fs1"]
     row["ideal_10_over_1"] = (row["enc"] + row["prefix"] + 10 * row["step"]) / bare
+    row["marginal_step"] = (row["query_fs10"] - row["query_fs1"]) / 9  # per extra Euler step
     return row
 
 
@@ -122,9 +123,7 @@ def main() -> None:
     if args.reps < 5:
         parser.error(f"--reps must be >= 5, got {args.reps}")
     torch.set_num_threads(args.threads)
-    print(
-        f"torch threads {args.threads}; median of {args.reps} interleaved rounds; times in ms"
-    )
+    print(f"torch threads {args.threads}; median of {args.reps} interleaved rounds; times in ms")
     for size in sizes:
         for b in (int(v) for v in args.batches.split(",")):
             r = measure(size, b, args.reps)
@@ -143,7 +142,9 @@ def main() -> None:
             print(
                 f"  (b) fs=10 / fs=1 with cache = {r['ratio_10_over_1']:.2f}; ideal "
                 f"{r['ideal_10_over_1']:.2f}; measured / ideal = "
-                f"{r['ratio_10_over_1'] / r['ideal_10_over_1']:.2f} (target within 10%)"
+                f"{r['ratio_10_over_1'] / r['ideal_10_over_1']:.2f} (target within 10%); "
+                f"an extra Euler step inside the query costs {r['marginal_step']:.2f} "
+                f"(the bare step: {r['step']:.2f})"
             )
 
 

@@ -342,3 +342,16 @@ def test_runs_on_torchrls_toy_vla_env():
     pol.check_env(env)
     rollout = TransformedEnv(env, actor_transforms(pol)).rollout(6, policy=make_actor(pol, 2))
     assert rollout["action"].shape == (6, 4)
+
+
+def test_runs_in_a_torchrl_collector():
+    from torchrl.collectors import Collector
+
+    pol = policy(H=10)
+    env = TransformedEnv(make_env("goal", 1), actor_transforms(pol))
+    collector = Collector(env, make_actor(pol, 4), frames_per_batch=8, total_frames=16)
+    batches = list(collector)
+    collector.shutdown()
+    assert len(batches) == 2 and batches[0]["action"].shape == (8, 4)
+    counter = torch.cat([b["counter"] for b in batches]).flatten()
+    assert counter.tolist() == [k % 4 + 1 for k in range(16)]

@@ -43,7 +43,6 @@ from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.collectors.utils import split_trajectories
 from torchrl.data import (
     LazyMemmapStorage,
-    RandomSampler,
     SliceSampler,
     TensorDictReplayBuffer,
     TensorStorage,
@@ -645,9 +644,17 @@ class TabletopDemos:
         return self.manifest["instructions"][str(int(tid))]
 
     def chunk_loader(
-        self, horizon: int, batch_size: int, *, seed: int | None = None, sampling: str = "steps"
+        self,
+        horizon: int,
+        batch_size: int,
+        *,
+        seed: int | None = None,
+        sampling: str = "steps",
+        episodes: Sequence[int] | None = None,
     ) -> ChunkLoader:
-        return ChunkLoader(self, horizon, batch_size, seed=seed, sampling=sampling)
+        return ChunkLoader(
+            self, horizon, batch_size, seed=seed, sampling=sampling, episodes=episodes
+        )
 
 
 SAMPLING_MODES = ("steps", "episodes")
@@ -656,8 +663,9 @@ SAMPLING_MODES = ("steps", "episodes")
 class ChunkLoader:
     """Samples ``batch_size`` steps with their next ``horizon`` actions.
 
-    ``sampling="steps"`` (default, as LeRobot does): every stored step is equally likely. A
-    TorchRL ``RandomSampler`` draws the steps; each chunk gathers the step's next ``horizon``
+    ``sampling="steps"`` (default, as LeRobot does): every stored step (of ``episodes``, all by
+    default) is equally likely, drawn from the loader's generator and read from the TorchRL
+    storage; each chunk gathers the step's next ``horizon``
     actions inside its episode, repeating the last action past the episode's end (as
     TorchRL's ``ActionChunkTransform`` pads) and flagging those entries in ``action_is_pad``.
 
@@ -680,6 +688,7 @@ class ChunkLoader:
         *,
         seed: int | None = None,
         sampling: str = "steps",
+        episodes: Sequence[int] | None = None,
     ):
         if not _is_int(horizon) or not _is_int(batch_size) or horizon < 1 or batch_size < 1:
             raise ValueError(
@@ -695,17 +704,25 @@ class ChunkLoader:
             self.generator.seed()
         self.storage = demos.storage
         self.instructions = {int(k): v for k, v in demos.manifest["instructions"].items()}
+        rows = demos.manifest["episodes"]
+        if episodes is not None:
+            wanted = {int(e) for e in episodes}
+            unknown = sorted(wanted - {r["episode"] for r in rows})
+            if unknown or not wanted:
+                raise ValueError(f"episodes must name stored episodes, got unknown {unknown[:5]}")
+            if sampling != "steps":
+                raise ValueError("an episode subset needs sampling='steps'")
+            rows = [r for r in rows if r["episode"] in wanted]
+        self.episodes = [r["episode"] for r in rows]
         if sampling == "steps":
             end = torch.zeros(len(demos), dtype=torch.int64)
             for row in demos.manifest["episodes"]:
                 end[row["start"] : row["start"] + row["length"]] = row["start"] + row["length"]
             self._episode_end = end
             self._actions = demos.storage[: len(demos)]["action"]
-            self.buffer = TensorDictReplayBuffer(
-                storage=demos.storage,
-                sampler=RandomSampler(),
-                batch_size=self.batch_size,
-                generator=self.generator,
+            # every step of the chosen episodes is equally likely (LeRobot's sampling)
+            self._steps = torch.cat(
+                [torch.arange(r["start"], r["start"] + r["length"]) for r in rows]
             )
         else:
             self.buffer = TensorDictReplayBuffer(
@@ -738,8 +755,9 @@ class ChunkLoader:
         return batch
 
     def _sample_steps(self) -> TensorDict:
-        batch = self.buffer.sample()
-        index = batch.pop("index")
+        pick = torch.randint(len(self._steps), (self.batch_size,), generator=self.generator)
+        index = self._steps[pick]
+        batch = self.storage[index]
         offsets = index.unsqueeze(-1) + torch.arange(self.horizon)  # [B, H]
         last = (self._episode_end[index] - 1).unsqueeze(-1)
         batch["action_is_pad"] = offsets > last
@@ -766,6 +784,35 @@ class ChunkLoader:
     def __iter__(self):
         while True:
             yield self.sample()
+
+    def state_dict(self) -> dict:
+        """The generator state: a checkpoint resumes the exact batch sequence."""
+        return {"generator": self.generator.get_state()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.generator.set_state(state["generator"])
+
+
+def split_episodes(demos: TabletopDemos, holdout: float, *, seed: int = 0):
+    """Whole episodes held out for validation: ``round(holdout * n)`` of each task's ``n``
+    episodes (at least one when ``holdout > 0``), chosen by a seeded permutation.
+    Returns ``(train_episode_ids, heldout_episode_ids)``."""
+    if not 0.0 <= holdout < 1.0:
+        raise ValueError(f"holdout must be in [0, 1), got {holdout!r}")
+    by_task: dict[int, list[int]] = {}
+    for row in demos.manifest["episodes"]:
+        by_task.setdefault(row["task_id"], []).append(row["episode"])
+    g = torch.Generator().manual_seed(int(seed))
+    train, held = [], []
+    for tid in sorted(by_task):
+        eps = by_task[tid]
+        k = 0 if holdout == 0 else max(1, round(holdout * len(eps)))
+        if k >= len(eps):
+            raise ValueError(f"task_id {tid} has {len(eps)} episodes: cannot hold out {k}")
+        order = torch.randperm(len(eps), generator=g).tolist()
+        held += [eps[i] for i in order[:k]]
+        train += [eps[i] for i in order[k:]]
+    return sorted(train), sorted(held)
 
 
 def main(argv: Sequence[str] | None = None) -> None:

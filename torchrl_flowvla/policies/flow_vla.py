@@ -248,7 +248,7 @@ class FlowVLAPolicy(VLAWrapperBase):
         config: a :class:`FlowVLAConfig` (or its dict form).
 
     Keyword Args:
-        norm_stats: the demo writer's ``norm_stats.json`` content (``{"action": {...},
+        norm_stats: the demo writer's ``norm_stats.json`` (its path or content, ``{"action": {...},
             "state": {...}}``); kept as buffers.
         device: where the parameters live.
     """
@@ -257,7 +257,7 @@ class FlowVLAPolicy(VLAWrapperBase):
         self,
         config: FlowVLAConfig | Mapping,
         *,
-        norm_stats: Mapping | None = None,
+        norm_stats: Mapping | str | Path | None = None,
         device: torch.device | str | None = None,
     ) -> None:
         config = config if isinstance(config, FlowVLAConfig) else FlowVLAConfig.from_dict(config)

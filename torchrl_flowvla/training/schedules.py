@@ -10,9 +10,15 @@ __all__ = ["warmup_cosine"]
 
 
 def warmup_cosine(
-    optimizer: torch.optim.Optimizer, warmup_steps: int, total_steps: int, *, min_lr: float = 0.0
+    optimizer: torch.optim.Optimizer,
+    warmup_steps: int,
+    total_steps: int,
+    *,
+    min_lr: float = 0.0,
+    final_ratio: float | None = None,
 ) -> torch.optim.lr_scheduler.LambdaLR:
-    """Linear warmup to each group's lr over ``warmup_steps``, then cosine decay to ``min_lr``."""
+    """Linear warmup to each group's lr over ``warmup_steps``, then cosine decay to ``min_lr``
+    (the same floor for every group), or to ``final_ratio`` times each group's own peak."""
     if total_steps < 1 or not 0 <= warmup_steps <= total_steps:
         raise ValueError(
             f"need 0 <= warmup_steps <= total_steps and total_steps >= 1, got {warmup_steps}, {total_steps}"
@@ -20,7 +26,10 @@ def warmup_cosine(
     base = [g["lr"] for g in optimizer.param_groups]
 
     def factor(group_lr):
-        floor = min_lr / group_lr if group_lr > 0 else 0.0
+        if final_ratio is not None:
+            floor = float(final_ratio)
+        else:
+            floor = min_lr / group_lr if group_lr > 0 else 0.0
 
         def f(step):
             if step < warmup_steps:

@@ -1,0 +1,553 @@
+"""One ``Trainer`` for every recipe: AdamW groups, warmup-cosine, clipping, EMA, checkpoints.
+
+The Trainer is given a TorchRL ``LossModule`` (its ``forward`` returns ``loss_*`` entries,
+summed into the objective), the model's parameter groups, a batch source and a
+:class:`TrainerConfig`. It owns the optimizer, the schedule, the EMA of the weights
+(``torch.optim.swa_utils.AveragedModel``), logging and checkpoints:
+
+- checkpoints are written atomically (temp file + rename) every ``checkpoint_every`` steps
+  and at the end, with a ``last`` pointer and the last ``keep_last`` kept. They hold the
+  model, EMA, optimizer, scheduler, step, the torch/numpy/python RNG states, the batch
+  source's state, the config and any ``extra`` (e.g. norm stats), all as tensors and plain
+  containers, loaded with ``torch.load(weights_only=True)``;
+- ``resume=True`` continues from ``last``; on CPU a run killed partway and resumed ends
+  with weights bit-identical to an uninterrupted run (tested);
+- a checkpoint from another config is refused, naming the fields that differ.
+
+DDP: under ``torchrun`` (``WORLD_SIZE > 1``) the loss is wrapped in
+``torch.nn.parallel.DistributedDataParallel``, which averages the gradients; each process
+draws its own batches (seed + rank).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import pickle
+import random
+import time
+from collections.abc import Callable, Iterable, Mapping
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+from torch import nn
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+from tqdm.auto import tqdm
+
+from torchrl_flowvla.training.schedules import warmup_cosine
+
+__all__ = [
+    "TrainerConfig",
+    "Trainer",
+    "BatchSource",
+    "CheckpointError",
+    "load_checkpoint",
+]
+
+AMP_MODES = (None, "bf16")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that is missing, corrupt, unsafe, or from another model or config."""
+
+
+class BatchSource(Protocol):
+    """What the Trainer draws batches from: ``sample()``, plus a checkpointable state."""
+
+    def sample(self): ...
+
+    def state_dict(self) -> dict: ...
+
+    def load_state_dict(self, state: dict) -> None: ...
+
+
+def _positive(name, value, *, integer=False, allow_zero=False):
+    ok_type = isinstance(value, int) if integer else isinstance(value, int | float)
+    if isinstance(value, bool) or not ok_type or not math.isfinite(float(value)):
+        raise ValueError(f"TrainerConfig.{name} must be a finite number, got {name}={value!r}")
+    if value < 0 or (value == 0 and not allow_zero):
+        bound = ">= 0" if allow_zero else "> 0"
+        raise ValueError(f"TrainerConfig.{name} must be {bound}, got {name}={value!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainerConfig:
+    """Optimization, schedule and bookkeeping. Defaults are the paper's VLA values.
+
+    ``lr`` is the peak learning rate; a group's rate is ``lr * lr_mult`` (the encoders use
+    ``backbone_lr_mult``). ``warmup_steps`` linear warmup, then cosine to ``final_lr``
+    (scaled by the same multiplier). ``ema_decay`` None disables the EMA.
+    """
+
+    steps: int
+    lr: float = 1e-4
+    final_lr: float = 1e-5
+    warmup_steps: int = 1000
+    backbone_lr_mult: float = 0.1
+    betas: tuple[float, float] = (0.9, 0.95)
+    eps: float = 1e-8
+    weight_decay: float = 1e-10
+    clip_grad: float | None = 1.0
+    ema_decay: float | None = 0.99
+    grad_accum: int = 1
+    amp: str | None = None
+    compile: bool = False
+    log_every: int = 50
+    checkpoint_every: int = 1000
+    keep_last: int = 2
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        _positive("steps", self.steps, integer=True)
+        _positive("lr", self.lr)
+        _positive("final_lr", self.final_lr, allow_zero=True)
+        _positive("warmup_steps", self.warmup_steps, integer=True, allow_zero=True)
+        if self.warmup_steps > self.steps:
+            raise ValueError(
+                f"TrainerConfig.warmup_steps ({self.warmup_steps}) is longer than training "
+                f"(steps={self.steps})"
+            )
+        _positive("backbone_lr_mult", self.backbone_lr_mult)
+        _positive("eps", self.eps)
+        _positive("weight_decay", self.weight_decay, allow_zero=True)
+        if self.clip_grad is not None:
+            _positive("clip_grad", self.clip_grad)
+        if self.ema_decay is not None and not (
+            isinstance(self.ema_decay, int | float) and 0.0 < self.ema_decay < 1.0
+        ):
+            raise ValueError(f"TrainerConfig.ema_decay must be in (0, 1), got {self.ema_decay!r}")
+        if len(self.betas) != 2 or not all(0.0 <= b < 1.0 for b in self.betas):
+            raise ValueError(
+                f"TrainerConfig.betas must be two values in [0, 1), got {self.betas!r}"
+            )
+        object.__setattr__(self, "betas", tuple(float(b) for b in self.betas))
+        for name in ("grad_accum", "log_every", "checkpoint_every", "keep_last"):
+            _positive(name, getattr(self, name), integer=True)
+        if self.amp not in AMP_MODES:
+            raise ValueError(f"TrainerConfig.amp must be one of {AMP_MODES}, got {self.amp!r}")
+
+    def to_dict(self) -> dict:
+        out = dataclasses.asdict(self)
+        out["betas"] = list(out["betas"])
+        return out
+
+    @classmethod
+    def from_dict(cls, data: Mapping) -> TrainerConfig:
+        data = dict(data)
+        unknown = sorted(set(data) - {f.name for f in dataclasses.fields(cls)})
+        if unknown:
+            raise ValueError(f"TrainerConfig got unknown fields {unknown}")
+        if "betas" in data:
+            data["betas"] = tuple(data["betas"])
+        return cls(**data)
+
+
+# -------------------------------------------------------------------------- RNG states
+def _rng_state() -> dict:
+    np_state = np.random.get_state()
+    py_state = random.getstate()
+    return {
+        "torch": torch.get_rng_state(),
+        "numpy": [np_state[0], torch.from_numpy(np_state[1].astype(np.int64)), *np_state[2:]],
+        "python": [py_state[0], list(py_state[1]), py_state[2]],
+    }
+
+
+def _set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    kind, keys, *rest = state["numpy"]
+    np.random.set_state((kind, keys.numpy().astype(np.uint32), *rest))
+    version, internal, gauss = state["python"]
+    random.setstate((version, tuple(internal), gauss))
+
+
+# -------------------------------------------------------------------------- checkpoints
+def load_checkpoint(path: str | Path) -> dict:
+    """Loads a Trainer checkpoint with ``torch.load(weights_only=True)``: never unpickles code.
+    A checkpoint holding a pickled callable (or anything but tensors and plain containers),
+    or a corrupt file, raises :class:`CheckpointError`."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"no checkpoint at {path}")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as err:
+        if "global" not in str(err).lower():  # "unsupported GLOBAL": a pickled callable
+            raise CheckpointError(f"{path} is not a readable checkpoint ({err})") from None
+        raise CheckpointError(
+            f"{path} holds objects other than tensors and plain containers (e.g. a pickled "
+            "callable); refusing to unpickle code: "
+            + next((ln for ln in str(err).splitlines() if "GLOBAL" in ln.upper()), "")
+        ) from None
+    except Exception as err:  # noqa: BLE001 - truncated, zeroed, not a zip file, ...
+        raise CheckpointError(f"{path} is not a readable checkpoint ({err})") from None
+    need = {"step", "model", "optimizer", "scheduler", "rng", "config"}
+    if not isinstance(ckpt, dict) or need - set(ckpt):
+        missing = sorted(need - set(ckpt)) if isinstance(ckpt, dict) else sorted(need)
+        raise CheckpointError(f"{path} is not a Trainer checkpoint: it lacks {missing}")
+    return ckpt
+
+
+def _diff(a: Any, b: Any, prefix: str = "") -> list[str]:
+    if isinstance(a, Mapping) and isinstance(b, Mapping):
+        out = []
+        for key in sorted(set(a) | set(b), key=str):
+            out += _diff(a.get(key, "<absent>"), b.get(key, "<absent>"), f"{prefix}{key}.")
+        return out
+    if isinstance(a, list | tuple) and isinstance(b, list | tuple):
+        a, b = list(a), list(b)
+    return [] if a == b else [f"{prefix[:-1]}: checkpoint {a!r} != now {b!r}"]
+
+
+class _Prefetcher:
+    """Draws batches in a background thread, one ahead; each comes with the source's state
+    after it was drawn, so a checkpoint resumes exactly after the last consumed batch."""
+
+    def __init__(self, source, enabled: bool) -> None:
+        import queue
+        import threading
+
+        self.source, self.enabled = source, enabled
+        self._queue: queue.Queue = queue.Queue(maxsize=2)
+        self._stop = threading.Event()
+        self._thread = None
+        if enabled:
+            self._thread = threading.Thread(target=self._run, daemon=True)
+            self._thread.start()
+
+    def _draw(self):
+        batch = self.source.sample()
+        state = self.source.state_dict() if hasattr(self.source, "state_dict") else {}
+        return batch, state
+
+    def _run(self) -> None:
+        import queue
+
+        while not self._stop.is_set():
+            try:
+                item = self._draw()
+            except BaseException as err:  # noqa: BLE001 - re-raised in the consumer
+                item = err
+            while not self._stop.is_set():
+                try:
+                    self._queue.put(item, timeout=0.1)
+                    break
+                except queue.Full:
+                    continue
+            if isinstance(item, BaseException):
+                return
+
+    def next(self):
+        if not self.enabled:
+            return self._draw()
+        item = self._queue.get()
+        if isinstance(item, BaseException):
+            raise item
+        return item
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+
+
+class Trainer:
+    """Trains ``loss_module`` on batches from ``source``.
+
+    Args:
+        loss_module: a TorchRL ``LossModule``; every ``loss_*`` entry of its output is summed.
+        param_groups: ``[{"params": [...], "lr_mult": 0.1, "name": "encoders"}, ...]`` or a
+            plain iterable of parameters (one group, ``lr_mult`` 1).
+        source: a :class:`BatchSource` (``sample()``, ``state_dict()``, ``load_state_dict()``).
+        config: a :class:`TrainerConfig`.
+
+    Keyword Args:
+        model: the module whose weights the EMA averages and the checkpoints save
+            (default: ``loss_module``).
+        out_dir: where ``checkpoints/`` go; None: no checkpoints.
+        logger: a TorchRL logger (``log_scalar``) or None.
+        extra: plain data saved in every checkpoint and checked on resume (e.g. the model
+            config and norm stats).
+        device: where batches are moved.
+        prefetch: draw the next batch in a background thread.
+        progress: show a tqdm bar (loss, lr, steps/s).
+        on_step: optional ``callback(step, metrics)`` after each optimizer step.
+    """
+
+    def __init__(
+        self,
+        loss_module: nn.Module,
+        param_groups: Iterable,
+        source: BatchSource,
+        config: TrainerConfig,
+        *,
+        model: nn.Module | None = None,
+        out_dir: str | os.PathLike | None = None,
+        logger=None,
+        extra: Mapping | None = None,
+        device: torch.device | str = "cpu",
+        prefetch: bool = True,
+        progress: bool = True,
+        on_step: Callable[[int, dict], None] | None = None,
+    ) -> None:
+        if not isinstance(config, TrainerConfig):
+            raise TypeError(f"config must be a TrainerConfig, got {type(config).__name__}")
+        self.config = config
+        self.loss_module = loss_module
+        self.model = loss_module if model is None else model
+        self.source = source
+        self.device = torch.device(device)
+        self.out_dir = None if out_dir is None else Path(out_dir)
+        self.logger = logger
+        self.extra = dict(extra or {})
+        self.prefetch = prefetch
+        self.progress = progress
+        self.on_step = on_step
+        self.step = 0
+        self.history: list[dict] = []
+        groups = self._groups(param_groups)
+        self.optimizer = torch.optim.AdamW(
+            groups, betas=config.betas, eps=config.eps, weight_decay=config.weight_decay
+        )
+        self.scheduler = warmup_cosine(
+            self.optimizer,
+            config.warmup_steps,
+            config.steps,
+            final_ratio=config.final_lr / config.lr,  # each group ends at final_lr * lr_mult
+        )
+        self.ema = (
+            AveragedModel(
+                self.model, multi_avg_fn=get_ema_multi_avg_fn(config.ema_decay), use_buffers=True
+            )
+            if config.ema_decay is not None
+            else None
+        )
+        self.world_size = int(os.environ.get("WORLD_SIZE", "1"))
+        self._forward = loss_module
+        if self.world_size > 1:
+            if not torch.distributed.is_initialized():
+                raise RuntimeError(
+                    "WORLD_SIZE > 1 but torch.distributed is not initialized: launch with "
+                    "torchrun and call torch.distributed.init_process_group first"
+                )
+            self._forward = torch.nn.parallel.DistributedDataParallel(_LossAdapter(loss_module))
+        if config.compile:
+            self._forward = torch.compile(self._forward)
+
+    def _groups(self, param_groups) -> list[dict]:
+        param_groups = list(param_groups)
+        if param_groups and isinstance(param_groups[0], torch.Tensor):
+            param_groups = [{"params": param_groups, "lr_mult": 1.0, "name": "all"}]
+        groups, seen = [], set()
+        for i, group in enumerate(param_groups):
+            params = [p for p in group["params"] if p.requires_grad and id(p) not in seen]
+            seen |= {id(p) for p in params}
+            mult = float(group.get("lr_mult", 1.0))
+            if not mult > 0:
+                raise ValueError(f"param group {group.get('name', i)!r}: lr_mult must be > 0")
+            if params:
+                groups.append(
+                    {
+                        "params": params,
+                        "lr": self.config.lr * mult,
+                        "name": group.get("name", str(i)),
+                    }
+                )
+        if not groups:
+            raise ValueError("the Trainer got no trainable parameters")
+        return groups
+
+    # -- checkpoints ------------------------------------------------------------------------
+    def _identity(self) -> dict:
+        return {"trainer": self.config.to_dict(), **self.extra}
+
+    def checkpoint_dir(self) -> Path:
+        if self.out_dir is None:
+            raise CheckpointError("this Trainer has no out_dir, so it writes no checkpoints")
+        return self.out_dir / "checkpoints"
+
+    def save_checkpoint(self, source_state: dict | None = None) -> Path:
+        """Writes ``ckpt-<step>.pt`` atomically, points ``last`` at it, keeps the last k."""
+        directory = self.checkpoint_dir()
+        directory.mkdir(parents=True, exist_ok=True)
+        state = {
+            "step": self.step,
+            "model": self.model.state_dict(),
+            "ema": None if self.ema is None else self.ema.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "rng": {**_rng_state(), "loss": self._loss_generator_state()},
+            "source": source_state if source_state is not None else self._source_state(),
+            "config": self._identity(),
+            "history": self.history,
+        }
+        path = directory / f"ckpt-{self.step:08d}.pt"
+        tmp = path.with_name(f".{path.name}.tmp")
+        torch.save(state, tmp)
+        os.replace(tmp, path)
+        pointer = directory / "last"
+        tmp_pointer = directory / ".last.tmp"
+        tmp_pointer.write_text(path.name)
+        os.replace(tmp_pointer, pointer)
+        for old in sorted(directory.glob("ckpt-*.pt"))[: -self.config.keep_last]:
+            old.unlink()
+        return path
+
+    def _loss_generator(self) -> torch.Generator | None:
+        gen = getattr(self.loss_module, "generator", None)
+        return gen if isinstance(gen, torch.Generator) else None
+
+    def _loss_generator_state(self):
+        gen = self._loss_generator()
+        return None if gen is None else gen.get_state()
+
+    def _source_state(self) -> dict:
+        return self.source.state_dict() if hasattr(self.source, "state_dict") else {}
+
+    def last_checkpoint(self) -> Path:
+        pointer = self.checkpoint_dir() / "last"
+        if not pointer.is_file():
+            raise CheckpointError(
+                f"resume=true but {self.checkpoint_dir()} holds no checkpoint (no 'last' pointer)"
+            )
+        return self.checkpoint_dir() / pointer.read_text().strip()
+
+    def resume(self, path: str | Path | None = None) -> int:
+        """Restores everything from ``path`` (default: ``last``); returns the step."""
+        ckpt = load_checkpoint(self.last_checkpoint() if path is None else path)
+        differences = _diff(ckpt["config"], self._identity())
+        if differences:
+            raise CheckpointError(
+                "the checkpoint is from another model or config: " + "; ".join(differences)
+            )
+        try:
+            self.model.load_state_dict(ckpt["model"])
+            if self.ema is not None:
+                self.ema.load_state_dict(ckpt["ema"])
+        except (RuntimeError, KeyError, TypeError) as err:
+            raise CheckpointError(
+                f"the checkpoint's weights do not fit this model: {err}"
+            ) from None
+        self.optimizer.load_state_dict(ckpt["optimizer"])
+        self.scheduler.load_state_dict(ckpt["scheduler"])
+        _set_rng_state(ckpt["rng"])
+        if self._loss_generator() is not None and ckpt["rng"].get("loss") is not None:
+            self._loss_generator().set_state(ckpt["rng"]["loss"])
+        if hasattr(self.source, "load_state_dict") and ckpt.get("source") is not None:
+            self.source.load_state_dict(ckpt["source"])
+        self.step = int(ckpt["step"])
+        self.history = list(ckpt.get("history", []))
+        return self.step
+
+    # -- training ---------------------------------------------------------------------------
+    def _loss(self, batch) -> tuple[torch.Tensor, dict]:
+        out = self._forward(batch)
+        if isinstance(out, tuple):  # the DDP adapter returns (loss, metrics)
+            return out
+        return _sum_losses(out)
+
+    def fit(self, *, stop_after: int | None = None) -> list[dict]:
+        """Trains until ``config.steps`` (or ``stop_after`` more steps, for tests)."""
+        cfg = self.config
+        if self.step == 0:
+            torch.manual_seed(cfg.seed + int(os.environ.get("RANK", "0")))
+        prefetcher = _Prefetcher(self.source, self.prefetch)
+        bar = tqdm(
+            total=cfg.steps, initial=self.step, desc="train", unit="step", disable=not self.progress
+        )
+        source_state = self._source_state()
+        start, start_step, budget = time.perf_counter(), self.step, stop_after
+        autocast = (
+            torch.autocast(self.device.type, dtype=torch.bfloat16) if cfg.amp == "bf16" else _null()
+        )
+        try:
+            while self.step < cfg.steps and (budget is None or budget > 0):
+                self.loss_module.train()
+                self.optimizer.zero_grad(set_to_none=True)
+                metrics: dict = {}
+                for _ in range(cfg.grad_accum):
+                    batch, source_state = prefetcher.next()
+                    batch = batch.to(self.device)
+                    with autocast:
+                        loss, metrics = self._loss(batch)
+                    (loss / cfg.grad_accum).backward()
+                params = [p for g in self.optimizer.param_groups for p in g["params"]]
+                if cfg.clip_grad is not None:
+                    norm = torch.nn.utils.clip_grad_norm_(params, cfg.clip_grad)
+                    metrics["grad_norm"] = float(norm)
+                if not math.isfinite(float(loss.detach())):
+                    raise FloatingPointError(
+                        f"non-finite loss {float(loss.detach())} at step {self.step}"
+                    )
+                self.optimizer.step()
+                self.scheduler.step()
+                if self.ema is not None:
+                    self.ema.update_parameters(self.model)
+                self.step += 1
+                if budget is not None:
+                    budget -= 1
+                metrics["loss"] = float(loss.detach())
+                metrics["lr"] = self.optimizer.param_groups[0]["lr"]
+                if self.step % cfg.log_every == 0 or self.step == cfg.steps:
+                    rate = (self.step - start_step) / max(time.perf_counter() - start, 1e-9)
+                    row = {"step": self.step, **metrics, "steps_per_s": rate}
+                    self.history.append(row)
+                    bar.set_postfix(
+                        loss=f"{row['loss']:.4f}", lr=f"{row['lr']:.2e}", sps=f"{rate:.1f}"
+                    )
+                    if self.logger is not None:
+                        for name, value in row.items():
+                            if name != "step":
+                                self.logger.log_scalar(f"train/{name}", value, step=self.step)
+                if self.on_step is not None:
+                    self.on_step(self.step, metrics)
+                bar.update(1)
+                if (
+                    self.out_dir is not None
+                    and self._is_main
+                    and (self.step % cfg.checkpoint_every == 0 or self.step == cfg.steps)
+                ):
+                    self.save_checkpoint(source_state)
+        finally:
+            bar.close()
+            prefetcher.close()
+        return self.history
+
+    @property
+    def _is_main(self) -> bool:
+        return int(os.environ.get("RANK", "0")) == 0
+
+    def inference_model(self) -> nn.Module:
+        """The weights to evaluate and ship: the EMA's averaged model, or the model itself."""
+        return self.model if self.ema is None else self.ema.module
+
+
+class _LossAdapter(nn.Module):
+    """Returns ``(summed loss, metrics)`` so DDP sees a tensor output."""
+
+    def __init__(self, loss_module: nn.Module) -> None:
+        super().__init__()
+        self.loss_module = loss_module
+
+    def forward(self, batch):
+        return _sum_losses(self.loss_module(batch))
+
+
+def _sum_losses(out) -> tuple[torch.Tensor, dict]:
+    names = [k for k in out.keys() if isinstance(k, str) and k.startswith("loss")]
+    if not names:
+        raise ValueError(f"the loss module returned no 'loss_*' entry: {list(out.keys())}")
+    loss = sum(out.get(k) for k in names)
+    metrics = {k: float(out.get(k).detach()) for k in out.keys() if isinstance(k, str)}
+    return loss, metrics
+
+
+class _null:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *args):
+        return False
