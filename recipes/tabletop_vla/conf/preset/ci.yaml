@@ -1,0 +1,25 @@
+# @package _global_
+# Proves the pipeline in well under 2 minutes: 2 goal tasks x 4 demos, a tiny policy.
+data:
+  path: ${out_dir}/data
+  suites: [goal]
+  tasks: [6, 8]
+  n_per_task: 4
+  holdout: 0.25
+policy:
+  H: 4
+  encoder_width: 4
+  tokens_per_camera: 4
+  d_model: 16
+  depth: 1
+  heads: 2
+  mlp_dim: 32
+train:
+  steps: 30
+  batch_size: 8
+  warmup_steps: 5
+  log_every: 5
+  checkpoint_every: 10
+eval:
+  t_points: 5
+  heldout_samples: 32

@@ -1,0 +1,328 @@
+"""Train a one-step-capable FlowVLAPolicy on the tabletop demos (the paper's VLA recipe).
+
+  1. the demo dataset (written first by the expert writer if it is missing);
+  2. whole episodes held out per task; word vocabulary and norm stats from the data;
+  3. a FlowVLAPolicy trained with the Trainer under any time schedule (EMA, warmup-cosine,
+     clipping, checkpoints; a killed run resumes from its last checkpoint);
+  4. the held-out fixed-time v-MSE profile of the EMA weights, summed over the supervised
+     dims, in the paper's coordinate (t = 0 noise) with OpenPI's tau = 1 - t on a second axis.
+
+Every run is cached under ``out_dir/runs/<config hash>/`` with its checkpoints and its
+inference weights (``policy.pt``, the EMA), so a study that is killed resumes where it
+stopped. Closed-loop success is measured by the evaluator, not here.
+
+    python recipes/tabletop_vla/train.py preset=ci|cpu|paper schedule=uniform out_dir=...
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from pathlib import Path
+
+import hydra
+import matplotlib.pyplot as plt
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+import torchrl_flowvla  # noqa: F401  (sets MUJOCO_GL before torchrl imports mujoco)
+from torchrl_flowvla.components import make_time_sampler, velocity_profile
+from torchrl_flowvla.components.encoders import WordTokenizer
+from torchrl_flowvla.data.tabletop_demos import (
+    DatasetError,
+    TabletopDemos,
+    split_episodes,
+    write_demos,
+)
+from torchrl_flowvla.envs import get_task
+from torchrl_flowvla.evaluation.reports import (
+    atomic_write_text,
+    result_row,
+    save_figure,
+    write_json,
+)
+from torchrl_flowvla.policies import FlowVLAConfig, FlowVLAPolicy
+from torchrl_flowvla.training.logging import make_logger
+from torchrl_flowvla.training.trainer import Trainer, TrainerConfig
+
+TRAINER_FIELDS = (
+    "steps",
+    "lr",
+    "final_lr",
+    "warmup_steps",
+    "backbone_lr_mult",
+    "weight_decay",
+    "clip_grad",
+    "ema_decay",
+    "grad_accum",
+    "amp",
+    "compile",
+    "log_every",
+    "checkpoint_every",
+    "keep_last",
+    "seed",
+)
+
+
+def trainer_config(cfg: DictConfig) -> TrainerConfig:
+    return TrainerConfig(**{k: cfg.train[k] for k in TRAINER_FIELDS})
+
+
+def policy_config(cfg: DictConfig, *, image_size: int, action_dim: int, state_dim: int, vocab):
+    fields = OmegaConf.to_container(cfg.policy, resolve=True)
+    return FlowVLAConfig(
+        **fields,
+        schedule=make_time_sampler(cfg.schedule).spec,
+        image_size=image_size,
+        action_dim=action_dim,
+        state_dim=state_dim,
+        vocab=tuple(vocab),
+    )
+
+
+def validate(cfg: DictConfig) -> None:
+    """Fails before any work on a bad config value, naming it (importable for tests)."""
+    make_time_sampler(cfg.schedule)
+    trainer_config(cfg)
+    policy_config(cfg, image_size=64, action_dim=4, state_dim=8, vocab=("put",))
+    for suite in cfg.data.suites:
+        for task in cfg.data.tasks:
+            get_task(suite, int(task))
+    if int(cfg.train.batch_size) < 1:
+        raise ValueError(f"train.batch_size must be >= 1, got {cfg.train.batch_size!r}")
+    if int(cfg.eval.t_points) < 2 or int(cfg.eval.heldout_samples) < 1:
+        raise ValueError("eval.t_points must be >= 2 and eval.heldout_samples >= 1")
+    if not 0.0 < float(cfg.data.holdout) < 1.0:
+        raise ValueError(f"data.holdout must be in (0, 1), got {cfg.data.holdout!r}")
+    if str(cfg.device).startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"device={cfg.device!r} but CUDA is not available")
+
+
+def open_demos(cfg: DictConfig) -> TabletopDemos:
+    """The dataset, written first with the expert writer when it is missing."""
+    path = Path(cfg.data.path)
+    if not (path / "manifest.json").exists():
+        if not cfg.data.write_if_missing:
+            raise DatasetError(
+                f"no dataset at {path}; write it with: python -m "
+                f"torchrl_flowvla.data.tabletop_demos --out {path} --n {cfg.data.n_per_task}"
+            )
+        write_demos(
+            path,
+            suites=list(cfg.data.suites),
+            tasks=[int(t) for t in cfg.data.tasks],
+            n_per_task=int(cfg.data.n_per_task),
+        )
+    return TabletopDemos(path)
+
+
+def check_dataset(demos: TabletopDemos, cfg: DictConfig) -> None:
+    """The dataset must hold the asked suites/tasks; its widths come into the policy config."""
+    data_cfg = demos.manifest["config"]
+    for name in ("image_size", "action_dim"):
+        if int(data_cfg[name]) != int(cfg.data[name]):
+            raise DatasetError(
+                f"{demos.path} has {name}={data_cfg[name]}, the config asks for "
+                f"data.{name}={cfg.data[name]}"
+            )
+    have = {(e["suite"], e["task"]) for e in demos.manifest["episodes"]}
+    want = {(s, int(t)) for s in cfg.data.suites for t in cfg.data.tasks}
+    missing = sorted(want - have)
+    if missing:
+        raise DatasetError(f"{demos.path} holds no episodes of {missing[:5]} (data.suites/tasks)")
+
+
+def run_key(cfg: DictConfig, dataset: dict) -> str:
+    """Config hash of everything that changes the trained weights."""
+    keep = {k: OmegaConf.to_container(cfg[k], resolve=True) for k in ("policy", "train", "data")}
+    keep["schedule"] = make_time_sampler(cfg.schedule).spec
+    keep["data"].pop("path")
+    keep["data"].pop("write_if_missing")
+    keep["data"].pop("image_size")
+    keep["data"].pop("action_dim")
+    keep["train"].pop("stop_after")
+    keep["dataset"] = dataset
+    return hashlib.sha256(json.dumps(keep, sort_keys=True).encode()).hexdigest()[:12]
+
+
+def param_groups(policy: FlowVLAPolicy, mult: float) -> list[dict]:
+    """The condition encoders at the backbone multiplier, the action head at 1."""
+    return [
+        {"params": list(policy.encoder.parameters()), "lr_mult": mult, "name": "encoders"},
+        {"params": list(policy.head.parameters()), "lr_mult": 1.0, "name": "head"},
+    ]
+
+
+def heldout_batch(demos, cfg, policy, episodes) -> object:
+    loader = demos.chunk_loader(
+        policy.config.H,
+        int(cfg.eval.heldout_samples),
+        seed=int(cfg.train.seed) + 99,
+        episodes=episodes,
+    )
+    return loader.sample()
+
+
+def write_figures(run_dir: Path, history: list[dict], profile: dict, schedule: str) -> None:
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    ax.plot([h["step"] for h in history], [h["loss"] for h in history])
+    ax.set_xlabel("step")
+    ax.set_ylabel("training v-MSE (loss_flow)")
+    ax.set_yscale("log")
+    ax.set_title(f"training curve, {schedule}")
+    fig.tight_layout()
+    save_figure(fig, run_dir / "figure_training.png", dpi=120)
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(5, 3.4))
+    t = profile["t"].tolist()
+    v, sem = profile["v_mse"].tolist(), profile["sem"].tolist()
+    ax.errorbar(t, v, yerr=sem, marker="o", ms=3, capsize=2)
+    ax.set_xlabel("t (paper: 0 = noise, 1 = data)")
+    ax.set_ylabel("held-out v-MSE (sum over dims)")
+    top = ax.secondary_xaxis("top", functions=(lambda x: 1 - x, lambda x: 1 - x))
+    top.set_xlabel("tau = 1 - t (OpenPI)")
+    ax.set_title(schedule, fontsize=9)
+    fig.tight_layout()
+    save_figure(fig, run_dir / "figure_profile.png", dpi=120)
+    plt.close(fig)
+
+
+@hydra.main(config_path="conf", config_name="config", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    from hydra.core.hydra_config import HydraConfig
+
+    preset = HydraConfig.get().runtime.choices.get("preset", "?")
+    validate(cfg)
+    start = time.time()
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    device = torch.device(cfg.device)
+    out_dir = Path(cfg.out_dir)
+
+    # 1-2. data, held-out episodes, vocabulary and norm stats
+    demos = open_demos(cfg)
+    check_dataset(demos, cfg)
+    data_cfg = demos.manifest["config"]
+    train_eps, held_eps = split_episodes(
+        demos, float(cfg.data.holdout), seed=int(cfg.data.split_seed)
+    )
+    instructions = sorted(set(demos.manifest["instructions"].values()))
+    policy_cfg = policy_config(
+        cfg,
+        image_size=data_cfg["image_size"],
+        action_dim=data_cfg["action_dim"],
+        state_dim=data_cfg["state_dim"],
+        vocab=WordTokenizer.build_vocab(instructions),
+    )
+    key = run_key(cfg, {"committed_steps": len(demos), **data_cfg})
+    run_dir = out_dir / "runs" / key
+    torch.manual_seed(int(cfg.train.seed))
+    policy = FlowVLAPolicy(policy_cfg, norm_stats=demos.norm_stats, device=device)
+    print(
+        f"[tabletop_vla] run {key}: {policy.num_parameters() / 1e6:.2f}M parameters, "
+        f"{len(train_eps)} train / {len(held_eps)} held-out episodes -> {run_dir}"
+    )
+
+    # 3. training (cached and resumable by config hash)
+    loss = policy.loss_module()
+    source = demos.chunk_loader(
+        policy_cfg.H, int(cfg.train.batch_size), seed=int(cfg.train.seed), episodes=train_eps
+    )
+    trainer = Trainer(
+        loss,
+        param_groups(policy, float(cfg.train.backbone_lr_mult)),
+        source,
+        trainer_config(cfg),
+        model=policy,
+        out_dir=run_dir,
+        logger=make_logger(cfg.logger, "tabletop_vla", run_dir / "logs"),
+        extra={"policy": policy_cfg.to_dict(), "run": key},
+        device=device,
+        prefetch=bool(cfg.train.prefetch),
+    )
+    if cfg.resume and (run_dir / "checkpoints" / "last").exists():
+        print(f"[tabletop_vla] resuming from step {trainer.resume()}")
+    trainer.fit(stop_after=cfg.train.stop_after)
+    if trainer.step < trainer.config.steps:
+        print(f"[tabletop_vla] stopped at step {trainer.step}; rerun to resume")
+        return
+    ema_policy = trainer.inference_model()
+    ema_policy.save(run_dir / "policy.pt")
+
+    # 4. held-out fixed-time v-MSE profile of the inference (EMA) weights
+    t_grid = torch.linspace(0, 1, int(cfg.eval.t_points))
+    held = heldout_batch(demos, cfg, ema_policy, held_eps).to(device)
+    profile = velocity_profile(
+        ema_policy.loss_module(),
+        held,
+        t_grid,
+        batch_size=128,
+        generator=torch.Generator().manual_seed(7),
+    )
+    schedule = policy_cfg.schedule
+    rows = [
+        result_row(
+            "tabletop_vla",
+            "heldout_v_mse",
+            float(v),
+            t=float(t),
+            sem=float(s),
+            schedule=schedule,
+            seed=int(cfg.train.seed),
+            H=policy_cfg.H,
+            fs=None,
+            r=None,
+        )
+        for t, v, s in zip(profile["t"], profile["v_mse"], profile["sem"], strict=True)
+    ]
+    history = trainer.history
+    results = {
+        "recipe": "tabletop_vla",
+        "preset": preset,
+        "run": key,
+        "schedule": schedule,
+        "params": policy.num_parameters(),
+        "steps": trainer.step,
+        "train_episodes": len(train_eps),
+        "heldout_episodes": len(held_eps),
+        "wall_seconds": round(time.time() - start, 1),
+        "history": history,
+        "rows": rows,
+    }
+    write_json(run_dir / "results.json", results)
+    write_json(out_dir / "results.json", results)
+    write_figures(run_dir, history, profile, schedule)
+    v = profile["v_mse"]
+    lines = [
+        f"# tabletop_vla: {schedule}, preset `{preset}`",
+        "",
+        f"Run `{key}`: {policy.num_parameters() / 1e6:.2f}M parameters, {trainer.step} steps of "
+        f"batch {cfg.train.batch_size}, {len(train_eps)} training / {len(held_eps)} held-out "
+        f"episodes, wall time {results['wall_seconds']:.0f} s.",
+        "",
+        "Our own encoders (per-camera CNNs, a word-level instruction encoder): the paper's "
+        "SigLIP/Gemma backbone cannot be downloaded here.",
+        "",
+        "| t (paper) | tau = 1 - t (OpenPI) | held-out v-MSE | sem |",
+        "|---|---|---|---|",
+    ]
+    lines += [
+        f"| {t:.2f} | {1 - t:.2f} | {m:.4f} | {s:.4f} |"
+        for t, m, s in zip(profile["t"].tolist(), v.tolist(), profile["sem"].tolist(), strict=True)
+    ]
+    lowest = int(torch.argmin(v))
+    lines += [
+        "",
+        f"Profile minimum at t = {float(profile['t'][lowest]):.2f}; v-MSE(0) / min = "
+        f"{float(v[0] / v[lowest]):.2f} (the one-step readiness number).",
+        "",
+        f"Final training loss {history[-1]['loss']:.4f} (step {history[-1]['step']}).",
+        "",
+    ]
+    atomic_write_text(run_dir / "summary.md", "\n".join(lines))
+    atomic_write_text(out_dir / "summary.md", "\n".join(lines))
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,168 @@
+"""The tabletop VLA training recipe: ci preset end to end, interruption and resume, the
+held-out profile, and config/dataset errors raised before any work."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+ROOT = Path(__file__).resolve().parents[1]
+RECIPE = ROOT / "recipes" / "tabletop_vla" / "train.py"
+
+from torchrl_flowvla.data.tabletop_demos import DatasetError  # noqa: E402
+from torchrl_flowvla.policies import FlowVLAPolicy  # noqa: E402
+from torchrl_flowvla.training.trainer import CheckpointError  # noqa: E402
+
+
+def _load_recipe():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("tabletop_vla_train", RECIPE)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+recipe = _load_recipe()
+
+
+def run(*overrides, timeout=600):
+    return subprocess.run(
+        [sys.executable, str(RECIPE), *overrides],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+def config(*overrides):
+    with initialize_config_dir(str(RECIPE.parent / "conf"), version_base="1.3"):
+        return compose("config", overrides=["preset=ci", "out_dir=/tmp/x", *overrides])
+
+
+@pytest.fixture(scope="module")
+def ci_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tvla_ci")
+    first = run("preset=ci", f"out_dir={out}", "train.stop_after=15")  # an interruption
+    assert first.returncode == 0, first.stderr[-3000:]
+    assert "stopped at step 15" in first.stdout
+    second = run("preset=ci", f"out_dir={out}")  # resumes from the step-10 checkpoint
+    assert second.returncode == 0, second.stderr[-3000:]
+    assert "resuming from step 10" in second.stdout
+    return out
+
+
+def test_ci_preset_writes_results_profile_and_weights(ci_run):
+    (run_dir,) = (ci_run / "runs").iterdir()
+    for name in ("results.json", "summary.md", "figure_profile.png", "figure_training.png"):
+        assert (run_dir / name).stat().st_size > 0, name
+    results = json.loads((run_dir / "results.json").read_text())
+    assert results["steps"] == 30 and results["schedule"] == "shift(4.0, uniform)"
+    rows = results["rows"]
+    assert [r["t"] for r in rows] == pytest.approx([0, 0.25, 0.5, 0.75, 1.0])
+    assert all(r["metric"] == "heldout_v_mse" and r["H"] == 4 and r["value"] > 0 for r in rows)
+    assert results["history"][-1]["step"] == 30
+    policy = FlowVLAPolicy.from_checkpoint(run_dir / "policy.pt")
+    assert policy.config.H == 4 and policy.config.vocab
+    assert "tau = 1 - t" in (run_dir / "summary.md").read_text()
+
+
+def test_rerun_of_a_finished_run_trains_nothing(ci_run):
+    again = run("preset=ci", f"out_dir={ci_run}")
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert "resuming from step 30" in again.stdout
+
+
+def test_corrupt_checkpoint_is_refused_on_resume(ci_run, tmp_path):
+    import shutil
+
+    out = tmp_path / "corrupt"
+    shutil.copytree(ci_run, out)
+    (run_dir,) = (out / "runs").iterdir()
+    last = run_dir / "checkpoints" / (run_dir / "checkpoints" / "last").read_text()
+    last.write_bytes(b"garbage")
+    proc = run("preset=ci", f"out_dir={out}")
+    assert proc.returncode != 0 and "not a readable checkpoint" in proc.stderr
+
+
+@pytest.mark.parametrize(
+    "override, error, needle",
+    [
+        ("schedule=cosine", ValueError, "unknown time schedule 'cosine'"),
+        ("train.lr=0", ValueError, "lr must be > 0"),
+        ("train.lr=-1", ValueError, "lr must be > 0"),
+        ("train.warmup_steps=500", ValueError, "warmup_steps \\(500\\) is longer"),
+        ("train.ema_decay=1.5", ValueError, "ema_decay must be in \\(0, 1\\)"),
+        ("policy.drop=[smell]", ValueError, "unknown components \\['smell'\\]"),
+        ("data.tasks=[12]", ValueError, "task must be an int in \\[0, 10\\)"),
+    ],
+)
+def test_bad_config_fails_before_any_work(override, error, needle):
+    with pytest.raises(error, match=needle):
+        recipe.validate(config(override))
+
+
+def test_dataset_of_another_image_size_is_refused(ci_run):
+    from torchrl_flowvla.data.tabletop_demos import TabletopDemos
+
+    demos = TabletopDemos(ci_run / "data")
+    with pytest.raises(
+        DatasetError, match="image_size=64, the config asks for data.image_size=128"
+    ):
+        recipe.check_dataset(demos, config("data.image_size=128"))
+    with pytest.raises(DatasetError, match="action_dim=4, the config asks for data.action_dim=7"):
+        recipe.check_dataset(demos, config("data.action_dim=7"))
+
+
+def test_resume_without_checkpoint_is_a_clear_error(tmp_path):
+    from torchrl_flowvla.training.trainer import Trainer, TrainerConfig
+
+    trainer = Trainer(
+        torch.nn.Linear(1, 1),
+        torch.nn.Linear(1, 1).parameters(),
+        None,
+        TrainerConfig(steps=2, warmup_steps=1),
+        out_dir=tmp_path,
+        progress=False,
+    )
+    with pytest.raises(CheckpointError, match="resume=true but .* holds no checkpoint"):
+        trainer.resume()
+
+
+@pytest.mark.slow
+def test_kill_9_and_resume_is_bit_identical(tmp_path):
+    # a longer ci run killed with SIGKILL after its first checkpoint, then resumed
+    common = ["preset=ci", "train.steps=400", "train.checkpoint_every=50", "logger=none"]
+    full = run(*common, f"out_dir={tmp_path / 'full'}", timeout=900)
+    assert full.returncode == 0, full.stderr[-2000:]
+    out = tmp_path / "killed"
+    proc = subprocess.Popen(
+        [sys.executable, str(RECIPE), *common, f"out_dir={out}"],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    deadline = time.time() + 600
+    while time.time() < deadline and not list(out.glob("runs/*/checkpoints/ckpt-00000100.pt")):
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    resumed = run(*common, f"out_dir={out}", timeout=900)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert "resuming from step" in resumed.stdout
+    (a,) = (tmp_path / "full" / "runs").iterdir()
+    (b,) = (out / "runs").iterdir()
+    wa = torch.load(a / "policy.pt", weights_only=True)["state_dict"]
+    wb = torch.load(b / "policy.pt", weights_only=True)["state_dict"]
+    assert wa.keys() == wb.keys()
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
