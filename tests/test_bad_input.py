@@ -215,3 +215,32 @@ def test_linear_path_names_both_shapes():
         LinearPath.interpolate(x, x, torch.zeros(3))
     with pytest.raises(ValueError, match=r"\(3,\).*\(4, 2\)"):
         LinearPath.x1_hat(x, x, torch.zeros(3))
+
+
+def test_one_dataset_error_for_the_package():
+    import torchrl_flowvla.io
+    from torchrl_flowvla.data.mnist import DatasetError as MnistError
+    from torchrl_flowvla.data.tabletop_demos import DatasetError as DemosError
+
+    assert MnistError is DemosError is torchrl_flowvla.io.DatasetError
+    assert issubclass(DemosError, ValueError)
+
+
+def test_moved_statistics():
+    from torchrl_flowvla.evaluation.statistics import (
+        mean_pairwise_distance,
+        mode_hit_rate,
+        profile_follows,
+    )
+
+    x = torch.tensor([[0.0, 0.0], [3.0, 4.0], [0.0, 0.0]])
+    assert mean_pairwise_distance(x) == pytest.approx((5 + 5 + 0) * 2 / 6)
+    means = torch.tensor([[0.0, 0.0], [10.0, 0.0]])
+    weights = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
+    hits = mode_hit_rate(
+        torch.tensor([[0.1, 0.0], [0.1, 0.0]]), torch.tensor([0, 1]), means, 0.5, weights
+    )
+    assert hits == 0.5  # the second sample sits on a mode its condition does not allow
+    oracle = torch.tensor([4.0, 2.0, 1.0])
+    assert profile_follows(oracle * 1.1, oracle, min_corr=0.9, max_rel_gap=0.25)[0]
+    assert not profile_follows(oracle.flip(0), oracle, min_corr=0.9, max_rel_gap=0.25)[0]

@@ -37,7 +37,8 @@ from torchrl_flowvla.components import (
 )
 from torchrl_flowvla.components.keys import CONDITION, FLOW_TIME, NOISE, SAMPLE, VELOCITY
 from torchrl_flowvla.data.mnist import load_cifar10, load_mnist, split_digit_pool
-from torchrl_flowvla.evaluation.reports import (
+from torchrl_flowvla.evaluation.statistics import mean_pairwise_distance
+from torchrl_flowvla.io import (
     atomic_write_text,
     result_row,
     save_figure,
@@ -173,12 +174,6 @@ def train_flow(cfg, schedule, train, device, logger):
         if logger is not None and (step % 50 == 0 or step == steps - 1):
             logger.log_scalar(f"{name}/loss_flow", out["loss_flow"].item(), step=step)
     return loss_module, encoder, velocity
-
-
-def mean_pairwise_distance(x: torch.Tensor) -> float:
-    flat = x.flatten(1).double()
-    n = flat.shape[0]
-    return float(torch.cdist(flat, flat).sum() / (n * (n - 1)))
 
 
 @torch.no_grad()

@@ -52,13 +52,13 @@ from torchrl_flowvla.data.mnist import (
     load_mnist,
     split_digit_pool,
 )
-from torchrl_flowvla.evaluation.reports import (
+from torchrl_flowvla.evaluation.statistics import sequence_accuracy
+from torchrl_flowvla.io import (
     atomic_write_text,
     result_row,
     save_figure,
     write_json,
 )
-from torchrl_flowvla.evaluation.statistics import sequence_accuracy
 from torchrl_flowvla.training.logging import make_logger
 from torchrl_flowvla.training.schedules import warmup_cosine
 

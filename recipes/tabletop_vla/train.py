@@ -36,7 +36,7 @@ from torchrl_flowvla.data.tabletop_demos import (
     write_demos,
 )
 from torchrl_flowvla.envs import get_task
-from torchrl_flowvla.evaluation.reports import (
+from torchrl_flowvla.io import (
     atomic_write_text,
     result_row,
     save_figure,

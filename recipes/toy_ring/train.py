@@ -35,13 +35,18 @@ from torchrl_flowvla.components import (
 )
 from torchrl_flowvla.components.keys import CONDITION, FLOW_TIME, NOISE, SAMPLE, VELOCITY
 from torchrl_flowvla.data.toy import RING_CONDITIONS, RingToy
-from torchrl_flowvla.evaluation.reports import (
+from torchrl_flowvla.evaluation.statistics import (
+    conditional_energy_distance,
+    mean_std,
+    mode_hit_rate,
+    profile_follows,
+)
+from torchrl_flowvla.io import (
     atomic_write_text,
     result_row,
     save_figure,
     write_json,
 )
-from torchrl_flowvla.evaluation.statistics import conditional_energy_distance, mean_std
 from torchrl_flowvla.training.logging import make_logger
 
 CONDITION_TITLES = {
@@ -120,13 +125,6 @@ def train_one(cfg, toy: RingToy, seed: int, device, logger, train_data):
     return loss_module, encoder, velocity
 
 
-def mode_hit_rate(toy: RingToy, x: torch.Tensor, condition_id: torch.Tensor) -> float:
-    """Share of samples within 3 std of a mode that their condition allows."""
-    dist = torch.cdist(x.double(), toy.means)  # [N, K]
-    allowed = toy.weights[condition_id] > 0  # [N, K]
-    return float(((dist < 3 * toy.std) & allowed).any(-1).double().mean())
-
-
 @torch.no_grad()
 def sample_quality(cfg, toy, encoder, velocity, heldout, seed, device) -> dict[int, tuple]:
     """Conditional energy distance and mode hit rate of fs-step samples (one shared noise draw)."""
@@ -140,16 +138,8 @@ def sample_quality(cfg, toy, encoder, velocity, heldout, seed, device) -> dict[i
         td.set(NOISE, x0.to(device))
         x = sampler(td)["action"].float().cpu()
         ed = conditional_energy_distance(x, cond, heldout["action"], cond)
-        out[int(fs)] = (ed, mode_hit_rate(toy, x, cond), x)
+        out[int(fs)] = (ed, mode_hit_rate(x, cond, toy.means, toy.std, toy.weights), x)
     return out
-
-
-def profile_follows(learned: torch.Tensor, oracle: torch.Tensor, cfg) -> tuple[bool, float, float]:
-    """Pearson corr of log profiles and median relative excess (learned - oracle) / oracle."""
-    ll, lo = learned.double().clamp_min(1e-12).log(), oracle.double().clamp_min(1e-12).log()
-    corr = float(torch.corrcoef(torch.stack([ll, lo]))[0, 1])
-    gap = float(((learned.double() - oracle.double()) / oracle.double()).median())
-    return (corr >= cfg.eval.follow_corr and gap <= cfg.eval.follow_rel_gap), corr, gap
 
 
 def plot_figure(cfg, toys, heldouts, t_grid, oracle, learned, path):
@@ -375,7 +365,12 @@ def main(cfg: DictConfig) -> None:
                 if seed == cfg.train.seeds[0]:
                     samples.setdefault(c, {})[fs] = x
         stack = torch.stack(learned[c])
-        follows, corr, gap = profile_follows(stack.mean(0), oracle, cfg)
+        follows, corr, gap = profile_follows(
+            stack.mean(0),
+            oracle,
+            min_corr=cfg.eval.follow_corr,
+            max_rel_gap=cfg.eval.follow_rel_gap,
+        )
         summary_rows[c] = {
             "oracle0": float(oracle[0]),
             "oracle1": float(oracle[-1]),

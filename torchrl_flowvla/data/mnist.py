@@ -25,6 +25,8 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from torchrl_flowvla.io import DatasetError
+
 __all__ = [
     "GRID_CELLS",
     "GRID_SIZE",
@@ -48,10 +50,6 @@ _HOW_TO_GET_MNIST = (
     "digits), or pass data_dir=<folder> holding the MNIST IDX files train-images-idx3-ubyte "
     "and train-labels-idx1-ubyte (optionally .gz), copied from a local mirror."
 )
-
-
-class DatasetError(ValueError):
-    """A missing, malformed or corrupt dataset; the message says what is wrong and how to fix it."""
 
 
 # -- MNIST ------------------------------------------------------------------------------------

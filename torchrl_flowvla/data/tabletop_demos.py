@@ -51,8 +51,8 @@ from torchrl.envs import ActionChunkTransform
 from tqdm.auto import tqdm
 
 from torchrl_flowvla.envs import SUITES, TabletopEnv, get_task, task_id
-from torchrl_flowvla.envs.tasks import ACTION_DIM, N_INIT_STATES, STATE_DIM
-from torchrl_flowvla.evaluation.reports import atomic_write_text, write_json
+from torchrl_flowvla.envs.tasks import ACTION_DIM, N_INIT_STATES, STATE_DIM, TASKS_PER_SUITE
+from torchrl_flowvla.io import DatasetError, atomic_write_text, write_json
 
 #: 2: success needs contact and release, demos start from the "demo" init-state stream,
 #: memmaps trimmed to the committed steps, per-commit checksums
@@ -69,10 +69,6 @@ STEP_KEYS = (
     ("next", "success"),
 )
 STORE_KEYS = (*STEP_KEYS, ("expert", "task_id"), ("expert", "init_index"))
-
-
-class DatasetError(ValueError):
-    """A tabletop dataset that is missing, corrupt, or not what the caller asked for."""
 
 
 def _jobs(suites: Sequence[str], tasks: Sequence[int], n: int) -> list[tuple[str, int, int]]:
@@ -108,7 +104,7 @@ def write_demos(
     out_dir: str | Path,
     *,
     suites: Sequence[str] = SUITES,
-    tasks: Sequence[int] = range(10),
+    tasks: Sequence[int] = range(TASKS_PER_SUITE),
     n_per_task: int = 50,
     image_size: int = 64,
     expert_seed: int = 0,
@@ -261,7 +257,7 @@ def _store_episode(storage, manifest: dict, episode: TensorDict, cursor: int) ->
     success = bool(episode[-1]["next", "success"])
     first = episode[0]
     tid = int(first["expert", "task_id"])
-    suite, task = SUITES[tid // 10], tid % 10
+    suite, task = SUITES[tid // TASKS_PER_SUITE], tid % TASKS_PER_SUITE
     row = {
         "suite": suite,
         "task": task,

@@ -5,12 +5,13 @@
 
 from torchrl_flowvla.envs.perturbations import PERTURBATIONS
 from torchrl_flowvla.envs.tabletop import TabletopEnv, make_env, task_id
-from torchrl_flowvla.envs.tasks import STEP_LIMITS, SUITES, get_task, suite_tasks
+from torchrl_flowvla.envs.tasks import STEP_LIMITS, SUITES, TASKS_PER_SUITE, get_task, suite_tasks
 
 __all__ = [
     "PERTURBATIONS",
     "STEP_LIMITS",
     "SUITES",
+    "TASKS_PER_SUITE",
     "TabletopEnv",
     "get_task",
     "make_env",

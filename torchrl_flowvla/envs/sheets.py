@@ -20,8 +20,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from torchrl_flowvla.envs.perturbations import PERTURBATIONS  # noqa: E402
 from torchrl_flowvla.envs.tabletop import TabletopEnv  # noqa: E402
-from torchrl_flowvla.envs.tasks import SUITES  # noqa: E402
-from torchrl_flowvla.evaluation.reports import save_figure  # noqa: E402
+from torchrl_flowvla.envs.tasks import SUITES, TASKS_PER_SUITE  # noqa: E402
+from torchrl_flowvla.io import save_figure  # noqa: E402
 
 
 def first_frames(
@@ -58,9 +58,9 @@ def _blank(ax, text: str = "") -> None:
 
 
 def task_sheet(out: Path, image_size: int = 64) -> Path:
-    fig, axes = plt.subplots(2 * len(SUITES), 10, figsize=(15, 13))
+    fig, axes = plt.subplots(2 * len(SUITES), TASKS_PER_SUITE, figsize=(15, 13))
     for s, suite in enumerate(SUITES):
-        for t in range(10):
+        for t in range(TASKS_PER_SUITE):
             agent, wrist, instruction = first_frames(suite, t, image_size)
             for r, img in enumerate((agent, wrist)):
                 ax = axes[2 * s + r, t]

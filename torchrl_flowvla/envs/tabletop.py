@@ -37,7 +37,7 @@ INIT_STATE_MODES = ("cycle", "fixed", "random")
 
 def task_id(suite: str, task: int) -> int:
     """A global task id in [0, 40): suite-major."""
-    return T.SUITES.index(suite) * 10 + int(task)
+    return T.SUITES.index(suite) * T.TASKS_PER_SUITE + int(task)
 
 
 def expert_episode_seed(suite: str, task: int, init_index: int, expert_seed: int = 0) -> int:

@@ -24,6 +24,7 @@ from dm_env import specs
 from torchrl_flowvla.envs import scene as sc
 
 SUITES = ("spatial", "object", "goal", "long")
+TASKS_PER_SUITE = 10
 STEP_LIMITS = {"spatial": 180, "object": 200, "goal": 200, "long": 380}
 CONTROL_SUBSTEPS = 10  # x 0.005 s physics steps: 20 Hz control
 MAX_DELTA = 0.02  # metres per control step at |action| = 1
@@ -215,8 +216,9 @@ OBJECT_SLOTS = ((0.13, 0.0), (0.13, 0.16), (0.0, 0.06), (0.0, 0.21), (-0.14, 0.1
 def _object_suite() -> list[TaskSpec]:
     """Varied objects; 'put the {object} in the basket'. Layouts permute six slots."""
     tasks = []
-    for k in range(10):
-        picks = [k, (k + 1) % 10, (k + 3) % 10, (k + 6) % 10]
+    for k in range(TASKS_PER_SUITE):
+        n = len(OBJECT_CATALOGUE)
+        picks = [k, (k + 1) % n, (k + 3) % n, (k + 6) % n]
         objs = tuple(_obj(i, *OBJECT_CATALOGUE[j]) for i, j in enumerate(picks))
         noun, other = objs[0].noun, objs[1].noun
         tasks.append(
@@ -292,7 +294,7 @@ def _goal_suite() -> list[TaskSpec]:
     ]
     tasks = []
     for i, (instr, para, goals) in enumerate(rows):
-        alt = rows[(i + 1) % 10]
+        alt = rows[(i + 1) % len(rows)]
         tasks.append(
             TaskSpec(
                 "goal",

@@ -1,69 +1,9 @@
-"""Writing results atomically: a killed run never leaves a half-written file."""
+"""Kept for old imports: the writers live in :mod:`torchrl_flowvla.io`."""
 
-from __future__ import annotations
-
-import json
-import math
-import os
-import tempfile
-from pathlib import Path
-from typing import Any
-
-__all__ = [
-    "atomic_write_text",
-    "atomic_write_bytes",
-    "write_json",
-    "save_figure",
-    "result_row",
-]
-
-
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
-    """Writes ``data`` to a temporary file beside ``path``, fsyncs it, then renames it over."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
-
-
-def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
-    return atomic_write_bytes(path, text.encode("utf-8"))
-
-
-def write_json(path: str | os.PathLike, obj: Any) -> Path:
-    """Atomic, indented JSON; NaN/inf are refused rather than written as invalid JSON."""
-    return atomic_write_text(path, json.dumps(obj, indent=2, allow_nan=False) + "\n")
-
-
-def save_figure(fig, path: str | os.PathLike, **kwargs) -> Path:
-    """Saves a matplotlib figure atomically (PNG by the file suffix)."""
-    import io
-
-    buf = io.BytesIO()
-    fmt = Path(path).suffix.lstrip(".") or "png"
-    fig.savefig(buf, format=fmt, **kwargs)
-    return atomic_write_bytes(path, buf.getvalue())
-
-
-def result_row(experiment: str, metric: str, value, **fields) -> dict:
-    """One measured cell for ``results.json``. It always names the decoding and execution knobs
-    ``fs``, ``r`` and ``H`` plus ``schedule`` and ``seed`` (``None`` where they do not apply),
-    and refuses a non-finite value."""
-    values = value if isinstance(value, list | tuple) else [value]
-    if not all(isinstance(v, int | float) and math.isfinite(v) for v in values):
-        raise FloatingPointError(f"{experiment}/{metric} {fields}: non-finite or non-numeric value")
-    row = {"experiment": experiment, "metric": metric, "schedule": None, "seed": None}
-    row.update({"fs": None, "r": None, "H": None})
-    row.update(fields)
-    row["value"] = value
-    return row
+from torchrl_flowvla.io import (  # noqa: F401
+    atomic_write_bytes,
+    atomic_write_text,
+    result_row,
+    save_figure,
+    write_json,
+)

@@ -7,7 +7,15 @@ from collections.abc import Sequence
 
 import torch
 
-__all__ = ["energy_distance", "conditional_energy_distance", "mean_std", "sequence_accuracy"]
+__all__ = [
+    "energy_distance",
+    "conditional_energy_distance",
+    "mean_std",
+    "sequence_accuracy",
+    "mode_hit_rate",
+    "profile_follows",
+    "mean_pairwise_distance",
+]
 
 
 def energy_distance(x: torch.Tensor, y: torch.Tensor) -> float:
@@ -62,3 +70,38 @@ def sequence_accuracy(pred: torch.Tensor, labels: torch.Tensor) -> dict[str, flo
         "exact_match": float(correct.all(-1).float().mean()),
         "token_accuracy": float(correct.float().mean()),
     }
+
+
+def mode_hit_rate(
+    x: torch.Tensor,
+    condition_id: torch.Tensor,
+    means: torch.Tensor,
+    std: float,
+    weights: torch.Tensor,
+) -> float:
+    """Share of samples ``x`` ``[N, d]`` within ``3 std`` of a mixture mode (``means``
+    ``[K, d]``) that their condition allows (``weights[condition_id] > 0``, ``weights`` ``[C, K]``)."""
+    dist = torch.cdist(x.double(), means.double())  # [N, K]
+    allowed = weights[condition_id] > 0  # [N, K]
+    return float(((dist < 3 * std) & allowed).any(-1).double().mean())
+
+
+def profile_follows(
+    learned: torch.Tensor, oracle: torch.Tensor, *, min_corr: float, max_rel_gap: float
+) -> tuple[bool, float, float]:
+    """Whether a learned v-MSE profile follows its oracle: the Pearson correlation of the log
+    profiles is at least ``min_corr`` and the median relative excess ``(learned - oracle) /
+    oracle`` is at most ``max_rel_gap``. Returns ``(follows, corr, gap)``."""
+    ll, lo = learned.double().clamp_min(1e-12).log(), oracle.double().clamp_min(1e-12).log()
+    corr = float(torch.corrcoef(torch.stack([ll, lo]))[0, 1])
+    gap = float(((learned.double() - oracle.double()) / oracle.double()).median())
+    return (corr >= min_corr and gap <= max_rel_gap), corr, gap
+
+
+def mean_pairwise_distance(x: torch.Tensor) -> float:
+    """Mean Euclidean distance between distinct samples of ``x`` ``[N, ...]`` (N >= 2)."""
+    flat = x.flatten(1).double()
+    n = flat.shape[0]
+    if n < 2:
+        raise ValueError(f"mean_pairwise_distance needs at least 2 samples, got {n}")
+    return float(torch.cdist(flat, flat).sum() / (n * (n - 1)))
