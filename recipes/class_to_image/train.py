@@ -45,7 +45,8 @@ from torchrl_flowvla.io import (
     write_json,
 )
 from torchrl_flowvla.training.logging import make_logger
-from torchrl_flowvla.training.schedules import warmup_cosine
+from torchrl_flowvla.training.sources import RandomBatches
+from torchrl_flowvla.training.trainer import Trainer, TrainerConfig
 
 
 def validate(cfg: DictConfig) -> None:
@@ -153,26 +154,28 @@ def train_flow(cfg, schedule, train, device, logger):
         head = torch.compile(head)
     velocity = TensorDictModule(head, in_keys=[SAMPLE, FLOW_TIME, CONDITION], out_keys=[VELOCITY])
     loss_module = FlowMatchingLoss(velocity, schedule, condition_encoder=encoder, generator=gen)
-    optim = torch.optim.AdamW(
-        loss_module.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay
+    trainer = Trainer(
+        loss_module,
+        loss_module.parameters(),
+        RandomBatches(train, int(cfg.train.batch_size), seed=seed + 1, device=device),
+        TrainerConfig(
+            steps=int(cfg.train.steps),
+            lr=float(cfg.train.lr),
+            final_lr=float(cfg.train.min_lr),
+            warmup_steps=int(cfg.train.warmup_steps),
+            betas=(0.9, 0.999),
+            weight_decay=float(cfg.train.weight_decay),
+            clip_grad=float(cfg.train.grad_clip),
+            ema_decay=None,
+            amp="bf16" if cfg.amp else None,
+            log_every=int(cfg.train.log_every),
+            seed=seed,
+        ),
+        logger=logger,
+        device=device,
+        prefetch=False,
     )
-    steps = int(cfg.train.steps)
-    sched = warmup_cosine(optim, int(cfg.train.warmup_steps), steps, min_lr=cfg.train.min_lr)
-    index_gen = torch.Generator().manual_seed(seed + 1)
-    name = make_time_sampler(schedule).spec
-    for step in tqdm(range(steps), desc=f"flow {name}", mininterval=5.0):
-        batch = train[
-            torch.randint(len(train), (int(cfg.train.batch_size),), generator=index_gen)
-        ].to(device)
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.amp):
-            out = loss_module(batch)
-        optim.zero_grad(set_to_none=True)
-        out["loss_flow"].backward()
-        torch.nn.utils.clip_grad_norm_(loss_module.parameters(), cfg.train.grad_clip)
-        optim.step()
-        sched.step()
-        if logger is not None and (step % 50 == 0 or step == steps - 1):
-            logger.log_scalar(f"{name}/loss_flow", out["loss_flow"].item(), step=step)
+    trainer.fit()
     return loss_module, encoder, velocity
 
 

@@ -29,7 +29,6 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict.nn import TensorDictModule
-from tqdm import tqdm
 
 from torchrl_flowvla.components import (
     ConvImageEncoder,
@@ -60,7 +59,8 @@ from torchrl_flowvla.io import (
     write_json,
 )
 from torchrl_flowvla.training.logging import make_logger
-from torchrl_flowvla.training.schedules import warmup_cosine
+from torchrl_flowvla.training.sources import EpochBatches
+from torchrl_flowvla.training.trainer import Trainer, TrainerConfig
 
 IMAGE = ("observation", "image")
 X1_HAT = ("flow", "x1_hat")
@@ -194,47 +194,31 @@ def train_run(cfg, run, train, device, logger):
         ce_weight=cfg.train.ce_weight,
         generator=gen,
     )
-    optim = torch.optim.AdamW(
-        loss_module.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay
-    )
     bs = int(cfg.train.batch_size)
-    n = len(train)
-    steps_per_epoch = max(1, n // bs)
-    total = steps_per_epoch * int(cfg.train.epochs)
-    sched = warmup_cosine(
-        optim, steps_per_epoch * int(cfg.train.warmup_epochs), total, min_lr=cfg.train.min_lr
+    source = EpochBatches(train.data.select(IMAGE, "tokens"), bs, seed=seed + 1, device=device)
+    total = source.steps_per_epoch * int(cfg.train.epochs)
+    trainer = Trainer(
+        loss_module,
+        loss_module.parameters(),
+        source,
+        TrainerConfig(
+            steps=total,
+            lr=float(cfg.train.lr),
+            final_lr=float(cfg.train.min_lr),
+            warmup_steps=source.steps_per_epoch * int(cfg.train.warmup_epochs),
+            betas=(0.9, 0.999),
+            weight_decay=float(cfg.train.weight_decay),
+            clip_grad=float(cfg.train.grad_clip),
+            ema_decay=None,
+            amp="bf16" if cfg.amp else None,
+            log_every=int(cfg.train.log_every),
+            seed=seed,
+        ),
+        logger=logger,
+        device=device,
+        prefetch=False,
     )
-    order_gen = torch.Generator().manual_seed(seed + 1)
-    data = train.data.select(IMAGE, "tokens")
-    loss_module.train()
-    pbar = tqdm(total=total, desc=run["name"], mininterval=5.0)
-    step = 0
-    for _epoch in range(int(cfg.train.epochs)):
-        perm = torch.randperm(n, generator=order_gen)
-        for i in range(steps_per_epoch):
-            batch = data[perm[i * bs : (i + 1) * bs]].to(device)
-            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.amp):
-                out = loss_module(batch)
-            loss = out["loss_flow"] + out["loss_ce"]
-            optim.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(loss_module.parameters(), cfg.train.grad_clip)
-            optim.step()
-            sched.step()
-            step += 1
-            pbar.update(1)
-            if step % 20 == 0 or step == total:
-                pbar.set_postfix(
-                    flow=f"{out['loss_flow'].item():.3f}", ce=f"{out['ce'].item():.3f}"
-                )
-                if logger is not None:
-                    for k in ("loss_flow", "ce"):
-                        logger.log_scalar(f"{run['name']}/{k}", out[k].item(), step=step)
-    pbar.close()
-    if not torch.isfinite(loss):
-        raise FloatingPointError(
-            f"run {run['name']}: the loss is {loss.item()} at the end of training"
-        )
+    trainer.fit()  # raises FloatingPointError on a non-finite loss
     return loss_module, encoder, velocity, embedding
 
 

@@ -22,7 +22,6 @@ import matplotlib.pyplot as plt  # headless machines fall back to the Agg backen
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict.nn import TensorDictModule
-from tqdm import tqdm
 
 from torchrl_flowvla.components import (
     EulerSampler,
@@ -48,6 +47,8 @@ from torchrl_flowvla.io import (
     write_json,
 )
 from torchrl_flowvla.training.logging import make_logger
+from torchrl_flowvla.training.sources import RandomBatches
+from torchrl_flowvla.training.trainer import Trainer, TrainerConfig
 
 CONDITION_TITLES = {
     "none": "no condition",
@@ -101,27 +102,29 @@ def train_one(cfg, toy: RingToy, seed: int, device, logger, train_data):
     gen = torch.Generator(device=device).manual_seed(seed)
     encoder, velocity = make_flow(cfg, toy.n_conditions, device)
     loss_module = FlowMatchingLoss(velocity, cfg.schedule, condition_encoder=encoder, generator=gen)
-    optim = torch.optim.AdamW(
-        loss_module.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay
+    trainer = Trainer(
+        loss_module,
+        loss_module.parameters(),
+        RandomBatches(train_data, int(cfg.train.batch_size), seed=10_000 + seed, device=device),
+        TrainerConfig(
+            steps=int(cfg.train.steps),
+            lr=float(cfg.train.lr),
+            final_lr=0.0,  # cosine to zero, no warmup
+            warmup_steps=0,
+            betas=tuple(cfg.train.betas),
+            weight_decay=float(cfg.train.weight_decay),
+            clip_grad=cfg.train.clip_grad,
+            ema_decay=cfg.train.ema_decay,
+            amp="bf16" if cfg.amp else None,
+            log_every=int(cfg.train.log_every),
+            seed=seed,
+        ),
+        logger=logger,
+        device=device,
+        prefetch=False,
+        progress=True,
     )
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=cfg.train.steps)
-    index_gen = torch.Generator().manual_seed(10_000 + seed)
-    n = train_data.shape[0]
-    pbar = tqdm(range(cfg.train.steps), desc=f"{toy.condition}/seed{seed}", mininterval=2.0)
-    for step in pbar:
-        idx = torch.randint(n, (cfg.train.batch_size,), generator=index_gen)
-        batch = train_data[idx].to(device)
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.amp):
-            out = loss_module(batch)
-        optim.zero_grad(set_to_none=True)
-        out["loss_flow"].backward()
-        optim.step()
-        sched.step()
-        if step % cfg.train.log_every == 0 or step == cfg.train.steps - 1:
-            value = out["loss_flow"].item()
-            pbar.set_postfix(loss=f"{value:.3f}")
-            if logger is not None:
-                logger.log_scalar(f"{toy.condition}/seed{seed}/loss_flow", value, step=step)
+    trainer.fit()
     return loss_module, encoder, velocity
 
 

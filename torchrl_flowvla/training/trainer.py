@@ -15,8 +15,9 @@ summed into the objective), the model's parameter groups, a batch source and a
 - a checkpoint from another config is refused, naming the fields that differ.
 
 DDP: under ``torchrun`` (``WORLD_SIZE > 1``) the loss is wrapped in
-``torch.nn.parallel.DistributedDataParallel``, which averages the gradients; each process
-draws its own batches (seed + rank).
+``torch.nn.parallel.DistributedDataParallel``, which averages the gradients. Give each
+process its own batches by seeding its source with ``seed + rank``. The caller seeds the
+global RNG (model init, dropout) before building the model; the Trainer checkpoints it.
 """
 
 from __future__ import annotations
@@ -452,8 +453,6 @@ class Trainer:
     def fit(self, *, stop_after: int | None = None) -> list[dict]:
         """Trains until ``config.steps`` (or ``stop_after`` more steps, for tests)."""
         cfg = self.config
-        if self.step == 0:
-            torch.manual_seed(cfg.seed + int(os.environ.get("RANK", "0")))
         prefetcher = _Prefetcher(self.source, self.prefetch)
         bar = tqdm(
             total=cfg.steps, initial=self.step, desc="train", unit="step", disable=not self.progress

@@ -32,6 +32,7 @@ train:
   min_lr: 1.0e-5
   weight_decay: 0.0
   grad_clip: 1.0
+  log_every: 50
 
 schedules: [uniform, pure_noise]
 

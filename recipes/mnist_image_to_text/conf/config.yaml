@@ -38,6 +38,7 @@ train:
   min_lr: 1.0e-6
   weight_decay: 0.01
   grad_clip: 1.0
+  log_every: 20
   ce_weight: 2.0      # lambda in L = L_FM + lambda * CE(x1_hat)
 
 schedules: [uniform, "beta(0.5, 1.0)", pure_noise]

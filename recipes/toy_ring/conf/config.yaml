@@ -27,8 +27,11 @@ train:
   n_train: 20000      # fixed training set; held-out data is drawn independently
   steps: 3000
   batch_size: 512
-  lr: 1.0e-3
+  lr: 1.0e-3          # cosine decay to 0, no warmup (the Trainer's warmup-cosine)
   weight_decay: 0.0
+  betas: [0.9, 0.999]
+  clip_grad: null      # this recipe's own choice: no clipping, no EMA
+  ema_decay: null
   log_every: 100
 
 eval:
