@@ -106,18 +106,8 @@ def train_one(cfg, toy: RingToy, seed: int, device, logger, train_data):
         loss_module,
         loss_module.parameters(),
         RandomBatches(train_data, int(cfg.train.batch_size), seed=10_000 + seed, device=device),
-        TrainerConfig(
-            steps=int(cfg.train.steps),
-            lr=float(cfg.train.lr),
-            final_lr=0.0,  # cosine to zero, no warmup
-            warmup_steps=0,
-            betas=tuple(cfg.train.betas),
-            weight_decay=float(cfg.train.weight_decay),
-            clip_grad=cfg.train.clip_grad,
-            ema_decay=cfg.train.ema_decay,
-            amp="bf16" if cfg.amp else None,
-            log_every=int(cfg.train.log_every),
-            seed=seed,
+        TrainerConfig.for_recipe(
+            cfg.train, steps=cfg.train.steps, warmup_steps=0, amp=cfg.amp, seed=seed
         ),
         logger=logger,
         device=device,

@@ -8,13 +8,7 @@ from tensordict import TensorDictBase
 __all__ = ["RandomBatches", "EpochBatches"]
 
 
-class RandomBatches:
-    """Uniform random rows (with replacement) of an in-memory dataset ``[N]``.
-
-    Draws ``torch.randint(N, (batch_size,))`` from its own ``torch.Generator`` (seeded with
-    ``seed``), so the global RNG is never touched and a checkpoint resumes the exact sequence.
-    """
-
+class _InMemory:
     def __init__(self, data: TensorDictBase, batch_size: int, *, seed: int, device=None):
         if data.batch_dims != 1 or data.shape[0] < 1:
             raise ValueError(f"data must be a non-empty [N] tensordict, got {tuple(data.shape)}")
@@ -23,10 +17,20 @@ class RandomBatches:
         self.data, self.batch_size, self.device = data, batch_size, device
         self.generator = torch.Generator().manual_seed(int(seed))
 
+    def _out(self, batch: TensorDictBase) -> TensorDictBase:
+        return batch if self.device is None else batch.to(self.device)
+
+
+class RandomBatches(_InMemory):
+    """Uniform random rows (with replacement) of an in-memory dataset ``[N]``.
+
+    Draws ``torch.randint(N, (batch_size,))`` from its own ``torch.Generator`` (seeded with
+    ``seed``), so the global RNG is never touched and a checkpoint resumes the exact sequence.
+    """
+
     def sample(self) -> TensorDictBase:
         idx = torch.randint(self.data.shape[0], (self.batch_size,), generator=self.generator)
-        batch = self.data[idx]
-        return batch if self.device is None else batch.to(self.device)
+        return self._out(self.data[idx])
 
     def state_dict(self) -> dict:
         return {"generator": self.generator.get_state()}
@@ -35,7 +39,7 @@ class RandomBatches:
         self.generator.set_state(state["generator"])
 
 
-class EpochBatches:
+class EpochBatches(_InMemory):
     """Epochs over an in-memory dataset ``[N]``: each epoch a fresh ``randperm(N)`` from its
     own generator, cut into ``N // batch_size`` batches (the last partial batch dropped).
 
@@ -44,13 +48,8 @@ class EpochBatches:
     """
 
     def __init__(self, data: TensorDictBase, batch_size: int, *, seed: int, device=None):
-        if data.batch_dims != 1 or data.shape[0] < 1:
-            raise ValueError(f"data must be a non-empty [N] tensordict, got {tuple(data.shape)}")
-        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
-            raise ValueError(f"batch_size must be an integer >= 1, got {batch_size!r}")
-        self.data, self.batch_size, self.device = data, batch_size, device
+        super().__init__(data, batch_size, seed=seed, device=device)
         self.steps_per_epoch = max(1, data.shape[0] // batch_size)
-        self.generator = torch.Generator().manual_seed(int(seed))
         self._new_epoch()
 
     def _new_epoch(self) -> None:
@@ -63,8 +62,7 @@ class EpochBatches:
             self._new_epoch()
         i, bs = self._position, self.batch_size
         self._position += 1
-        batch = self.data[self._perm[i * bs : (i + 1) * bs]]
-        return batch if self.device is None else batch.to(self.device)
+        return self._out(self.data[self._perm[i * bs : (i + 1) * bs]])
 
     def state_dict(self) -> dict:
         return {"epoch_generator": self._epoch_state, "position": self._position}

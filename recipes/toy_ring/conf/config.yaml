@@ -30,7 +30,7 @@ train:
   lr: 1.0e-3          # cosine decay to 0, no warmup (the Trainer's warmup-cosine)
   weight_decay: 0.0
   betas: [0.9, 0.999]
-  clip_grad: null      # this recipe's own choice: no clipping, no EMA
+  grad_clip: null      # this recipe's own choice: no clipping, no EMA
   ema_decay: null
   log_every: 100
 
