@@ -226,3 +226,23 @@ def test_mnist_recipe_rejects_bad_config(tmp_path):
         cwd=ROOT,
     )
     assert proc.returncode != 0 and "/nonexistent/mnist" in proc.stderr and "IDX" in proc.stderr
+
+
+@pytest.mark.parametrize(
+    "recipe, override, needle",
+    [
+        ("mnist_image_to_text", "train.lr=0", "lr must be > 0"),
+        ("mnist_image_to_text", "train.warmup_epochs=99", "warmup_steps (99) is longer"),
+        ("mnist_image_to_text", "schedules=[cosine]", "'cosine'"),
+        ("mnist_image_to_text", "model.heads=3", "divisible by model.heads=3"),
+        ("class_to_image", "train.lr=-1", "lr must be > 0"),
+        ("class_to_image", "eval.samples_per_class=1", "samples_per_class must be >= 2"),
+        ("class_to_image", "eval.flow_steps=[0]", "fs=0"),
+    ],
+)
+def test_recipe_validation_runs_in_process(recipe, override, needle):
+    from recipe_utils import load_recipe, recipe_config
+
+    with pytest.raises(ValueError) as err:
+        load_recipe(recipe).validate(recipe_config(recipe, override))
+    assert needle in str(err.value)

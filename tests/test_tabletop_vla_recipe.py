@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
+from recipe_utils import load_recipe, recipe_config
 
 ROOT = Path(__file__).resolve().parents[1]
 RECIPE = ROOT / "recipes" / "tabletop_vla" / "train.py"
@@ -22,17 +22,7 @@ from torchrl_flowvla.data.tabletop_demos import DatasetError  # noqa: E402
 from torchrl_flowvla.policies import FlowVLAPolicy  # noqa: E402
 from torchrl_flowvla.training.trainer import CheckpointError  # noqa: E402
 
-
-def _load_recipe():
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("tabletop_vla_train", RECIPE)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-recipe = _load_recipe()
+recipe = load_recipe("tabletop_vla")
 
 
 def run(*overrides, timeout=600):
@@ -46,8 +36,7 @@ def run(*overrides, timeout=600):
 
 
 def config(*overrides):
-    with initialize_config_dir(str(RECIPE.parent / "conf"), version_base="1.3"):
-        return compose("config", overrides=["preset=ci", "out_dir=/tmp/x", *overrides])
+    return recipe_config("tabletop_vla", *overrides)
 
 
 @pytest.fixture(scope="module")

@@ -4,6 +4,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from recipe_utils import load_recipe, recipe_config
 
 ROOT = Path(__file__).resolve().parents[1]
 RECIPE = ROOT / "recipes" / "toy_ring" / "train.py"
@@ -75,8 +76,14 @@ def test_same_seed_same_numbers(ci_run, tmp_path):
         ("toy.std=-1", "std=-1"),
     ],
 )
-def test_bad_config_fails_before_work(override, needle, tmp_path):
-    proc = run("preset=ci", f"out_dir={tmp_path}", override)
-    assert proc.returncode != 0
-    assert needle in proc.stderr
+def test_bad_config_fails_before_work(override, needle):
+    recipe = load_recipe("toy_ring")  # validation runs in-process, before any work
+    with pytest.raises(ValueError) as err:
+        recipe.validate(recipe_config("toy_ring", override))
+    assert needle in str(err.value)
+
+
+def test_bad_config_exits_nonzero_and_writes_nothing(tmp_path):
+    proc = run("preset=ci", f"out_dir={tmp_path}", "schedule=cosine")
+    assert proc.returncode != 0 and "'cosine'" in proc.stderr
     assert not (tmp_path / "results.json").exists()

@@ -67,6 +67,9 @@ def validate(cfg: DictConfig) -> None:
         raise ValueError(
             f"eval.samples_per_class must be >= 2 (diversity), got {cfg.eval.samples_per_class}"
         )
+    TrainerConfig.for_recipe(
+        cfg.train, steps=cfg.train.steps, warmup_steps=cfg.train.warmup_steps, amp=cfg.amp, seed=0
+    )
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
         raise ValueError(f"device={cfg.device!r} but CUDA is not available")
 

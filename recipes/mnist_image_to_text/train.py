@@ -87,6 +87,10 @@ def validate(cfg: DictConfig) -> None:
         raise ValueError(
             f"ablation.encoder_widths must be positive, got {list(cfg.ablation.encoder_widths)}"
         )
+    # in epochs: the step counts are known once the data is loaded
+    TrainerConfig.for_recipe(
+        cfg.train, steps=cfg.train.epochs, warmup_steps=cfg.train.warmup_epochs, amp=cfg.amp, seed=0
+    )
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
         raise ValueError(f"device={cfg.device!r} but CUDA is not available")
 

@@ -73,6 +73,7 @@ def validate(cfg: DictConfig) -> None:
         raise ValueError("train.seeds must list at least one seed")
     if int(cfg.eval.t_points) < 2:
         raise ValueError(f"eval.t_points must be >= 2, got {cfg.eval.t_points!r}")
+    TrainerConfig.for_recipe(cfg.train, steps=cfg.train.steps, warmup_steps=0, amp=cfg.amp, seed=0)
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
         raise ValueError(f"device={cfg.device!r} but CUDA is not available")
 
