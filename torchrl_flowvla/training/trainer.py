@@ -294,7 +294,8 @@ class Trainer:
         extra: plain data saved in every checkpoint and checked on resume (e.g. the model
             config and norm stats).
         device: where batches are moved.
-        prefetch: draw the next batch in a background thread.
+        prefetch: draw the next batch in a background thread (off by default: on this 2-core
+            CPU the thread slowed training to 0.6x while loading was 5% of a step).
         progress: show a tqdm bar (loss, lr, steps/s).
         on_step: optional ``callback(step, metrics)`` after each optimizer step.
     """
@@ -311,7 +312,7 @@ class Trainer:
         logger=None,
         extra: Mapping | None = None,
         device: torch.device | str = "cpu",
-        prefetch: bool = True,
+        prefetch: bool = False,
         progress: bool = True,
         on_step: Callable[[int, dict], None] | None = None,
     ) -> None:

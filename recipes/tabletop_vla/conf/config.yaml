@@ -55,7 +55,7 @@ train:                 # TrainerConfig fields, plus the batch
   checkpoint_every: 500
   keep_last: 2
   seed: 0
-  prefetch: true
+  prefetch: false       # a background draw thread: measured slower on 2 cores (benchmarks/README.md)
   stop_after: null     # stop after this many steps (an interruption, for tests)
 
 eval:
