@@ -15,13 +15,10 @@ Paper coordinate: t = 0 is noise, t = 1 is data. r and H do not apply (null in r
 
 from __future__ import annotations
 
-import time
-from pathlib import Path
-
 import hydra
 import matplotlib.pyplot as plt  # headless machines fall back to the Agg backend
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import nn
@@ -42,9 +39,8 @@ from torchrl_flowvla.io import (
     atomic_write_text,
     result_row,
     save_figure,
-    write_json,
 )
-from torchrl_flowvla.training.logging import make_logger
+from torchrl_flowvla.training.recipe import start_run
 from torchrl_flowvla.training.sources import RandomBatches
 from torchrl_flowvla.training.trainer import Trainer, TrainerConfig
 
@@ -234,17 +230,9 @@ def plot(cfg, t_grid, profiles, quality, out_dir, dataset):
 
 @hydra.main(config_path="conf", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    from hydra.core.hydra_config import HydraConfig
-
-    OmegaConf.set_struct(cfg, False)
-    preset = HydraConfig.get().runtime.choices.get("preset", "?")
-    validate(cfg)
-    start = time.time()
-    device = torch.device(cfg.device)
-    out_dir = Path(cfg.out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    run = start_run(cfg, "class_to_image", validate)
+    device, out_dir, logger = run.device, run.out_dir, run.logger
     train, test, dataset = make_data(cfg)
-    logger = make_logger(cfg.logger, "class_to_image", out_dir / "logs")
     clf, clf_acc = train_classifier(cfg, train, test, device)
     t_grid = torch.linspace(0, 1, int(cfg.eval.t_points))
     rows = [result_row("class_to_image", "classifier_test_accuracy", clf_acc, dataset=dataset)]
@@ -264,23 +252,13 @@ def main(cfg: DictConfig) -> None:
         for fs, q in quality[spec].items():
             for metric in ("classifier_accuracy", "relative_diversity"):
                 rows.append(result_row("class_to_image", metric, q[metric], fs=fs, **fields))
-    elapsed = time.time() - start
-    write_json(
-        out_dir / "results.json",
-        {
-            "experiment": "class_to_image",
-            "preset": preset,
-            "dataset": dataset,
-            "config": OmegaConf.to_container(cfg, resolve=True),
-            "wall_time_s": elapsed,
-            "rows": rows,
-        },
-    )
+    elapsed = run.elapsed
+    run.write_results(rows, dataset=dataset)
     fss = [int(f) for f in cfg.eval.flow_steps]
     lines = [
         f"# Class-to-image ({dataset})",
         "",
-        f"Preset `{preset}`; {len(train)} training / {len(test)} held-out images; MLP head "
+        f"Preset `{run.preset}`; {len(train)} training / {len(test)} held-out images; MLP head "
         f"{cfg.model.depth}x{cfg.model.hidden_dim}; {cfg.train.steps} steps at batch {cfg.train.batch_size}; "
         f"seed {cfg.train.seed}. The judge classifier scores {100 * clf_acc:.1f}% on the held-out real images. "
         f"{cfg.eval.samples_per_class} samples per class, one shared noise draw across fs.",

@@ -21,7 +21,6 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-from pathlib import Path
 
 import hydra
 import matplotlib.pyplot as plt  # headless machines fall back to the Agg backend
@@ -58,7 +57,7 @@ from torchrl_flowvla.io import (
     save_figure,
     write_json,
 )
-from torchrl_flowvla.training.logging import make_logger
+from torchrl_flowvla.training.recipe import start_run
 from torchrl_flowvla.training.sources import EpochBatches
 from torchrl_flowvla.training.trainer import Trainer, TrainerConfig
 
@@ -414,17 +413,10 @@ def write_summary(cfg, runs, results, t_grid, path, elapsed):
 
 @hydra.main(config_path="conf", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    from hydra.core.hydra_config import HydraConfig
-
-    OmegaConf.set_struct(cfg, False)
-    cfg._preset = HydraConfig.get().runtime.choices.get("preset", "?")
-    validate(cfg)
-    start = time.time()
-    device = torch.device(cfg.device)
-    out_dir = Path(cfg.out_dir)
+    recipe_run = start_run(cfg, "mnist_image_to_text", validate)
+    device, out_dir, logger = recipe_run.device, recipe_run.out_dir, recipe_run.logger
     (out_dir / "runs").mkdir(parents=True, exist_ok=True)
     train, test = make_data(cfg)
-    logger = make_logger(cfg.logger, "mnist_image_to_text", out_dir / "logs")
     t_grid = torch.linspace(0, 1, int(cfg.eval.t_points))
     runs = plan_runs(cfg)
     print(f"{len(runs)} training runs: {[r['name'] for r in runs]}")
@@ -472,17 +464,8 @@ def main(cfg: DictConfig) -> None:
         for fs, acc in res["accuracy"].items():
             for metric, value in acc.items():
                 rows.append(result_row("mnist_image_to_text", metric, value, fs=int(fs), **fields))
-    elapsed = time.time() - start
-    write_json(
-        out_dir / "results.json",
-        {
-            "experiment": "mnist_image_to_text",
-            "preset": cfg._preset,
-            "config": OmegaConf.to_container(cfg, resolve=True),
-            "wall_time_s": elapsed,
-            "rows": rows,
-        },
-    )
+    elapsed = recipe_run.elapsed
+    recipe_run.write_results(rows)
     write_summary(cfg, runs, results, t_grid.tolist(), out_dir / "summary.md", elapsed)
     plot_figures(cfg, runs, results, t_grid.tolist(), out_dir)
     print(f"wrote {out_dir}/results.json, summary.md and figures in {elapsed:.0f} s")

@@ -43,7 +43,7 @@ from torchrl_flowvla.io import (
     write_json,
 )
 from torchrl_flowvla.policies import FlowVLAConfig, FlowVLAPolicy
-from torchrl_flowvla.training.logging import make_logger
+from torchrl_flowvla.training.recipe import start_run
 from torchrl_flowvla.training.trainer import Trainer, TrainerConfig
 
 TRAINER_FIELDS = (
@@ -191,14 +191,8 @@ def write_figures(run_dir: Path, history: list[dict], profile: dict, schedule: s
 
 @hydra.main(config_path="conf", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    from hydra.core.hydra_config import HydraConfig
-
-    preset = HydraConfig.get().runtime.choices.get("preset", "?")
-    validate(cfg)
-    start = time.time()
-    torch.set_num_threads(max(1, torch.get_num_threads()))
-    device = torch.device(cfg.device)
-    out_dir = Path(cfg.out_dir)
+    run = start_run(cfg, "tabletop_vla", validate)
+    preset, device, out_dir, start = run.preset, run.device, run.out_dir, run.start
 
     # 1-2. data, held-out episodes, vocabulary and norm stats
     demos = open_demos(cfg)
@@ -236,7 +230,7 @@ def main(cfg: DictConfig) -> None:
         trainer_config(cfg),
         model=policy,
         out_dir=run_dir,
-        logger=make_logger(cfg.logger, "tabletop_vla", run_dir / "logs"),
+        logger=run.logger,
         extra={"policy": policy_cfg.to_dict(), "run": key},
         device=device,
         prefetch=bool(cfg.train.prefetch),

@@ -14,13 +14,10 @@ execution knobs r and H do not apply (written as null in results.json).
 
 from __future__ import annotations
 
-import time
-from pathlib import Path
-
 import hydra
 import matplotlib.pyplot as plt  # headless machines fall back to the Agg backend
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 from tensordict.nn import TensorDictModule
 
 from torchrl_flowvla.components import (
@@ -44,9 +41,8 @@ from torchrl_flowvla.io import (
     atomic_write_text,
     result_row,
     save_figure,
-    write_json,
 )
-from torchrl_flowvla.training.logging import make_logger
+from torchrl_flowvla.training.recipe import start_run
 from torchrl_flowvla.training.sources import RandomBatches
 from torchrl_flowvla.training.trainer import Trainer, TrainerConfig
 
@@ -259,16 +255,8 @@ def write_summary(cfg, rows_by_cond, path, elapsed):
 
 @hydra.main(config_path="conf", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    from hydra.core.hydra_config import HydraConfig
-
-    OmegaConf.set_struct(cfg, False)
-    cfg._preset = HydraConfig.get().runtime.choices.get("preset", "?")
-    validate(cfg)
-    start = time.time()
-    device = torch.device(cfg.device)
-    out_dir = Path(cfg.out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    logger = make_logger(cfg.logger, "toy_ring", out_dir / "logs")
+    run = start_run(cfg, "toy_ring", validate)
+    device, out_dir, logger = run.device, run.out_dir, run.logger
     t_grid = torch.linspace(0, 1, int(cfg.eval.t_points))
     schedule = make_time_sampler(cfg.schedule).spec
     rows, summary_rows = [], {}
@@ -379,17 +367,8 @@ def main(cfg: DictConfig) -> None:
         }
         rows.append(result_row("toy_ring", "energy_distance_floor", floor, condition=c))
 
-    elapsed = time.time() - start
-    write_json(
-        out_dir / "results.json",
-        {
-            "experiment": "toy_ring",
-            "preset": cfg._preset,
-            "config": OmegaConf.to_container(cfg, resolve=True),
-            "wall_time_s": elapsed,
-            "rows": rows,
-        },
-    )
+    elapsed = run.elapsed
+    run.write_results(rows)
     write_summary(cfg, summary_rows, out_dir / "summary.md", elapsed)
     plot_figure(cfg, toys, heldouts, t_grid, oracles, learned, out_dir / "figure_profiles.png")
     plot_samples(cfg, samples, heldouts, out_dir / "figure_samples.png")
