@@ -221,3 +221,30 @@ def test_ddp_two_processes_average_to_the_full_batch_gradient(tmp_path):
     assert one.keys() == two.keys()
     for name in one:
         assert torch.allclose(one[name], two[name], atol=1e-6), name
+
+
+def test_grad_accumulation_averages_the_micro_batches():
+    # two accumulated micro-batches give the gradient of their mean loss
+    trainer, head = make(steps=1, grad_accum=2, clip_grad=None, ema_decay=None, warmup_steps=0)
+    g = torch.Generator().manual_seed(5)
+    t, x0 = torch.rand(32, generator=g), torch.randn(32, 2, generator=g)
+    loss = trainer.loss_module
+    loss.sample_time = lambda td: t
+    loss.sample_noise = lambda x1: x0
+    seen, grads = [], {}
+    draw = trainer.source.sample
+
+    def record():
+        seen.append(draw())
+        return seen[-1]
+
+    trainer.source.sample = record
+    trainer.optimizer.step = lambda: grads.update(
+        {n: p.grad.clone() for n, p in head.named_parameters()}
+    )
+    trainer.fit()
+    assert len(seen) == 2 and not torch.equal(seen[0]["action"], seen[1]["action"])
+    head.zero_grad()
+    ((loss(seen[0])["loss_flow"] + loss(seen[1])["loss_flow"]) / 2).backward()
+    for name, p in head.named_parameters():
+        assert torch.allclose(grads[name], p.grad, atol=1e-6), name
