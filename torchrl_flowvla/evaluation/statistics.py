@@ -15,6 +15,9 @@ __all__ = [
     "mode_hit_rate",
     "profile_follows",
     "mean_pairwise_distance",
+    "wilson_interval",
+    "mcnemar_exact",
+    "paired_bootstrap",
 ]
 
 
@@ -105,3 +108,62 @@ def mean_pairwise_distance(x: torch.Tensor) -> float:
     if n < 2:
         raise ValueError(f"mean_pairwise_distance needs at least 2 samples, got {n}")
     return float(torch.cdist(flat, flat).sum() / (n * (n - 1)))
+
+
+# -- closed-loop success statistics ------------------------------------------------------------
+def wilson_interval(successes: int, n: int, *, z: float = 1.959963984540054) -> tuple[float, float]:
+    """Wilson score interval of a success rate (95% by default): ``(low, high)`` in [0, 1]."""
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ValueError(f"n must be an integer >= 1, got n={n!r}")
+    if isinstance(successes, bool) or not isinstance(successes, int) or not 0 <= successes <= n:
+        raise ValueError(f"successes must be an integer in [0, n={n}], got {successes!r}")
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def mcnemar_exact(a: Sequence[bool], b: Sequence[bool]) -> dict:
+    """Exact McNemar test of two decoders on the same episodes: the discordant counts
+    ``b01`` (a failed, b succeeded) and ``b10`` (a succeeded, b failed), and the two-sided
+    binomial p-value ``min(1, 2 P(X <= min(b01, b10)))`` with ``X ~ Bin(b01 + b10, 1/2)``."""
+    a, b = [bool(x) for x in a], [bool(x) for x in b]
+    if len(a) != len(b) or not a:
+        raise ValueError(
+            f"paired outcomes must be non-empty and of equal length, got {len(a)}, {len(b)}"
+        )
+    b01 = sum(1 for x, y in zip(a, b, strict=True) if not x and y)
+    b10 = sum(1 for x, y in zip(a, b, strict=True) if x and not y)
+    n = b01 + b10
+    if n == 0:
+        return {"b01": 0, "b10": 0, "p_value": 1.0}
+    k = min(b01, b10)
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2**n
+    return {"b01": b01, "b10": b10, "p_value": min(1.0, 2 * tail)}
+
+
+def paired_bootstrap(
+    a: Sequence[float],
+    b: Sequence[float],
+    *,
+    n_boot: int = 10_000,
+    seed: int = 0,
+    level: float = 0.95,
+) -> dict:
+    """Mean difference ``mean(b - a)`` over paired episodes with a percentile bootstrap
+    interval (episodes resampled with replacement, from a seeded generator)."""
+    x = torch.as_tensor([float(v) for v in b], dtype=torch.float64) - torch.as_tensor(
+        [float(v) for v in a], dtype=torch.float64
+    )
+    if x.numel() == 0 or len(a) != len(b):
+        raise ValueError("paired samples must be non-empty and of equal length")
+    if not 0 < level < 1 or n_boot < 1:
+        raise ValueError(f"need 0 < level < 1 and n_boot >= 1, got {level}, {n_boot}")
+    g = torch.Generator().manual_seed(int(seed))
+    idx = torch.randint(x.numel(), (int(n_boot), x.numel()), generator=g)
+    means = x[idx].mean(1)
+    lo, hi = torch.quantile(
+        means, torch.tensor([(1 - level) / 2, (1 + level) / 2], dtype=torch.float64)
+    )
+    return {"mean": float(x.mean()), "low": float(lo), "high": float(hi)}
