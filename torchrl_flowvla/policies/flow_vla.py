@@ -453,6 +453,10 @@ class FlowVLAPolicy(VLAWrapperBase):
         self.check_observation(tensordict)
         fs = self._call_fs or check_flow_steps(self.fs)
         work = tensordict.select(*self.encoder.in_keys, NOISE, strict=False)
+        device = self.action_low.device
+        probe = work.get(self.encoder.in_keys[0])
+        if getattr(probe, "device", device) != device:  # a CPU env's observations, a GPU policy
+            work = work.to(device)
         with torch.no_grad(), _eval_mode(self):
             x = self._sampler_cached().forward(work, fs=fs, generator=self._call_generator)
             chunk = self.unnormalize_chunk(x.get(ACTION_NORM))
