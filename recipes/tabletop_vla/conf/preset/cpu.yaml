@@ -1,5 +1,5 @@
 # @package _global_
-# One policy over the four suites: about 20 min of training on this 2-core CPU, 0.28M
+# One policy over the four suites: about 15 min of training on this 2-core CPU, 0.28M
 # parameters (width-16 CNNs, 16 tokens per camera, d=64, depth 3). These are the
 # config.yaml defaults, repeated here so the preset reads on its own.
 train:
