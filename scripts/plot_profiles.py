@@ -11,6 +11,7 @@ from pathlib import Path
 
 import matplotlib.pyplot as plt
 
+from torchrl_flowvla.evaluation.figures import plot_velocity_profiles
 from torchrl_flowvla.io import save_figure
 
 
@@ -20,27 +21,17 @@ def main() -> None:
     parser.add_argument("--out", required=True)
     args = parser.parse_args()
     fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    profiles = []
     for path in args.results:
         data = json.loads(Path(path).read_text())
         rows = [r for r in data["rows"] if r["metric"] == "heldout_v_mse"]
         if not rows:
             raise SystemExit(f"{path} holds no heldout_v_mse rows")
-        t = [r["t"] for r in rows]
-        ax.errorbar(
-            t,
-            [r["value"] for r in rows],
-            yerr=[r["sem"] for r in rows],
-            marker="o",
-            ms=3,
-            capsize=2,
-            label=f"{data['schedule']} ({data['steps']} steps)",
+        label = f"{data['schedule']} ({data['steps']} steps)"
+        profiles.append(
+            (label, [r["t"] for r in rows], [r["value"] for r in rows], [r["sem"] for r in rows])
         )
-    ax.set_yscale("log")
-    ax.set_xlabel("t (paper: 0 = noise, 1 = data)")
-    ax.set_ylabel("held-out v-MSE (sum over dims)")
-    top = ax.secondary_xaxis("top", functions=(lambda x: 1 - x, lambda x: 1 - x))
-    top.set_xlabel("tau = 1 - t (OpenPI)")
-    ax.legend(fontsize=8)
+    plot_velocity_profiles(ax, profiles)
     fig.tight_layout()
     save_figure(fig, args.out, dpi=120)
     print(f"wrote {args.out}")

@@ -200,6 +200,7 @@ DDP_SCRIPT = textwrap.dedent(
     if rank == 0:
         torch.save(grads, sys.argv[1])
     if world > 1:
+        dist.barrier()  # both ranks done before teardown (gloo can abort a rank torn down early)
         dist.destroy_process_group()
     """
 )
@@ -213,8 +214,9 @@ def test_ddp_two_processes_average_to_the_full_batch_gradient(tmp_path):
         [sys.executable, str(script), str(tmp_path / "one.pt")], env=env, capture_output=True
     )
     assert single.returncode == 0, single.stderr.decode()[-2000:]
-    torchrun = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2"]
-    torchrun += ["--master_port=29533", str(script), str(tmp_path / "two.pt")]
+    # --standalone: a local rendezvous on a free port (a fixed port can still be in TIME_WAIT)
+    torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2"]
+    torchrun += [str(script), str(tmp_path / "two.pt")]
     double = subprocess.run(torchrun, env=env, capture_output=True, timeout=240)
     assert double.returncode == 0, double.stderr.decode()[-2000:]
     one, two = torch.load(tmp_path / "one.pt"), torch.load(tmp_path / "two.pt")

@@ -36,6 +36,7 @@ from torchrl_flowvla.data.tabletop_demos import (
     write_demos,
 )
 from torchrl_flowvla.envs import get_task
+from torchrl_flowvla.evaluation.figures import plot_velocity_profiles
 from torchrl_flowvla.io import (
     atomic_write_text,
     result_row,
@@ -175,15 +176,7 @@ def write_figures(run_dir: Path, history: list[dict], profile: dict, schedule: s
     save_figure(fig, run_dir / "figure_training.png", dpi=120)
     plt.close(fig)
     fig, ax = plt.subplots(figsize=(5, 3.4))
-    t = profile["t"].tolist()
-    v, sem = profile["v_mse"].tolist(), profile["sem"].tolist()
-    ax.errorbar(t, v, yerr=sem, marker="o", ms=3, capsize=2)
-    ax.set_xlabel("t (paper: 0 = noise, 1 = data)")
-    ax.set_ylabel("held-out v-MSE (sum over dims)")
-    top = ax.secondary_xaxis("top", functions=(lambda x: 1 - x, lambda x: 1 - x))
-    top.set_xlabel("tau = 1 - t (OpenPI)")
-    ax.set_yscale("log")
-    ax.text(0.03, 0.95, schedule, transform=ax.transAxes, va="top", fontsize=9)
+    plot_velocity_profiles(ax, [(schedule, profile["t"], profile["v_mse"], profile["sem"])])
     fig.tight_layout()
     save_figure(fig, run_dir / "figure_profile.png", dpi=120)
     plt.close(fig)

@@ -268,13 +268,13 @@ class FlowMatchingLoss(LossModule):
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """``(v - (x1 - x0))^2`` times the element weights (``[*B, *event]``), and the weights."""
         keys = self.tensor_keys
-        x1 = self.masked_target(tensordict)
+        x1 = self.get_target(tensordict)
+        weight = self.element_weights(tensordict, x1)
+        if weight is not None:  # masked entries may hold anything (NaN): zero them first
+            x1 = torch.where(weight > 0, x1, torch.zeros_like(x1))
         target_v = self.path.target_velocity(work.get(keys.noise), x1)
         se = (work.get(keys.velocity) - target_v).pow(2)
-        weight = self.element_weights(tensordict, x1)
-        if weight is None:
-            return se, None
-        return torch.where(weight > 0, se * weight, torch.zeros_like(se)), weight
+        return (se, None) if weight is None else (se * weight, weight)
 
     def reduce(self, se: torch.Tensor, weight: torch.Tensor | None) -> torch.Tensor:
         """Applies ``reduction``: ``"mean"`` over supervised elements, ``"sum"`` or ``"none"``."""
@@ -284,8 +284,7 @@ class FlowMatchingLoss(LossModule):
             return se.sum()
         if weight is None:
             return se.sum() / se.numel()
-        denom = weight.sum()
-        return torch.where(denom > 0, se.sum() / denom.clamp_min(1e-12), se.sum() * 0)
+        return se.sum() / weight.sum().clamp_min(1e-12)  # all masked: 0 / tiny = 0
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict = self.prepare(tensordict)

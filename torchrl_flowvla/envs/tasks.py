@@ -569,8 +569,8 @@ def contact_pairs(physics) -> set[frozenset[int]]:
 
 
 def _touches(pairs: set[frozenset[int]], geom: int, others: frozenset[int]) -> bool:
-    """Whether ``geom`` is in contact with any geom of ``others``."""
-    return any(geom in pair and not pair.isdisjoint(others - {geom}) for pair in pairs)
+    """Whether ``geom`` is in contact with any geom of ``others`` (``geom`` not among them)."""
+    return any(geom in pair and not pair.isdisjoint(others) for pair in pairs)
 
 
 def subgoal_pose_done(physics, spec: TaskSpec, goal: Subgoal) -> bool:
@@ -597,19 +597,22 @@ def subgoal_pose_done(physics, spec: TaskSpec, goal: Subgoal) -> bool:
     raise ValueError(f"unknown subgoal kind {goal.kind!r}")
 
 
-def subgoal_done(physics, spec: TaskSpec, goal: Subgoal, pairs=None) -> bool:
-    """One subgoal now. Place-type subgoals (:data:`PLACE_KINDS`) also need the object to touch
-    its support and no part of the gripper (released), as LIBERO's contact predicates do."""
-    if not subgoal_pose_done(physics, spec, goal):
-        return False
+def subgoal_released(physics, spec: TaskSpec, goal: Subgoal, pairs) -> bool:
+    """The contact part of a subgoal: a place-type object (:data:`PLACE_KINDS`) touches its
+    support and no part of the gripper, as LIBERO's contact predicates check; other kinds pass."""
     if goal.kind not in PLACE_KINDS:
         return True
-    pairs = contact_pairs(physics) if pairs is None else pairs
-    obj = _geom_ids(physics, (f"{goal.obj}_geom",))
-    (obj_id,) = obj
+    (obj_id,) = _geom_ids(physics, (f"{goal.obj}_geom",))
     support = _geom_ids(physics, support_geoms(spec, goal))
     gripper = _geom_ids(physics, GRIPPER_GEOMS)
     return _touches(pairs, obj_id, support) and not _touches(pairs, obj_id, gripper)
+
+
+def subgoal_done(physics, spec: TaskSpec, goal: Subgoal) -> bool:
+    """One subgoal now: its pose, then (place-type) support contact and release."""
+    return subgoal_pose_done(physics, spec, goal) and subgoal_released(
+        physics, spec, goal, contact_pairs(physics)
+    )
 
 
 # ------------------------------------------------------------------ dm_control task
@@ -678,7 +681,7 @@ class TabletopTask(base.Task):
         if not all(subgoal_pose_done(physics, self.spec, g) for g in self.goals):
             return False
         pairs = contact_pairs(physics)
-        return all(subgoal_done(physics, self.spec, g, pairs) for g in self.goals)
+        return all(subgoal_released(physics, self.spec, g, pairs) for g in self.goals)
 
     def _proprio(self, physics) -> np.ndarray:
         """The gripper state, read once per physics state (before_step and the observation

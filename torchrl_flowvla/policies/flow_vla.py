@@ -463,10 +463,10 @@ class FlowVLAPolicy(VLAWrapperBase):
         return chunk.squeeze(0) if squeeze else chunk
 
     def _sampler_cached(self) -> EulerSampler:
+        """The query's sampler, built once (kept out of ``_modules``: its modules are ours)."""
         sampler = self.__dict__.get("_sampler_instance")
-        if sampler is None or sampler.event_shape[0] != self.config.H:
-            sampler = self.sampler()
-            self.__dict__["_sampler_instance"] = sampler
+        if sampler is None:
+            sampler = self.__dict__["_sampler_instance"] = self.sampler()
         return sampler
 
     # -- checkpoints ---------------------------------------------------------------------------

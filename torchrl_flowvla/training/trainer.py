@@ -484,25 +484,23 @@ class Trainer:
         autocast = (
             torch.autocast(self.device.type, dtype=torch.bfloat16) if cfg.amp == "bf16" else _null()
         )
+        params = [p for g in self.optimizer.param_groups for p in g["params"]]
+        self.loss_module.train()
         try:
             while self.step < cfg.steps and (budget is None or budget > 0):
-                self.loss_module.train()
                 self.optimizer.zero_grad(set_to_none=True)
-                metrics: dict = {}
                 for _ in range(cfg.grad_accum):
                     batch, source_state = prefetcher.next()
                     batch = batch.to(self.device)
                     with autocast:
-                        loss, metrics = self._loss(batch)
+                        loss, terms = self._loss(batch)
                     (loss / cfg.grad_accum).backward()
-                params = [p for g in self.optimizer.param_groups for p in g["params"]]
                 if cfg.clip_grad is not None:
-                    norm = torch.nn.utils.clip_grad_norm_(params, cfg.clip_grad)
-                    metrics["grad_norm"] = float(norm)
-                if not math.isfinite(float(loss.detach())):
-                    raise FloatingPointError(
-                        f"non-finite loss {float(loss.detach())} at step {self.step}"
-                    )
+                    terms["grad_norm"] = torch.nn.utils.clip_grad_norm_(params, cfg.clip_grad)
+                # the one host sync per step: a non-finite loss never reaches the weights
+                value = float(loss.detach())
+                if not math.isfinite(value):
+                    raise FloatingPointError(f"non-finite loss {value} at step {self.step}")
                 self.optimizer.step()
                 self.scheduler.step()
                 if self.ema is not None:
@@ -510,19 +508,20 @@ class Trainer:
                 self.step += 1
                 if budget is not None:
                     budget -= 1
-                metrics["loss"] = float(loss.detach())
-                metrics["lr"] = self.optimizer.param_groups[0]["lr"]
+                metrics = {"loss": value, "lr": self.optimizer.param_groups[0]["lr"]}
                 if self.step % cfg.log_every == 0 or self.step == cfg.steps:
+                    # the other terms are read back only when logged
+                    metrics.update({k: float(v) for k, v in terms.items()})
                     rate = (self.step - start_step) / max(time.perf_counter() - start, 1e-9)
-                    row = {"step": self.step, **metrics, "steps_per_s": rate}
+                    row = {"step": self.step, **metrics, "loss": value, "steps_per_s": rate}
                     self.history.append(row)
                     bar.set_postfix(
                         loss=f"{row['loss']:.4f}", lr=f"{row['lr']:.2e}", sps=f"{rate:.1f}"
                     )
                     if self.logger is not None:
-                        for name, value in row.items():
+                        for name, v in row.items():
                             if name != "step":
-                                self.logger.log_scalar(f"train/{name}", value, step=self.step)
+                                self.logger.log_scalar(f"train/{name}", v, step=self.step)
                 if self.on_step is not None:
                     self.on_step(self.step, metrics)
                 bar.update(1)
@@ -547,7 +546,7 @@ class Trainer:
 
 
 class _LossAdapter(nn.Module):
-    """Returns ``(summed loss, metrics)`` so DDP sees a tensor output."""
+    """Returns ``(summed loss, detached terms)`` so DDP sees a tensor output."""
 
     def __init__(self, loss_module: nn.Module) -> None:
         super().__init__()
@@ -558,12 +557,14 @@ class _LossAdapter(nn.Module):
 
 
 def _sum_losses(out) -> tuple[torch.Tensor, dict]:
+    """The objective (sum of the ``loss_*`` entries) and every scalar entry, detached (still
+    tensors: the Trainer reads them back only on logging steps)."""
     names = [k for k in out.keys() if isinstance(k, str) and k.startswith("loss")]
     if not names:
         raise ValueError(f"the loss module returned no 'loss_*' entry: {list(out.keys())}")
     loss = sum(out.get(k) for k in names)
-    metrics = {k: float(out.get(k).detach()) for k in out.keys() if isinstance(k, str)}
-    return loss, metrics
+    terms = {k: out.get(k).detach() for k in out.keys() if isinstance(k, str)}
+    return loss, terms
 
 
 class _null:
