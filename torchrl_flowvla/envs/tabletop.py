@@ -11,6 +11,14 @@ With ``expert=True`` the env also emits ``("expert", "action")`` (the scripted e
 action for the current state), ``("expert", "task_id")`` and ``("expert",
 "init_index")``; these are for demo collection and are not part of LiberoEnv's schema.
 
+With ``jobs=`` (an :class:`~torchrl_flowvla.envs.jobs.EpisodeQueue`) every reset claims the
+next ``(suite, task, init_index)`` job, so parallel workers share one job list and each
+episode starts from exactly its job's init state. The env then emits ``("episode",
+"task_id")``, ``("episode", "init_index")`` and ``("episode", "job")`` (the job's index in
+the queue), outside LiberoEnv's schema. Once the queue is empty an env idles: it returns
+its last observation with ``("episode", "job") = -1`` and truncates after one step,
+without stepping the physics or rendering.
+
 Rendering reuses one ``mujoco.Renderer`` per env (dm_control's ``physics.render``
 rebuilds its scene on every call).
 """
@@ -29,6 +37,7 @@ from torchrl.envs import EnvBase
 
 from torchrl_flowvla.envs import tasks as T
 from torchrl_flowvla.envs.experts import ScriptedExpert
+from torchrl_flowvla.envs.jobs import EpisodeQueue
 from torchrl_flowvla.envs.perturbations import init_state_salt, make_variant
 
 CAMERAS = ("agentview", "wrist")
@@ -74,6 +83,9 @@ class TabletopEnv(EnvBase):
         schedule: a list of (suite, task, init_index) jobs run one per episode, in order
             (after the last, episodes repeat it with ``("expert", "init_index") = -1``).
             Overrides suite, task and the init-state mode. Used by the demo writer.
+        jobs: an :class:`~torchrl_flowvla.envs.jobs.EpisodeQueue` to claim one job per
+            episode from (the evaluator's mode). Overrides suite, task and the init-state
+            mode; suite and task may then be None (the first job's task is loaded).
         device: device of the output tensordicts.
     """
 
@@ -94,9 +106,17 @@ class TabletopEnv(EnvBase):
         expert: bool = False,
         expert_seed: int = 0,
         schedule: Sequence[tuple[str, int, int]] | None = None,
+        jobs: EpisodeQueue | None = None,
         device: torch.device | str = "cpu",
     ):
         super().__init__(device=device, batch_size=torch.Size([]))
+        if jobs is not None and schedule is not None:
+            raise ValueError("give a schedule (demo writer) or jobs (evaluator), not both")
+        if jobs is not None and (suite is None or task is None):
+            first = jobs.peek()
+            if first is None:
+                raise ValueError(f"the episode queue at {jobs.root} holds no jobs")
+            suite, task = first[:2]
         if schedule is not None:
             schedule = [(str(s), int(t), int(i)) for s, t, i in schedule]
             if not schedule:
@@ -131,6 +151,9 @@ class TabletopEnv(EnvBase):
         self.perturbation = perturbation
         self.expert_enabled, self.expert_seed = expert, expert_seed
         self.schedule = schedule
+        self.jobs = jobs
+        self._job = -1
+        self._last_obs: TensorDict | None = None
         self._max_steps_arg = max_steps
         self._episode = 0
         self._rng = np.random.default_rng(0)
@@ -180,6 +203,13 @@ class TabletopEnv(EnvBase):
                 action=Unbounded(shape=(T.ACTION_DIM,), dtype=torch.float32, device=self.device),
                 task_id=Unbounded(shape=(1,), dtype=torch.int64, device=self.device),
                 init_index=Unbounded(shape=(1,), dtype=torch.int64, device=self.device),
+                shape=(),
+            )
+        if self.jobs is not None:
+            self.observation_spec["episode"] = Composite(
+                task_id=Unbounded(shape=(1,), dtype=torch.int64, device=self.device),
+                init_index=Unbounded(shape=(1,), dtype=torch.int64, device=self.device),
+                job=Unbounded(shape=(1,), dtype=torch.int64, device=self.device),
                 shape=(),
             )
         self.action_spec = Bounded(
@@ -233,11 +263,30 @@ class TabletopEnv(EnvBase):
                 batch_size=_SCALAR,
                 device=_CPU,
             )
+        if self.jobs is not None:
+            out["episode"] = unsafe(
+                {
+                    "task_id": torch.tensor([task_id(self.suite, self.task_index)]),
+                    "init_index": torch.tensor([self._init_index]),
+                    "job": torch.tensor([self._job]),
+                },
+                batch_size=_SCALAR,
+                device=_CPU,
+            )
         td = unsafe(out, batch_size=_SCALAR, device=_CPU)
         return td if self.device == _CPU else td.to(self.device)
 
     # -- EnvBase API ---------------------------------------------------------------------
     def _next_init_index(self) -> int:
+        if self.jobs is not None:
+            claimed = self.jobs.claim()
+            if claimed is None:
+                self._job = -1
+                return 0
+            self._job, (suite, task, index) = claimed
+            if (suite, task) != (self.suite, self.task_index):
+                self._load(suite, task)
+            return index
         if self.schedule is not None:
             k = min(self._episode, len(self.schedule) - 1)
             suite, task, index = self.schedule[k]
@@ -252,6 +301,8 @@ class TabletopEnv(EnvBase):
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         self._init_index = self._next_init_index()
+        if self.jobs is not None and self._job < 0 and self._last_obs is not None:
+            return self._idle_observation()
         state_index = max(self._init_index, 0) % len(self.init_states)
         self.dm_task.init_state = self.init_states[state_index]
         time_step = self.dm_env.reset()
@@ -263,9 +314,24 @@ class TabletopEnv(EnvBase):
         self._elapsed = 0
         out = self._observe(time_step)
         out.update(self.full_done_spec.zero())
+        if self.jobs is not None:
+            self._last_obs = out
+        return out
+
+    def _idle_observation(self, done: bool = False) -> TensorDictBase:
+        """The last observation, marked job -1 (an idle worker: the queue is empty)."""
+        out = self._last_obs.clone()
+        out["episode", "job"] = torch.tensor([-1], device=out.device)
+        out["success"] = torch.zeros_like(out["success"])
+        flags = torch.tensor([[False], [done], [done]], device=out.device)
+        out.update({"terminated": flags[0], "truncated": flags[1], "done": flags[2]})
+        if done:
+            out["reward"] = torch.zeros(1, device=out.device)
         return out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.jobs is not None and self._job < 0 and self._last_obs is not None:
+            return self._idle_observation(done=True)
         action = tensordict.get("action").detach().cpu().numpy().astype(np.float64)
         time_step = self.dm_env.step(action)
         self._elapsed += 1

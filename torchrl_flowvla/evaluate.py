@@ -1,0 +1,113 @@
+"""Closed-loop evaluation of a saved FlowVLAPolicy on the tabletop suites.
+
+    python -m torchrl_flowvla.evaluate checkpoint=PATH suites=[goal] fs=[1,10] replan=10 \\
+        workers=2 videos=2 out_dir=runs/eval
+
+Writes ``episodes.jsonl`` (one row per episode, as it finishes), ``summary.md`` (success
+per fs and suite with Wilson intervals, the paired fs comparison with McNemar p-values,
+per-task rates), ``results.json`` and ``figure_success.png`` into ``out_dir``. Run it again
+to resume a killed evaluation; a different config in the same ``out_dir`` is refused
+unless ``overwrite=true``.
+
+Options (``key=value``): checkpoint (required), suites, tasks, init_states, init_indices,
+fs, replan, seed, workers, videos, max_steps, out_dir, overwrite, schedule (a label for the
+tables; read from the run's results.json beside the checkpoint when absent), device,
+threads.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import torch
+from omegaconf import OmegaConf
+
+import torchrl_flowvla  # noqa: F401  (sets MUJOCO_GL)
+from torchrl_flowvla.evaluation.closed_loop import EvalConfig, Evaluator
+from torchrl_flowvla.evaluation.tables import write_report
+from torchrl_flowvla.policies import FlowVLAPolicy
+
+OPTIONS = {
+    "checkpoint": None,
+    "suites": ["spatial", "object", "goal", "long"],
+    "tasks": None,
+    "init_states": 50,
+    "init_indices": None,
+    "fs": [1, 10],
+    "replan": 10,
+    "seed": 0,
+    "workers": 1,
+    "videos": 0,
+    "max_steps": None,
+    "out_dir": "runs/evaluate",
+    "overwrite": False,
+    "schedule": None,
+    "device": "cpu",
+    "threads": None,
+}
+EVAL_FIELDS = (
+    "suites",
+    "tasks",
+    "init_states",
+    "init_indices",
+    "fs",
+    "replan",
+    "seed",
+    "workers",
+    "videos",
+    "max_steps",
+)
+
+
+def parse(argv: list[str]) -> dict:
+    """``key=value`` arguments over :data:`OPTIONS`; an unknown key is refused by name."""
+    given = OmegaConf.to_container(OmegaConf.from_cli(argv), resolve=True)
+    unknown = sorted(set(given) - set(OPTIONS))
+    if unknown:
+        raise SystemExit(f"unknown option(s) {unknown}; the options are {sorted(OPTIONS)}")
+    opts = {**OPTIONS, **given}
+    if not opts["checkpoint"]:
+        raise SystemExit("checkpoint=PATH is required (a policy.pt written by a recipe)")
+    return opts
+
+
+def schedule_label(checkpoint: Path) -> str | None:
+    """The time schedule recorded by the recipe that trained ``checkpoint``, if any."""
+    results = checkpoint.parent / "results.json"
+    if results.exists():
+        return json.loads(results.read_text()).get("schedule")
+    return None
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    opts = parse(sys.argv[1:] if argv is None else argv)
+    if opts["threads"]:
+        torch.set_num_threads(int(opts["threads"]))
+    checkpoint = Path(opts["checkpoint"])
+    if not checkpoint.exists():
+        raise SystemExit(f"checkpoint={checkpoint} does not exist")
+    config = EvalConfig(**{k: opts[k] for k in EVAL_FIELDS})
+    policy = FlowVLAPolicy.from_checkpoint(checkpoint, device=opts["device"])
+    schedule = opts["schedule"] or schedule_label(checkpoint) or policy.config.schedule
+    evaluator = Evaluator(
+        policy, config, opts["out_dir"], label={"schedule": schedule}, overwrite=opts["overwrite"]
+    )
+    rows = evaluator.run()
+    summary = write_report(
+        rows,
+        opts["out_dir"],
+        title=f"closed-loop evaluation of {checkpoint}",
+        notes=f"r={config.replan}, H={policy.config.H}, seed={config.seed}, "
+        f"{len(evaluator.jobs)} jobs per fs.",
+    )
+    print(summary.read_text())
+    return rows
+
+
+if __name__ == "__main__":
+    try:
+        main()
+    except ValueError as err:  # a bad option, suite, task, checkpoint (SchemaError) or out_dir
+        raise SystemExit(f"error: {err}") from None

@@ -1,0 +1,477 @@
+"""Closed-loop evaluation of a :class:`~torchrl_flowvla.policies.FlowVLAPolicy` on the
+tabletop suites.
+
+An evaluation is a list of jobs ``(suite, task, init_index)`` run once per flow-step
+count ``fs``. Env workers (a ``ParallelEnv``; one in-process env for ``workers=1``) claim
+jobs from one :class:`~torchrl_flowvla.envs.jobs.EpisodeQueue`, so every episode starts
+from exactly its init state whatever the worker count. The policy runs as
+``make_actor(policy, replan_steps=r)``, batched across the workers, and decodes from noise
+seeded by ``(task, init_index, seed, step)``: fs=1 and fs=10 see the same init states and
+the same noise draws (paired). Each finished episode is appended to ``episodes.jsonl`` at
+once, so a killed evaluation resumes where it stopped.
+
+Paper coordinate: ``t = 0`` is noise, ``t = 1`` is data (the policy integrates 0 -> 1).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from torchrl.envs import EnvBase, ParallelEnv, SerialEnv, StepCounter, TransformedEnv
+from torchrl.modules import MultiStepActorWrapper
+from tqdm.auto import tqdm
+
+from torchrl_flowvla.components.keys import NOISE
+from torchrl_flowvla.envs import SUITES, TASKS_PER_SUITE, TabletopEnv, get_task
+from torchrl_flowvla.envs import tasks as T
+from torchrl_flowvla.envs.jobs import EpisodeQueue, check_jobs
+from torchrl_flowvla.io import write_json
+from torchrl_flowvla.policies import FlowVLAPolicy, actor_transforms
+from torchrl_flowvla.policies.flow_vla import CHUNK_KEY
+
+__all__ = [
+    "EVAL_TASK_ID",
+    "EVAL_INIT_INDEX",
+    "EVAL_JOB",
+    "EvalConfig",
+    "EvaluationError",
+    "EpisodeNoise",
+    "Evaluator",
+    "make_eval_actor",
+    "make_eval_env",
+]
+
+EVAL_TASK_ID = ("episode", "task_id")  # [B, 1] int64, suite-major in [0, 40)
+EVAL_INIT_INDEX = ("episode", "init_index")  # [B, 1] int64
+EVAL_JOB = ("episode", "job")  # [B, 1] int64, -1 for an idle worker
+STEP_COUNT = "step_count"  # [B, 1] int64, from StepCounter
+JSONL = "episodes.jsonl"
+IDENTITY = "eval_config.json"
+
+
+class EvaluationError(RuntimeError):
+    """A failure during an evaluation (a worker crash); the message names the jobs that were
+    running and says that the finished episodes are kept for a resume."""
+
+
+@dataclasses.dataclass
+class EvalConfig:
+    """What to evaluate: the jobs, the decoders and the execution.
+
+    Args:
+        suites: suites to run (spatial | object | goal | long).
+        tasks: task indices in [0, 10) per suite; None for all ten.
+        init_states: init indices ``0..init_states-1`` per task (LIBERO's protocol: 50).
+        init_indices: an explicit list of init indices instead (overrides ``init_states``).
+        fs: Euler-step counts to evaluate, each on every job (the paired comparison).
+        replan: ``r``, actions executed per query (``1 <= r <= H``).
+        seed: seeds the decoding noise of every episode (with task, init index and step).
+        workers: env worker processes (1: one env in this process).
+        videos: mp4 videos of the first ``videos`` jobs per task (per fs).
+        max_steps: episode step limit; None for the suite's limit.
+    """
+
+    suites: Sequence[str] = SUITES
+    tasks: Sequence[int] | None = None
+    init_states: int = T.N_INIT_STATES
+    init_indices: Sequence[int] | None = None
+    fs: Sequence[int] = (1, 10)
+    replan: int = 10
+    seed: int = 0
+    workers: int = 1
+    videos: int = 0
+    max_steps: int | None = None
+
+    def __post_init__(self) -> None:
+        self.suites = [self.suites] if isinstance(self.suites, str) else list(self.suites)
+        self.fs = [self.fs] if isinstance(self.fs, int) else list(self.fs)
+        if self.tasks is not None:
+            self.tasks = [self.tasks] if isinstance(self.tasks, int) else list(self.tasks)
+        if self.init_indices is not None:
+            self.init_indices = list(self.init_indices)
+        if not self.suites:
+            raise ValueError("suites is empty")
+        for suite in self.suites:
+            if suite not in SUITES:
+                raise ValueError(f"unknown suite {suite!r}; the suites are {SUITES}")
+        for task in self.tasks or ():
+            if isinstance(task, bool) or not isinstance(task, int):
+                raise ValueError(f"tasks must be integers, got {task!r}")
+            get_task(self.suites[0], task)  # names a task outside [0, 10)
+        _int_at_least("init_states", self.init_states, 1)
+        indices = self.init_indices or range(self.init_states)
+        for i in indices:
+            if isinstance(i, bool) or not isinstance(i, int) or not 0 <= i < T.N_INIT_STATES:
+                raise ValueError(
+                    f"init indices must be integers in [0, {T.N_INIT_STATES}), got {i!r}"
+                )
+        if self.init_indices is None and self.init_states > T.N_INIT_STATES:
+            raise ValueError(
+                f"init_states={self.init_states} exceeds the {T.N_INIT_STATES} seeded init "
+                f"states per task"
+            )
+        if not self.fs:
+            raise ValueError("fs is empty")
+        for fs in self.fs:
+            _int_at_least("fs", fs, 1)
+        if len(set(self.fs)) != len(self.fs):
+            raise ValueError(f"fs lists a value twice: {self.fs}")
+        _int_at_least("replan", self.replan, 1)
+        _int_at_least("workers", self.workers, 1)
+        _int_at_least("videos", self.videos, 0)
+        if self.max_steps is not None:
+            _int_at_least("max_steps", self.max_steps, 1)
+        _int_at_least("seed", self.seed, 0)
+
+    def jobs(self) -> list[tuple[str, int, int]]:
+        """Every ``(suite, task, init_index)``: suite-major, then task, then init index."""
+        tasks = self.tasks if self.tasks is not None else range(TASKS_PER_SUITE)
+        inits = self.init_indices if self.init_indices is not None else range(self.init_states)
+        return check_jobs([(s, t, i) for s in self.suites for t in tasks for i in inits])
+
+    def check_policy(self, policy: FlowVLAPolicy) -> None:
+        """Raises ``ValueError`` if ``r > H``."""
+        H = policy.config.H
+        if self.replan > H:
+            raise ValueError(f"replan={self.replan} exceeds the policy's horizon H={H}")
+
+    def identity(self) -> dict:
+        """The fields that change results (not ``workers`` or ``videos``)."""
+        out = dataclasses.asdict(self)
+        for field in ("workers", "videos"):
+            out.pop(field)
+        out["jobs"] = hashlib.sha256(json.dumps(self.jobs()).encode()).hexdigest()[:16]
+        return out
+
+
+def _int_at_least(name: str, value, low: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+
+
+# -- the env and the actor ------------------------------------------------------------------------
+def make_eval_env(
+    queue: EpisodeQueue,
+    *,
+    image_size: int = 64,
+    wrist: bool = True,
+    max_steps: int | None = None,
+) -> TabletopEnv:
+    """One worker's env: a :class:`TabletopEnv` that claims its episodes from ``queue``
+    (module-level, so spawned ``ParallelEnv`` workers can import it)."""
+    return TabletopEnv(
+        jobs=queue,
+        image_size=image_size,
+        wrist_camera="wrist" if wrist else None,
+        max_steps=max_steps,
+    )
+
+
+class EpisodeNoise(TensorDictModuleBase):
+    """Writes the decoding noise ``("flow", "x0")`` ``[B, H, D]`` of each row from a generator
+    seeded by ``(seed, task_id, init_index, step_count)``: the same episode and step always get
+    the same draw, whatever the batch, the worker or ``fs``. Drawn on CPU, then moved to
+    ``device``, so CPU and CUDA runs decode from the same noise."""
+
+    in_keys = [EVAL_TASK_ID, EVAL_INIT_INDEX, STEP_COUNT]
+    out_keys = [NOISE]
+
+    def __init__(self, H: int, width: int, *, seed: int = 0, device=None) -> None:
+        super().__init__()
+        self.H, self.width, self.seed, self.device = H, width, int(seed), device
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        rows = torch.stack(
+            [
+                tensordict.get(EVAL_TASK_ID).reshape(-1),
+                tensordict.get(EVAL_INIT_INDEX).reshape(-1),
+                tensordict.get(STEP_COUNT).reshape(-1),
+            ],
+            -1,
+        ).tolist()
+        noise = torch.empty(len(rows), self.H, self.width)
+        g = torch.Generator()
+        for k, (task, init, step) in enumerate(rows):
+            g.manual_seed(episode_seed(self.seed, task, init, step))
+            noise[k] = torch.randn(self.H, self.width, generator=g)
+        device = self.device or tensordict.device or "cpu"
+        tensordict.set(NOISE, noise.reshape(*tensordict.batch_size, self.H, self.width).to(device))
+        return tensordict
+
+
+def episode_seed(seed: int, task_id: int, init_index: int, step: int) -> int:
+    """A 63-bit seed for one query of one episode (numpy's SeedSequence mixing)."""
+    state = np.random.SeedSequence([int(seed), int(task_id), int(init_index), int(step)])
+    return int(state.generate_state(1, np.uint64)[0] >> np.uint64(1))
+
+
+def make_eval_actor(policy: FlowVLAPolicy, replan_steps: int, *, seed: int = 0):
+    """``MultiStepActorWrapper`` over (episode noise -> policy): a query every ``r`` actions,
+    decoded from :class:`EpisodeNoise`."""
+    cfg = policy.config
+    noise = EpisodeNoise(cfg.H, cfg.model_action_dim, seed=seed, device=policy.action_low.device)
+    return MultiStepActorWrapper(
+        TensorDictSequential(noise, policy),
+        n_steps=cfg.H,
+        replan_interval=replan_steps,
+        chunk_keys=[CHUNK_KEY],
+    )
+
+
+# -- the evaluator ------------------------------------------------------------------------------
+class Evaluator:
+    """Runs :class:`EvalConfig`'s jobs with ``policy`` and writes one JSONL row per episode.
+
+    Args:
+        policy: the policy (its ``fs`` is set per pass and restored afterwards).
+        config: the evaluation.
+        out_dir: where ``episodes.jsonl``, ``eval_config.json`` and ``videos/`` go.
+
+    Keyword Args:
+        label: free-form metadata written into each row (e.g. ``{"schedule": "shift(4)"}``).
+        overwrite: discard results of a different config found in ``out_dir`` (else refused).
+        env_factory: builds one worker's env from ``(queue, image_size=, wrist=, max_steps=)``;
+            must be importable by spawned workers. Defaults to :func:`make_eval_env`.
+        progress: show a progress bar.
+    """
+
+    def __init__(
+        self,
+        policy: FlowVLAPolicy,
+        config: EvalConfig,
+        out_dir: str | Path,
+        *,
+        label: dict | None = None,
+        overwrite: bool = False,
+        env_factory: Callable[..., EnvBase] = make_eval_env,
+        progress: bool = True,
+    ) -> None:
+        config.check_policy(policy)
+        self.policy, self.config = policy, config
+        self.out_dir = Path(out_dir)
+        self.label = dict(label or {})
+        self.env_factory, self.progress = env_factory, progress
+        self.jobs = config.jobs()
+        self._in_flight: list = []
+        self._check_env()
+        self._claim_out_dir(overwrite)
+
+    # -- checks before any episode ------------------------------------------------------------
+    def _env_kwargs(self) -> dict:
+        cfg = self.policy.config
+        return {
+            "image_size": cfg.image_size,
+            "wrist": "wrist_image" in cfg.cameras,
+            "max_steps": self.config.max_steps,
+        }
+
+    def _check_env(self) -> None:
+        """Builds one env of the first job and checks the policy against its specs
+        (action width, cameras, image size, state width): a ``SchemaError`` before any work."""
+        with tempfile.TemporaryDirectory() as root:
+            env = self.env_factory(EpisodeQueue(root, self.jobs[:1]), **self._env_kwargs())
+            try:
+                self.policy.check_env(env)
+            finally:
+                env.close()
+
+    def _claim_out_dir(self, overwrite: bool) -> None:
+        identity = {"policy": self._policy_digest(), "label": self.label, **self.config.identity()}
+        path = self.out_dir / IDENTITY
+        if path.exists():
+            old = json.loads(path.read_text())
+            if old != identity:
+                if not overwrite:
+                    diff = sorted(
+                        k for k in set(old) | set(identity) if old.get(k) != identity.get(k)
+                    )
+                    raise ValueError(
+                        f"{self.out_dir} holds results of a different evaluation (differing: "
+                        f"{diff}); choose another out_dir or pass overwrite=true"
+                    )
+                (self.out_dir / JSONL).unlink(missing_ok=True)
+        write_json(path, identity)
+
+    def _policy_digest(self) -> str:
+        h = hashlib.sha256(json.dumps(self.policy.config.to_dict(), sort_keys=True).encode())
+        for name, tensor in sorted(self.policy.state_dict().items()):
+            h.update(name.encode())
+            h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+        return h.hexdigest()[:16]
+
+    # -- results ---------------------------------------------------------------------------------
+    @property
+    def jsonl(self) -> Path:
+        return self.out_dir / JSONL
+
+    def finished(self) -> list[dict]:
+        """The rows already in ``episodes.jsonl`` (a torn last line from a kill is skipped)."""
+        if not self.jsonl.exists():
+            return []
+        rows = []
+        for line in self.jsonl.read_text().splitlines():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+        return rows
+
+    def _append(self, row: dict) -> None:
+        with open(self.jsonl, "a") as f:
+            f.write(json.dumps(row) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+
+    # -- running -----------------------------------------------------------------------------------
+    def run(self) -> list[dict]:
+        """Runs every pending episode (every fs, every job) and returns all rows, resumed
+        ones included, in job order."""
+        done = {(r["fs"], r["suite"], r["task"], r["init_index"]) for r in self.finished()}
+        pending = {fs: [j for j in self.jobs if (fs, *j) not in done] for fs in self.config.fs}
+        total = len(self.jobs) * len(self.config.fs)
+        if any(pending.values()):
+            self._run_pending(pending, total, total - sum(map(len, pending.values())))
+        order = {
+            (fs, *j): k
+            for k, (fs, j) in enumerate((fs, j) for fs in self.config.fs for j in self.jobs)
+        }
+        rows = [
+            r for r in self.finished() if (r["fs"], r["suite"], r["task"], r["init_index"]) in order
+        ]
+        return sorted(rows, key=lambda r: order[(r["fs"], r["suite"], r["task"], r["init_index"])])
+
+    def _make_env(self, queue: EpisodeQueue) -> TransformedEnv:
+        factory = partial(self.env_factory, queue, **self._env_kwargs())
+        workers = self.config.workers
+        if workers == 1:
+            base = SerialEnv(1, factory)
+        else:
+            base = ParallelEnv(workers, factory, mp_start_method="spawn")
+        env = TransformedEnv(base, actor_transforms(self.policy))
+        env.append_transform(StepCounter())
+        return env
+
+    def _run_pending(self, pending: dict, total: int, already: int) -> None:
+        queue = EpisodeQueue(self.out_dir / "queue", next(v for v in pending.values() if v))
+        env = self._make_env(queue)
+        bar = tqdm(total=total, initial=already, desc="episodes", disable=not self.progress)
+        successes = [r["success"] for r in self.finished()]
+        fs_before = self.policy.fs
+        try:
+            for fs, jobs in pending.items():
+                if not jobs:
+                    continue
+                queue.load(jobs)
+                self.policy.fs = fs
+                self._run_pass(env, fs, jobs, bar, successes)
+        except EvaluationError:
+            raise
+        except Exception as err:
+            raise EvaluationError(
+                f"the evaluation failed ({type(err).__name__}: {err}) while running jobs "
+                f"{self._in_flight}; {len(self.finished())} finished episodes "
+                f"are kept in {self.jsonl}: run it again to resume"
+            ) from err
+        finally:
+            self.policy.fs = fs_before
+            bar.close()
+            try:
+                env.close(raise_if_closed=False)
+            except Exception:  # noqa: BLE001 - a crashed worker may refuse a clean close
+                pass
+
+    def _run_pass(self, env, fs: int, jobs: list, bar, successes: list) -> None:
+        cfg, H = self.config, self.policy.config.H
+        actor = make_eval_actor(self.policy, cfg.replan, seed=cfg.seed)
+        video_jobs = _video_jobs(jobs, cfg.videos)
+        frames: dict[int, list] = {}
+        n_done = 0
+        td = env.reset()
+        started = [time.perf_counter()] * env.batch_size[0]
+        while n_done < len(jobs):
+            running = td.get(EVAL_JOB).reshape(-1).tolist()
+            self._in_flight = [jobs[j] for j in running if j >= 0]
+            for w, j in enumerate(running):
+                if j in video_jobs:
+                    frames.setdefault(j, []).append(_frame(td[w]))
+            td = actor(td)
+            step, td = env.step_and_maybe_reset(td)
+            nxt = step.get("next")
+            finished = nxt.get("done").reshape(-1).tolist()
+            now = time.perf_counter()
+            for w, (j, is_done) in enumerate(zip(running, finished, strict=True)):
+                if not is_done:
+                    continue
+                if j >= 0:
+                    suite, task, init = jobs[j]
+                    success = bool(nxt.get("success")[w].item())
+                    row = {
+                        "suite": suite,
+                        "task": task,
+                        "task_id": T.SUITES.index(suite) * TASKS_PER_SUITE + task,
+                        "init_index": init,
+                        "fs": fs,
+                        "r": cfg.replan,
+                        "H": H,
+                        "seed": cfg.seed,
+                        **self.label,
+                        "success": success,
+                        "steps": int(nxt.get(STEP_COUNT)[w].item()),
+                        "wall_s": round(now - started[w], 3),
+                    }
+                    self._append(row)
+                    successes.append(success)
+                    n_done += 1
+                    bar.update(1)
+                    bar.set_postfix(fs=fs, success=f"{np.mean(successes):.0%}")
+                    if j in frames:
+                        frames[j].append(_frame(nxt[w]))
+                        self._write_video(
+                            frames.pop(j), row, str(nxt[w].get("language_instruction"))
+                        )
+                started[w] = now
+        self._in_flight = []
+
+    def _write_video(self, frames: list, row: dict, instruction: str) -> None:
+        from torchrl_flowvla.evaluation.videos import write_episode_video
+
+        name = f"{row['suite']}_t{row['task']}_i{row['init_index']}_fs{row['fs']}.mp4"
+        write_episode_video(
+            self.out_dir / "videos" / name,
+            frames,
+            instruction=instruction,
+            success=row["success"],
+        )
+
+
+def _video_jobs(jobs: list, k: int) -> set[int]:
+    """Indices of the first ``k`` jobs of each (suite, task)."""
+    seen: dict[tuple, int] = {}
+    out = set()
+    for index, (suite, task, _) in enumerate(jobs):
+        n = seen.get((suite, task), 0)
+        if n < k:
+            out.add(index)
+        seen[(suite, task)] = n + 1
+    return out
+
+
+def _frame(td: TensorDictBase) -> np.ndarray:
+    """``[S, 2S, 3]`` uint8: agentview and (when present) wrist, side by side."""
+    obs = td.get("observation")
+    views = [obs.get("image")]
+    if "wrist_image" in obs.keys():
+        views.append(obs.get("wrist_image"))
+    return torch.cat([v.permute(1, 2, 0) for v in views], 1).cpu().numpy()
