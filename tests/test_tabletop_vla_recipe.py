@@ -57,13 +57,42 @@ def test_ci_preset_writes_results_profile_and_weights(ci_run):
         assert (run_dir / name).stat().st_size > 0, name
     results = json.loads((run_dir / "results.json").read_text())
     assert results["steps"] == 30 and results["schedule"] == "shift(4.0, uniform)"
-    rows = results["rows"]
+    rows = [r for r in results["rows"] if r["metric"] == "heldout_v_mse"]
     assert [r["t"] for r in rows] == pytest.approx([0, 0.25, 0.5, 0.75, 1.0])
-    assert all(r["metric"] == "heldout_v_mse" and r["H"] == 4 and r["value"] > 0 for r in rows)
+    assert all(r["H"] == 4 and r["value"] > 0 for r in rows)
     assert results["history"][-1]["step"] == 30
     policy = FlowVLAPolicy.from_checkpoint(run_dir / "policy.pt")
     assert policy.config.H == 4 and policy.config.vocab
     assert "tau = 1 - t" in (run_dir / "summary.md").read_text()
+
+
+def test_ci_preset_evaluates_closed_loop_at_each_fs(ci_run):
+    """Stage 5: 2 tasks x 2 init states at fs=1 and fs=2, paired, with latency per fs."""
+    (run_dir,) = (ci_run / "runs").iterdir()
+    (ev_dir,) = (run_dir / "closed_loop").iterdir()
+    episodes = [json.loads(line) for line in (ev_dir / "episodes.jsonl").read_text().splitlines()]
+    assert sorted((r["fs"], r["task"], r["init_index"]) for r in episodes) == sorted(
+        (fs, task, i) for fs in (1, 2) for task in (6, 8) for i in (0, 1)
+    )
+    assert all(
+        r["r"] == 4 and r["H"] == 4 and r["schedule"] == "shift(4.0, uniform)" for r in episodes
+    )
+    assert all(1 <= r["steps"] <= 40 for r in episodes)  # closed_loop.max_steps
+    rows = json.loads((run_dir / "results.json").read_text())["rows"]
+    success = [r for r in rows if r["metric"] == "success"]
+    assert {(r["fs"], r["suite"]) for r in success} == {
+        (1, "goal"),
+        (2, "goal"),
+        (1, "all"),
+        (2, "all"),
+    }
+    assert all(r["n"] == 4 and 0 <= r["ci_low"] <= r["value"] <= r["ci_high"] <= 1 for r in success)
+    latency = {r["fs"]: r["value"] for r in rows if r["metric"] == "query_latency_ms"}
+    assert set(latency) == {1, 2} and all(v > 0 for v in latency.values())
+    summary = (run_dir / "summary.md").read_text()
+    assert "Paired fs=1 against fs=2" in summary and "McNemar p" in summary
+    assert len(list((ev_dir / "videos").glob("*.mp4"))) == 4  # the first init of each task, per fs
+    assert (ev_dir / "figure_success.png").stat().st_size > 0
 
 
 def test_rerun_of_a_finished_run_trains_nothing(ci_run):

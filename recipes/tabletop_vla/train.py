@@ -5,13 +5,16 @@
   3. a FlowVLAPolicy trained with the Trainer under any time schedule (EMA, warmup-cosine,
      clipping, checkpoints; a killed run resumes from its last checkpoint);
   4. the held-out fixed-time v-MSE profile of the EMA weights, summed over the supervised
-     dims, in the paper's coordinate (t = 0 noise) with OpenPI's tau = 1 - t on a second axis.
+     dims, in the paper's coordinate (t = 0 noise) with OpenPI's tau = 1 - t on a second axis;
+  5. with ``closed_loop`` set, closed-loop success at each fs on the evaluation init states
+     (never a demo's), the paired fs comparison, the per-query latency of each fs and a
+     video of one success (the evaluator; cached and resumable per evaluation config).
 
 Every run is cached under ``out_dir/runs/<config hash>/`` with its checkpoints and its
 inference weights (``policy.pt``, the EMA), so a study that is killed resumes where it
-stopped. Closed-loop success is measured by the evaluator, not here.
+stopped.
 
-    python recipes/tabletop_vla/train.py preset=ci|cpu|paper schedule=uniform out_dir=...
+    python recipes/tabletop_vla/train.py preset=quick|ci|cpu|paper schedule=uniform out_dir=...
 """
 
 from __future__ import annotations
@@ -36,8 +39,22 @@ from torchrl_flowvla.data.tabletop_demos import (
     write_demos,
 )
 from torchrl_flowvla.envs import get_task
+from torchrl_flowvla.evaluation.closed_loop import (
+    EvalConfig,
+    Evaluator,
+    probe_observation,
+    query_latency,
+    torch_threads,
+)
 from torchrl_flowvla.evaluation.figures import plot_velocity_profiles
+from torchrl_flowvla.evaluation.tables import (
+    paired_table,
+    result_rows,
+    schedule_table,
+    write_report,
+)
 from torchrl_flowvla.io import (
+    atomic_write_bytes,
     atomic_write_text,
     result_row,
     save_figure,
@@ -98,6 +115,32 @@ def validate(cfg: DictConfig) -> None:
         raise ValueError(f"data.holdout must be in (0, 1), got {cfg.data.holdout!r}")
     if str(cfg.device).startswith("cuda") and not torch.cuda.is_available():
         raise ValueError(f"device={cfg.device!r} but CUDA is not available")
+    if cfg.closed_loop is not None:
+        eval_config(cfg).check_policy(
+            FlowVLAPolicy(
+                policy_config(cfg, image_size=64, action_dim=4, state_dim=8, vocab=("put",))
+            )
+        )
+
+
+def eval_config(cfg: DictConfig) -> EvalConfig:
+    """The closed-loop evaluation: the trained suites and tasks unless ``closed_loop`` names others."""
+    c = cfg.closed_loop
+    return EvalConfig(
+        suites=list(c.suites if c.suites is not None else cfg.data.suites),
+        tasks=[int(t) for t in (c.tasks if c.tasks is not None else cfg.data.tasks)],
+        init_states=int(c.init_states),
+        fs=[int(f) for f in c.fs],
+        replan=int(c.replan),
+        seed=int(c.seed),
+        workers=int(c.workers),
+        videos=int(c.videos),
+        max_steps=None if c.get("max_steps") is None else int(c.max_steps),
+    )
+
+
+def eval_key(config: EvalConfig) -> str:
+    return hashlib.sha256(json.dumps(config.identity(), sort_keys=True).encode()).hexdigest()[:12]
 
 
 def open_demos(cfg: DictConfig) -> TabletopDemos:
@@ -307,9 +350,98 @@ def main(cfg: DictConfig) -> None:
         f"Final training loss {history[-1]['loss']:.4f} (step {history[-1]['step']}).",
         "",
     ]
+
+    # 5. closed-loop success at each fs, paired on the same init states and noise
+    if cfg.closed_loop is not None:
+        ev_cfg = eval_config(cfg)
+        ev_dir = run_dir / "closed_loop" / eval_key(ev_cfg)
+        print(f"[tabletop_vla] closed-loop evaluation -> {ev_dir}")
+        episodes = Evaluator(ema_policy, ev_cfg, ev_dir, label={"schedule": schedule}).run()
+        write_report(
+            episodes,
+            ev_dir,
+            title=f"tabletop_vla closed loop: {schedule}",
+            experiment="tabletop_vla",
+        )
+        probe = probe_observation(ema_policy, *ev_cfg.jobs()[0][:2]).to(device)
+        with torch_threads(1):  # as the evaluator queries
+            latency = {fs: query_latency(ema_policy, probe, fs) for fs in ev_cfg.fs}
+        rows += result_rows(episodes, experiment="tabletop_vla")
+        rows += [
+            result_row(
+                "tabletop_vla",
+                "query_latency_ms",
+                ms,
+                schedule=schedule,
+                fs=fs,
+                r=ev_cfg.replan,
+                H=policy_cfg.H,
+                seed=ev_cfg.seed,
+            )
+            for fs, ms in latency.items()
+        ]
+        results["rows"] = rows
+        write_json(run_dir / "results.json", results)
+        write_json(out_dir / "results.json", results)
+        video = copy_success_video(ev_dir, out_dir)
+        lines += [
+            f"## Closed loop: {len(ev_cfg.jobs())} episodes per fs (init states "
+            f"0..{ev_cfg.init_states - 1} of the evaluation set, never a demo's), r="
+            f"{ev_cfg.replan}, H={policy_cfg.H}",
+            "",
+            "Success (%), Wilson 95% half-width:",
+            "",
+            schedule_table(episodes),
+            "",
+        ]
+        if len(ev_cfg.fs) > 1:
+            fss = sorted(ev_cfg.fs)
+            lines += [
+                f"Paired fs={fss[0]} against fs={fss[-1]} (same init states and noise):",
+                "",
+                paired_table(episodes, fss[0], fss[-1]),
+                "",
+            ]
+        lines += [
+            "Per-query latency (batch 1, one thread, median): "
+            + ", ".join(f"fs={fs}: {ms:.1f} ms" for fs, ms in latency.items())
+            + (
+                f" (ratio fs={max(latency)}/fs={min(latency)}: "
+                f"{latency[max(latency)] / latency[min(latency)]:.2f}x)"
+                if len(latency) > 1
+                else ""
+            ),
+            "",
+            f"Video of one success: {video}"
+            if video
+            else "No recorded episode succeeded "
+            "(closed_loop.videos sets how many are recorded per task).",
+            "",
+            f"Per-episode rows and per-task rates: {ev_dir}/episodes.jsonl, {ev_dir}/summary.md. "
+            f"Total wall time {time.time() - start:.0f} s.",
+            "",
+        ]
     atomic_write_text(run_dir / "summary.md", "\n".join(lines))
     atomic_write_text(out_dir / "summary.md", "\n".join(lines))
     print("\n".join(lines))
+
+
+def copy_success_video(ev_dir: Path, out_dir: Path) -> Path | None:
+    """Copies one recorded successful episode (fs=1 first) to ``out_dir/success.mp4``."""
+    videos = sorted(
+        (ev_dir / "videos").glob("*.mp4"), key=lambda p: ("_fs1." not in p.name, p.name)
+    )
+    done = {}
+    if (ev_dir / "episodes.jsonl").exists():
+        for line in (ev_dir / "episodes.jsonl").read_text().splitlines():
+            r = json.loads(line)
+            done[f"{r['suite']}_t{r['task']}_i{r['init_index']}_fs{r['fs']}.mp4"] = r["success"]
+    for video in videos:
+        if done.get(video.name):
+            target = out_dir / "success.mp4"
+            atomic_write_bytes(target, video.read_bytes())
+            return target
+    return None
 
 
 if __name__ == "__main__":

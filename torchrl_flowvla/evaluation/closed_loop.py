@@ -15,6 +15,7 @@ Paper coordinate: ``t = 0`` is noise, ``t = 1`` is data (the policy integrates 0
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -37,7 +38,7 @@ from torchrl_flowvla.components.keys import NOISE
 from torchrl_flowvla.envs import SUITES, TASKS_PER_SUITE, TabletopEnv, get_task
 from torchrl_flowvla.envs import tasks as T
 from torchrl_flowvla.envs.jobs import EpisodeQueue, check_jobs
-from torchrl_flowvla.io import write_json
+from torchrl_flowvla.io import atomic_write_text, write_json
 from torchrl_flowvla.policies import FlowVLAPolicy, actor_transforms
 from torchrl_flowvla.policies.flow_vla import CHUNK_KEY
 
@@ -51,6 +52,9 @@ __all__ = [
     "Evaluator",
     "make_eval_actor",
     "make_eval_env",
+    "probe_observation",
+    "query_latency",
+    "torch_threads",
 ]
 
 EVAL_TASK_ID = ("episode", "task_id")  # [B, 1] int64, suite-major in [0, 40)
@@ -111,17 +115,16 @@ class EvalConfig:
                 raise ValueError(f"tasks must be integers, got {task!r}")
             get_task(self.suites[0], task)  # names a task outside [0, 10)
         _int_at_least("init_states", self.init_states, 1)
-        indices = self.init_indices or range(self.init_states)
-        for i in indices:
-            if isinstance(i, bool) or not isinstance(i, int) or not 0 <= i < T.N_INIT_STATES:
-                raise ValueError(
-                    f"init indices must be integers in [0, {T.N_INIT_STATES}), got {i!r}"
-                )
         if self.init_indices is None and self.init_states > T.N_INIT_STATES:
             raise ValueError(
                 f"init_states={self.init_states} exceeds the {T.N_INIT_STATES} seeded init "
                 f"states per task"
             )
+        for i in self.init_indices or ():
+            if isinstance(i, bool) or not isinstance(i, int) or not 0 <= i < T.N_INIT_STATES:
+                raise ValueError(
+                    f"init indices must be integers in [0, {T.N_INIT_STATES}), got {i!r}"
+                )
         if not self.fs:
             raise ValueError("fs is empty")
         for fs in self.fs:
@@ -245,6 +248,9 @@ class Evaluator:
         env_factory: builds one worker's env from ``(queue, image_size=, wrist=, max_steps=)``;
             must be importable by spawned workers. Defaults to :func:`make_eval_env`.
         progress: show a progress bar.
+        threads: torch threads of this process during the run (restored after). A query is
+            a batch of at most ``workers`` rows: one thread is fastest, and two threads beside
+            busy workers (or another job) on a 2-core CPU measured a hundred times slower.
     """
 
     def __init__(
@@ -257,12 +263,13 @@ class Evaluator:
         overwrite: bool = False,
         env_factory: Callable[..., EnvBase] = make_eval_env,
         progress: bool = True,
+        threads: int | None = 1,
     ) -> None:
         config.check_policy(policy)
         self.policy, self.config = policy, config
         self.out_dir = Path(out_dir)
         self.label = dict(label or {})
-        self.env_factory, self.progress = env_factory, progress
+        self.env_factory, self.progress, self.threads = env_factory, progress, threads
         self.jobs = config.jobs()
         self._in_flight: list = []
         self._check_env()
@@ -328,6 +335,12 @@ class Evaluator:
                 continue
         return rows
 
+    def _repair(self) -> None:
+        """Drops a torn last line (a kill mid-write) so that appended rows start clean."""
+        if self.jsonl.exists() and not self.jsonl.read_bytes().endswith(b"\n"):
+            text = "".join(json.dumps(r) + "\n" for r in self.finished())
+            atomic_write_text(self.jsonl, text)
+
     def _append(self, row: dict) -> None:
         with open(self.jsonl, "a") as f:
             f.write(json.dumps(row) + "\n")
@@ -338,11 +351,13 @@ class Evaluator:
     def run(self) -> list[dict]:
         """Runs every pending episode (every fs, every job) and returns all rows, resumed
         ones included, in job order."""
+        self._repair()
         done = {(r["fs"], r["suite"], r["task"], r["init_index"]) for r in self.finished()}
         pending = {fs: [j for j in self.jobs if (fs, *j) not in done] for fs in self.config.fs}
         total = len(self.jobs) * len(self.config.fs)
         if any(pending.values()):
-            self._run_pending(pending, total, total - sum(map(len, pending.values())))
+            with torch_threads(self.threads):
+                self._run_pending(pending, total, total - sum(map(len, pending.values())))
         order = {
             (fs, *j): k
             for k, (fs, j) in enumerate((fs, j) for fs in self.config.fs for j in self.jobs)
@@ -430,6 +445,9 @@ class Evaluator:
                         "success": success,
                         "steps": int(nxt.get(STEP_COUNT)[w].item()),
                         "wall_s": round(now - started[w], 3),
+                        "final_state": [
+                            round(v, 5) for v in nxt.get(("observation", "state"))[w].tolist()
+                        ],
                     }
                     self._append(row)
                     successes.append(success)
@@ -475,3 +493,48 @@ def _frame(td: TensorDictBase) -> np.ndarray:
     if "wrist_image" in obs.keys():
         views.append(obs.get("wrist_image"))
     return torch.cat([v.permute(1, 2, 0) for v in views], 1).cpu().numpy()
+
+
+@contextlib.contextmanager
+def torch_threads(n: int | None):
+    """Runs the block with ``torch.set_num_threads(n)`` (None: unchanged), then restores it."""
+    before = torch.get_num_threads()
+    if n is not None:
+        torch.set_num_threads(int(n))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def probe_observation(policy: FlowVLAPolicy, suite: str, task: int) -> TensorDictBase:
+    """One reset observation of ``suite``/``task`` rendered for ``policy`` (batch ``[1]``)."""
+    cfg = policy.config
+    env = TabletopEnv(
+        suite,
+        task,
+        image_size=cfg.image_size,
+        wrist_camera="wrist" if "wrist_image" in cfg.cameras else None,
+    )
+    try:
+        return env.reset().unsqueeze(0)
+    finally:
+        env.close()
+
+
+def query_latency(
+    policy: FlowVLAPolicy, observation: TensorDictBase, fs: int, *, repeats: int = 20
+) -> float:
+    """Median wall time in ms of one policy query (encode once + ``fs`` Euler steps) on
+    ``observation``, after two warm-up calls, with the threads already set (see
+    :func:`torch_threads`). A report, never an assertion."""
+    for _ in range(2):
+        policy(observation.clone(), fs=fs)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        policy(observation.clone(), fs=fs)
+        if observation.device is not None and observation.device.type == "cuda":
+            torch.cuda.synchronize()
+        times.append(time.perf_counter() - start)
+    return 1000 * float(np.median(times))

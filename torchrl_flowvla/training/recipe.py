@@ -54,8 +54,9 @@ class Run:
 
 
 def start_run(cfg: DictConfig, name: str, validate: Callable[[DictConfig], None]) -> Run:
-    """Validates ``cfg`` before any work (naming a bad value), then makes ``out_dir``, the
-    device and the logger (CSV by default, wandb offline when asked)."""
+    """Validates ``cfg`` before any work (naming a bad value), sets ``cfg.threads`` torch
+    threads when given, then makes ``out_dir``, the device and the logger (CSV by default,
+    wandb offline when asked)."""
     OmegaConf.set_struct(cfg, False)
     preset = "?"
     try:
@@ -67,6 +68,11 @@ def start_run(cfg: DictConfig, name: str, validate: Callable[[DictConfig], None]
         pass
     cfg._preset = preset
     validate(cfg)
+    threads = cfg.get("threads")
+    if threads is not None:
+        if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+            raise ValueError(f"threads must be an integer >= 1 or null, got {threads!r}")
+        torch.set_num_threads(threads)
     out_dir = Path(cfg.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     return Run(

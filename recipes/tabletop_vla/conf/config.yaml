@@ -6,6 +6,8 @@ defaults:
 out_dir: runs/tabletop_vla/${hydra:runtime.choices.preset}
 device: cpu
 logger: csv            # csv | wandb (offline) | none
+threads: null          # torch threads; 1 when other jobs share the CPU (2 threads beside a busy
+                       # process ran ~10x slower on 2 cores). Not part of the run's hash.
 resume: true           # continue a cached run of the same config from its last checkpoint
 
 data:
@@ -57,6 +59,8 @@ train:                 # TrainerConfig fields, plus the batch
   seed: 0
   prefetch: false       # a background draw thread: measured slower on 2 cores (benchmarks/README.md)
   stop_after: null     # stop after this many steps (an interruption, for tests)
+
+closed_loop: null      # {suites, tasks, init_states, fs, replan, seed, workers, videos}: see preset quick
 
 eval:
   t_points: 21         # held-out fixed-time v-MSE profile on linspace(0, 1, t_points)

@@ -23,3 +23,13 @@ train:
 eval:
   t_points: 5
   heldout_samples: 32
+closed_loop:
+  suites: null
+  tasks: null
+  init_states: 2
+  fs: [1, 2]
+  replan: 4
+  seed: 0
+  workers: 1
+  videos: 1
+  max_steps: 40       # seconds per cell: the pipeline, not a success rate

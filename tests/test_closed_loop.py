@@ -1,0 +1,298 @@
+"""The closed-loop evaluator: jobs and init states, paired noise, JSONL rows and resume,
+worker-count independence, crash reports, the CLI, the tables, and bad input refused
+before any episode runs."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+
+import pytest
+import torch
+
+import torchrl_flowvla  # noqa: F401
+from torchrl_flowvla.components.encoders import WordTokenizer
+from torchrl_flowvla.envs import TabletopEnv, get_task
+from torchrl_flowvla.envs.jobs import EpisodeQueue
+from torchrl_flowvla.evaluation.closed_loop import (
+    EpisodeNoise,
+    EvalConfig,
+    EvaluationError,
+    Evaluator,
+    make_eval_env,
+)
+from torchrl_flowvla.evaluation.tables import paired_comparison, paired_table, schedule_table
+from torchrl_flowvla.policies import FlowVLAConfig, FlowVLAPolicy, SchemaError
+
+TASKS = [("goal", 0), ("goal", 1), ("spatial", 3)]
+VOCAB = WordTokenizer.build_vocab([get_task(s, t).instruction for s, t in TASKS])
+SMALL = dict(
+    d_model=16, depth=1, heads=2, mlp_dim=32, encoder_width=4, tokens_per_camera=4, vocab=VOCAB
+)
+
+
+def tiny_policy(**kwargs) -> FlowVLAPolicy:
+    torch.manual_seed(0)
+    return FlowVLAPolicy(FlowVLAConfig(**{**SMALL, **kwargs}))
+
+
+def quick_config(**kwargs) -> EvalConfig:
+    fields = dict(suites=["goal"], tasks=[0, 1], init_states=2, fs=[1, 2], replan=5, max_steps=12)
+    return EvalConfig(**{**fields, **kwargs})
+
+
+def read_rows(path):
+    return [json.loads(line) for line in (path / "episodes.jsonl").read_text().splitlines()]
+
+
+# -- the queue and the env's job mode --------------------------------------------------------------
+def _claim_all(root, out):
+    queue = EpisodeQueue(root)
+    got = []
+    while (claimed := queue.claim()) is not None:
+        got.append(claimed[0])
+    out.put(got)
+
+
+def test_queue_hands_each_job_to_exactly_one_process(tmp_path):
+    jobs = [("goal", t, i) for t in range(10) for i in range(20)]
+    EpisodeQueue(tmp_path, jobs)
+    ctx = mp.get_context("fork")
+    out = ctx.Queue()
+    procs = [ctx.Process(target=_claim_all, args=(tmp_path, out)) for _ in range(3)]
+    for p in procs:
+        p.start()
+    claimed = [out.get(timeout=60) for _ in procs]
+    for p in procs:
+        p.join(timeout=60)
+    flat = sorted(i for got in claimed for i in got)
+    assert flat == list(range(len(jobs)))  # every job once, none twice
+
+
+def test_env_runs_its_jobs_in_order_then_idles(tmp_path):
+    queue = EpisodeQueue(tmp_path, [("goal", 0, 3), ("spatial", 3, 7)])
+    env = TabletopEnv(jobs=queue)
+    first = env.reset()
+    assert first["episode", "job"].item() == 0 and first["episode", "init_index"].item() == 3
+    fixed = TabletopEnv("goal", 0, init_state_mode="fixed", init_state_index=3).reset()
+    assert torch.equal(first["observation", "image"], fixed["observation", "image"])
+    second = env.reset()
+    assert second["episode", "task_id"].item() == 3  # spatial is suite 0: task id = task
+    assert second["language_instruction"] == get_task("spatial", 3).instruction
+    fixed = TabletopEnv("spatial", 3, init_state_mode="fixed", init_state_index=7).reset()
+    assert torch.equal(second["observation", "image"], fixed["observation", "image"])
+    idle = env.reset()
+    assert idle["episode", "job"].item() == -1
+    idle["action"] = torch.zeros(4)
+    step = env.step(idle)["next"]
+    assert step["done"].item() and not step["success"].item()  # truncates at once
+    env.close()
+
+
+def test_episode_noise_depends_on_the_episode_and_step_only():
+    noise = EpisodeNoise(4, 8, seed=3)
+    from tensordict import TensorDict
+
+    def draw(task_ids, inits, steps):
+        td = TensorDict(
+            {
+                "episode": {
+                    "task_id": torch.tensor(task_ids)[:, None],
+                    "init_index": torch.tensor(inits)[:, None],
+                },
+                "step_count": torch.tensor(steps)[:, None],
+            },
+            batch_size=[len(task_ids)],
+        )
+        return noise(td)["flow", "x0"]
+
+    batch = draw([20, 21, 20], [0, 0, 1], [0, 10, 0])
+    alone = draw([21], [0], [10])
+    assert batch.shape == (3, 4, 8)
+    assert torch.equal(batch[1], alone[0])  # same episode and step: the same draw in any batch
+    assert not torch.equal(batch[0], batch[2])  # another init state: another draw
+    assert not torch.equal(draw([20], [0], [10])[0], batch[0])  # another step: another draw
+    noise.seed = 4
+    assert not torch.equal(draw([20], [0], [0])[0], batch[0])  # another seed: another draw
+
+
+# -- running, resuming, reports -------------------------------------------------------------
+@pytest.fixture(scope="module")
+def evaluated(tmp_path_factory):
+    out = tmp_path_factory.mktemp("eval")
+    policy = tiny_policy()
+    rows = Evaluator(policy, quick_config(videos=1), out, label={"schedule": "uniform"}).run()
+    return policy, out, rows
+
+
+def test_every_job_runs_once_per_fs_with_its_row(evaluated):
+    policy, out, rows = evaluated
+    assert [(r["fs"], r["task"], r["init_index"]) for r in rows] == [
+        (fs, t, i) for fs in (1, 2) for t in (0, 1) for i in (0, 1)
+    ]
+    for r in rows:
+        assert r["suite"] == "goal" and r["r"] == 5 and r["H"] == policy.config.H
+        assert r["schedule"] == "uniform" and r["seed"] == 0
+        assert r["steps"] == 12 and r["success"] is False  # an untrained policy, 12-step limit
+        assert r["wall_s"] > 0 and len(r["final_state"]) == 8
+    assert len(list((out / "videos").glob("*.mp4"))) == 4  # first init of each task, per fs
+    assert policy.fs == policy.config.fs  # restored after the run
+
+
+def test_a_killed_evaluation_resumes_only_the_missing_episodes(evaluated, tmp_path):
+    policy, out, rows = evaluated
+    lines = (out / "episodes.jsonl").read_text().splitlines()
+    (tmp_path / "episodes.jsonl").write_text("\n".join(lines[:3]) + '\n{"suite": "go')  # torn
+    (tmp_path / "eval_config.json").write_text((out / "eval_config.json").read_text())
+    again = Evaluator(policy, quick_config(videos=1), tmp_path, label={"schedule": "uniform"})
+    assert len(again.finished()) == 3
+    resumed = again.run()
+    assert [(r["fs"], r["task"], r["init_index"]) for r in resumed] == [
+        (r["fs"], r["task"], r["init_index"]) for r in rows
+    ]
+    assert [r["final_state"] for r in resumed] == [r["final_state"] for r in rows]  # same seeds
+
+
+def test_results_do_not_depend_on_the_worker_count(evaluated, tmp_path):
+    policy, out, rows = evaluated
+    two = Evaluator(policy, quick_config(workers=2), tmp_path, label={"schedule": "uniform"}).run()
+    assert [(r["fs"], r["task"], r["init_index"], r["steps"]) for r in two] == [
+        (r["fs"], r["task"], r["init_index"], r["steps"]) for r in rows
+    ]
+    for a, b in zip(two, rows, strict=True):
+        assert a["final_state"] == pytest.approx(b["final_state"], abs=1e-3)
+
+
+def _crashing_env(queue, **kwargs):
+    env = make_eval_env(queue, **kwargs)
+    step = env._step
+
+    def crash(td):
+        if env._job == 2:
+            raise RuntimeError("simulated worker failure")
+        return step(td)
+
+    env._step = crash
+    return env
+
+
+def test_a_crash_names_its_job_and_keeps_finished_episodes(tmp_path):
+    config = quick_config(fs=[1])
+    evaluator = Evaluator(
+        tiny_policy(), config, tmp_path, env_factory=_crashing_env, progress=False
+    )
+    with pytest.raises(EvaluationError, match=r"\('goal', 1, 0\).*2 finished episodes.*resume"):
+        evaluator.run()
+    assert len(read_rows(tmp_path)) == 2
+
+
+def test_cli_writes_rows_summary_and_figure(tmp_path):
+    from torchrl_flowvla.evaluate import main
+
+    policy = tiny_policy()
+    policy.save(tmp_path / "policy.pt")
+    out = tmp_path / "eval"
+    rows = main(
+        [
+            f"checkpoint={tmp_path / 'policy.pt'}",
+            "suites=[goal]",
+            "tasks=[0]",
+            "init_states=2",
+            "fs=[1,3]",
+            "replan=5",
+            "max_steps=8",
+            f"out_dir={out}",
+        ]
+    )
+    assert len(rows) == 4 and len(read_rows(out)) == 4
+    summary = (out / "summary.md").read_text()
+    assert "Paired: fs=1 against fs=3" in summary and "McNemar p" in summary
+    assert (out / "figure_success.png").stat().st_size > 0
+    results = json.loads((out / "results.json").read_text())
+    assert {(r["fs"], r["suite"]) for r in results} == {
+        (1, "goal"),
+        (3, "goal"),
+        (1, "all"),
+        (3, "all"),
+    }
+
+
+# -- bad input, before any episode ------------------------------------------------------------
+@pytest.mark.parametrize(
+    "fields, match",
+    [
+        (dict(suites=["gaol"]), "unknown suite 'gaol'"),
+        (dict(tasks=[10]), "task must be an int in"),
+        (dict(fs=[0]), "fs must be an integer >= 1, got 0"),
+        (dict(fs=[1, 1]), "fs lists a value twice"),
+        (dict(init_indices=[3, 50]), r"init indices must be integers in \[0, 50\), got 50"),
+        (dict(init_states=51), "exceeds the 50 seeded init states"),
+        (dict(workers=0), "workers must be an integer >= 1"),
+    ],
+)
+def test_bad_config_is_refused(fields, match):
+    with pytest.raises(ValueError, match=match):
+        quick_config(**fields)
+
+
+def test_replan_longer_than_the_horizon_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="replan=11 exceeds the policy's horizon H=10"):
+        Evaluator(tiny_policy(), quick_config(replan=11), tmp_path)
+    assert not (tmp_path / "episodes.jsonl").exists()
+
+
+def test_a_policy_for_another_action_width_is_refused(tmp_path):
+    with pytest.raises(SchemaError, match="action_dim=7"):
+        Evaluator(tiny_policy(action_dim=7), quick_config(), tmp_path)
+
+
+def _no_wrist_env(queue, **kwargs):
+    return make_eval_env(queue, **{**kwargs, "wrist": False})
+
+
+def test_a_policy_for_another_camera_set_is_refused(tmp_path):
+    with pytest.raises(SchemaError, match="wrist_image"):
+        Evaluator(tiny_policy(), quick_config(), tmp_path, env_factory=_no_wrist_env)
+
+
+def test_an_out_dir_of_another_evaluation_is_refused_unless_overwrite(evaluated, tmp_path):
+    policy, out, _ = evaluated
+    (tmp_path / "eval_config.json").write_text((out / "eval_config.json").read_text())
+    (tmp_path / "episodes.jsonl").write_text((out / "episodes.jsonl").read_text())
+    with pytest.raises(ValueError, match=r"different evaluation \(differing: \['fs'\]\)"):
+        Evaluator(policy, quick_config(fs=[1, 3]), tmp_path, label={"schedule": "uniform"})
+    Evaluator(
+        policy, quick_config(fs=[1, 3]), tmp_path, label={"schedule": "uniform"}, overwrite=True
+    )
+    assert not (tmp_path / "episodes.jsonl").exists()  # the old rows are gone
+
+
+# -- tables --------------------------------------------------------------------------------------
+def _rows(fs, outcomes, suite="goal"):
+    return [
+        {
+            "suite": suite,
+            "task": k % 10,
+            "init_index": k // 10,
+            "seed": 0,
+            "fs": fs,
+            "r": 10,
+            "H": 10,
+            "schedule": "shift(4)",
+            "success": bool(s),
+        }
+        for k, s in enumerate(outcomes)
+    ]
+
+
+def test_paired_comparison_counts_discordant_episodes():
+    one = _rows(1, [1] * 12 + [0] * 8)  # 12/20
+    ten = _rows(10, [1] * 5 + [0] * 7 + [1] * 1 + [0] * 7)  # 6/20; 7 only fs=1, 1 only fs=10
+    c = paired_comparison(ten, one)
+    assert (c["n"], c["b01"], c["b10"]) == (20, 7, 1)
+    assert c["p_value"] == pytest.approx(2 * (1 + 8) / 2**8)  # exact binomial, k=1 of 8
+    assert c["diff"] == pytest.approx(0.3)
+    text = paired_table(one + ten, 1, 10)
+    assert "| shift(4) | goal | 20 | 60.0 | 30.0 | 7 | 1 | +30.0" in text
+    table = schedule_table(one + ten)
+    assert "| shift(4) | 1 | 60.0 ± 19.7 |" in table  # Wilson 95%: (0.387, 0.781)
