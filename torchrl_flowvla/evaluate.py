@@ -9,6 +9,9 @@ per-task rates), ``results.json`` and ``figure_success.png`` into ``out_dir``. R
 to resume a killed evaluation; a different config in the same ``out_dir`` is refused
 unless ``overwrite=true``.
 
+``checkpoint`` is a ``policy.pt`` or a Trainer checkpoint (``checkpoints/ckpt-*.pt``, its EMA
+weights), so success can be read against training steps.
+
 Options (``key=value``): checkpoint (required), suites, tasks, init_states, init_indices,
 fs, replan, seed, workers, videos, max_steps, out_dir, overwrite, schedule (a label for the
 tables; read from the run's results.json beside the checkpoint when absent), device,
@@ -73,11 +76,29 @@ def parse(argv: list[str]) -> dict:
     return opts
 
 
+def load_policy(checkpoint: Path, device: str) -> FlowVLAPolicy:
+    """A ``policy.pt`` (:meth:`FlowVLAPolicy.save`), or a Trainer checkpoint of a FlowVLAPolicy
+    (its EMA weights when it has them: what the recipes ship), loaded without unpickling code."""
+    raw = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    if isinstance(raw, dict) and {"model", "config"} <= set(raw) and "policy" in raw["config"]:
+        from torchrl_flowvla.training.trainer import load_checkpoint
+
+        raw = load_checkpoint(checkpoint)
+        if raw.get("ema") is not None:
+            state = {
+                k.removeprefix("module."): v for k, v in raw["ema"].items() if k != "n_averaged"
+            }
+        else:
+            state = raw["model"]
+        raw = {"config": raw["config"]["policy"], "state_dict": state}
+    return FlowVLAPolicy.from_checkpoint(raw, device=device)
+
+
 def schedule_label(checkpoint: Path) -> str | None:
     """The time schedule recorded by the recipe that trained ``checkpoint``, if any."""
-    results = checkpoint.parent / "results.json"
-    if results.exists():
-        return json.loads(results.read_text()).get("schedule")
+    for results in (checkpoint.parent / "results.json", checkpoint.parent.parent / "results.json"):
+        if results.exists():
+            return json.loads(results.read_text()).get("schedule")
     return None
 
 
@@ -89,7 +110,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     if not checkpoint.exists():
         raise SystemExit(f"checkpoint={checkpoint} does not exist")
     config = EvalConfig(**{k: opts[k] for k in EVAL_FIELDS})
-    policy = FlowVLAPolicy.from_checkpoint(checkpoint, device=opts["device"])
+    policy = load_policy(checkpoint, opts["device"])
     schedule = opts["schedule"] or schedule_label(checkpoint) or policy.config.schedule
     evaluator = Evaluator(
         policy, config, opts["out_dir"], label={"schedule": schedule}, overwrite=opts["overwrite"]

@@ -52,6 +52,7 @@ __all__ = [
     "Evaluator",
     "make_eval_actor",
     "make_eval_env",
+    "make_eval_workers",
     "probe_observation",
     "query_latency",
     "torch_threads",
@@ -180,6 +181,34 @@ def make_eval_env(
         wrist_camera="wrist" if wrist else None,
         max_steps=max_steps,
     )
+
+
+def make_eval_workers(
+    policy: FlowVLAPolicy,
+    queue: EpisodeQueue,
+    workers: int,
+    *,
+    env_factory: Callable[..., EnvBase] = make_eval_env,
+    max_steps: int | None = None,
+) -> TransformedEnv:
+    """``workers`` envs claiming from ``queue`` (a spawned ``ParallelEnv``; one in-process
+    env for 1), rendered for ``policy``, with ``InitTracker``, the chunk primer and a
+    ``StepCounter``: batch ``[workers]``."""
+    cfg = policy.config
+    factory = partial(
+        env_factory,
+        queue,
+        image_size=cfg.image_size,
+        wrist="wrist_image" in cfg.cameras,
+        max_steps=max_steps,
+    )
+    if workers == 1:
+        base = SerialEnv(1, factory)
+    else:
+        base = ParallelEnv(workers, factory, mp_start_method="spawn")
+    env = TransformedEnv(base, actor_transforms(policy))
+    env.append_transform(StepCounter())
+    return env
 
 
 class EpisodeNoise(TensorDictModuleBase):
@@ -368,15 +397,13 @@ class Evaluator:
         return sorted(rows, key=lambda r: order[(r["fs"], r["suite"], r["task"], r["init_index"])])
 
     def _make_env(self, queue: EpisodeQueue) -> TransformedEnv:
-        factory = partial(self.env_factory, queue, **self._env_kwargs())
-        workers = self.config.workers
-        if workers == 1:
-            base = SerialEnv(1, factory)
-        else:
-            base = ParallelEnv(workers, factory, mp_start_method="spawn")
-        env = TransformedEnv(base, actor_transforms(self.policy))
-        env.append_transform(StepCounter())
-        return env
+        return make_eval_workers(
+            self.policy,
+            queue,
+            self.config.workers,
+            env_factory=self.env_factory,
+            max_steps=self.config.max_steps,
+        )
 
     def _run_pending(self, pending: dict, total: int, already: int) -> None:
         queue = EpisodeQueue(self.out_dir / "queue", next(v for v in pending.values() if v))
@@ -456,9 +483,7 @@ class Evaluator:
                     bar.set_postfix(fs=fs, success=f"{np.mean(successes):.0%}")
                     if j in frames:
                         frames[j].append(_frame(nxt[w]))
-                        self._write_video(
-                            frames.pop(j), row, str(nxt[w].get("language_instruction"))
-                        )
+                        self._write_video(frames.pop(j), row, str(nxt[w]["language_instruction"]))
                 started[w] = now
         self._in_flight = []
 
