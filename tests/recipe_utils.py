@@ -10,9 +10,9 @@ from hydra import compose, initialize_config_dir
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def load_recipe(name: str):
-    """``recipes/<name>/train.py`` as a module (under a unique name)."""
-    path = ROOT / "recipes" / name / "train.py"
+def load_recipe(name: str, script: str = "train.py"):
+    """``recipes/<name>/<script>`` as a module (under a unique name)."""
+    path = ROOT / "recipes" / name / script
     spec = importlib.util.spec_from_file_location(f"recipe_{name}", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)

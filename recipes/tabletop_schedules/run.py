@@ -107,16 +107,19 @@ def train_and_evaluate(cfg: DictConfig, schedule: str, out_dir: Path) -> Path:
         *[str(o) for o in cfg.train_overrides],
     ]
     print(f"[tabletop_schedules] {schedule}: {' '.join(command[1:])}", flush=True)
-    done = subprocess.run(command, stdout=subprocess.PIPE, text=True)
-    if done.returncode != 0:
+    lines = []
+    with subprocess.Popen(command, stdout=subprocess.PIPE, text=True) as child:
+        for line in child.stdout:  # the run's own report, streamed (its bars go to stderr)
+            if line.startswith("[tabletop_vla]"):
+                print(line, end="", flush=True)
+            lines.append(line)
+    if child.returncode != 0:
         raise RuntimeError(
-            f"training/evaluating {schedule} failed (exit {done.returncode}); rerun to resume. "
-            f"Last output:\n{done.stdout[-3000:]}"
+            f"training/evaluating {schedule} failed (exit {child.returncode}); rerun to "
+            f"resume. Last output:\n{''.join(lines[-40:])}"
         )
     key = next(
-        line.split()[2].rstrip(":")
-        for line in done.stdout.splitlines()
-        if line.startswith("[tabletop_vla] run ")
+        line.split()[2].rstrip(":") for line in lines if line.startswith("[tabletop_vla] run ")
     )
     evals = sorted((out_dir / "train" / "runs" / key / "closed_loop").iterdir())
     want = EvalConfig(**fields)

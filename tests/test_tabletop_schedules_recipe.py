@@ -1,0 +1,78 @@
+"""The time-schedule study at its ci preset: one cached policy per schedule, paired cells,
+the table beside the paper's, and config errors before any training."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from recipe_utils import load_recipe, recipe_config
+
+ROOT = Path(__file__).resolve().parents[1]
+RECIPE = ROOT / "recipes" / "tabletop_schedules" / "run.py"
+recipe = load_recipe("tabletop_schedules", "run.py")
+
+
+def run(*overrides):
+    return subprocess.run(
+        [sys.executable, str(RECIPE), *overrides],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    out = tmp_path_factory.mktemp("schedules")
+    done = run("preset=ci", f"out_dir={out}", "schedules=[uniform,pure_noise]")
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    return out, done.stdout
+
+
+def test_each_schedule_is_trained_and_evaluated_on_the_same_episodes(study):
+    out, _ = study
+    rows = json.loads((out / "results.json").read_text())["rows"]
+    cells = {(r["schedule"], r["fs"], r["suite"]) for r in rows}
+    assert cells == {
+        ("uniform", 1, "goal"),
+        ("uniform", 10, "goal"),
+        ("uniform", 1, "all"),
+        ("uniform", 10, "all"),
+        ("pure_noise", 1, "goal"),
+        ("pure_noise", 1, "all"),
+    }  # pure noise at fs=1 only, as in the paper
+    assert all(r["n"] == 4 and r["r"] == 4 and r["H"] == 4 for r in rows)
+    summary = (out / "summary.md").read_text()
+    assert "The paper (standard LIBERO" in summary and "| uniform | 10 | 93.2 |" in summary
+    assert "(4) pure noise is competitive" in summary and "McNemar p" in summary
+    assert (out / "figure_schedules.png").stat().st_size > 0
+
+
+def test_a_rerun_reads_every_cell_from_the_cache(study):
+    out, _ = study
+    episodes = sorted(out.glob("train/runs/*/closed_loop/*/episodes.jsonl"))
+    before = [p.read_text() for p in episodes]
+    again = run("preset=ci", f"out_dir={out}", "schedules=[uniform,pure_noise]")
+    assert again.returncode == 0, again.stdout[-2000:]
+    assert "resuming from step 30" in again.stdout  # trained nothing
+    assert [p.read_text() for p in episodes] == before  # ran no episode
+
+
+@pytest.mark.parametrize(
+    "overrides, match",
+    [
+        (["schedules=[uniform,uniform]"], "lists one schedule twice"),
+        (["schedules=['sheft(4)']"], "sheft"),
+        (["closed_loop.init_states=0"], "init_states must be an integer >= 1"),
+        (["fs=[0,10]"], "fs must be an integer >= 1"),
+        (["train_overrides=[steps]"], "key=value"),
+    ],
+)
+def test_bad_config_is_refused_before_training(overrides, match):
+    with pytest.raises(ValueError, match=match):
+        recipe.validate(recipe_config("tabletop_schedules", *overrides))
