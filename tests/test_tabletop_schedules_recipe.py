@@ -59,7 +59,7 @@ def test_a_rerun_reads_every_cell_from_the_cache(study):
     before = [p.read_text() for p in episodes]
     again = run("preset=ci", f"out_dir={out}", "schedules=[uniform,pure_noise]")
     assert again.returncode == 0, again.stdout[-2000:]
-    assert "resuming from step 30" in again.stdout  # trained nothing
+    assert "cached: run" in again.stdout  # trained nothing
     assert [p.read_text() for p in episodes] == before  # ran no episode
 
 

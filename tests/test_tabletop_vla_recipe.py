@@ -98,7 +98,7 @@ def test_ci_preset_evaluates_closed_loop_at_each_fs(ci_run):
 def test_rerun_of_a_finished_run_trains_nothing(ci_run):
     again = run("preset=ci", f"out_dir={ci_run}")
     assert again.returncode == 0, again.stderr[-2000:]
-    assert "resuming from step 30" in again.stdout
+    assert "cached: run" in again.stdout
 
 
 def test_corrupt_checkpoint_is_refused_on_resume(ci_run, tmp_path):
@@ -109,8 +109,20 @@ def test_corrupt_checkpoint_is_refused_on_resume(ci_run, tmp_path):
     (run_dir,) = (out / "runs").iterdir()
     last = run_dir / "checkpoints" / (run_dir / "checkpoints" / "last").read_text()
     last.write_bytes(b"garbage")
+    (run_dir / "policy.pt").unlink()  # not finished: the run resumes from its checkpoint
     proc = run("preset=ci", f"out_dir={out}")
     assert proc.returncode != 0 and "not a readable checkpoint" in proc.stderr
+
+
+def test_corrupt_cached_policy_is_refused(ci_run, tmp_path):
+    import shutil
+
+    out = tmp_path / "corrupt_policy"
+    shutil.copytree(ci_run, out)
+    (run_dir,) = (out / "runs").iterdir()
+    (run_dir / "policy.pt").write_bytes(b"garbage")
+    proc = run("preset=ci", f"out_dir={out}")
+    assert proc.returncode != 0 and "cannot load the policy checkpoint" in proc.stderr
 
 
 @pytest.mark.parametrize(

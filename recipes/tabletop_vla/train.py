@@ -225,35 +225,23 @@ def write_figures(run_dir: Path, history: list[dict], profile: dict, schedule: s
     plt.close(fig)
 
 
-@hydra.main(config_path="conf", config_name="config", version_base="1.3")
-def main(cfg: DictConfig) -> None:
-    run = start_run(cfg, "tabletop_vla", validate)
+def load_finished_run(run_dir: Path, cfg: DictConfig, policy_cfg, device):
+    """``(ema_policy, results, profile rows, summary lines)`` of a finished run, or None."""
+    path = run_dir / "results.json"
+    if not (cfg.resume and path.exists() and (run_dir / "policy.pt").exists()):
+        return None
+    results = json.loads(path.read_text())
+    if results.get("steps") != int(cfg.train.steps) or "train_summary" not in results:
+        return None
+    policy = FlowVLAPolicy.from_checkpoint(run_dir / "policy.pt", expect=policy_cfg, device=device)
+    rows = [r for r in results["rows"] if r["metric"] == "heldout_v_mse"]
+    return policy, results, rows, results["train_summary"].split("\n")
+
+
+def train_and_profile(cfg, run, demos, policy, policy_cfg, key, run_dir, train_eps, held_eps):
+    """Steps 3-4: trains (resuming from the last checkpoint), saves the EMA weights, measures
+    the held-out profile and writes the run's results and figures. None when stopped early."""
     preset, device, out_dir, start = run.preset, run.device, run.out_dir, run.start
-
-    # 1-2. data, held-out episodes, vocabulary and norm stats
-    demos = open_demos(cfg)
-    check_dataset(demos, cfg)
-    data_cfg = demos.manifest["config"]
-    train_eps, held_eps = split_episodes(
-        demos, float(cfg.data.holdout), seed=int(cfg.data.split_seed)
-    )
-    instructions = sorted(set(demos.manifest["instructions"].values()))
-    policy_cfg = policy_config(
-        cfg,
-        image_size=data_cfg["image_size"],
-        action_dim=data_cfg["action_dim"],
-        state_dim=data_cfg["state_dim"],
-        vocab=WordTokenizer.build_vocab(instructions),
-    )
-    key = run_key(cfg, {"committed_steps": len(demos), **data_cfg})
-    run_dir = out_dir / "runs" / key
-    torch.manual_seed(int(cfg.train.seed))
-    policy = FlowVLAPolicy(policy_cfg, norm_stats=demos.norm_stats, device=device)
-    print(
-        f"[tabletop_vla] run {key}: {policy.num_parameters() / 1e6:.2f}M parameters, "
-        f"{len(train_eps)} train / {len(held_eps)} held-out episodes -> {run_dir}"
-    )
-
     # 3. training (cached and resumable by config hash)
     loss = policy.loss_module()
     source = demos.chunk_loader(
@@ -276,7 +264,7 @@ def main(cfg: DictConfig) -> None:
     trainer.fit(stop_after=cfg.train.stop_after)
     if trainer.step < trainer.config.steps:
         print(f"[tabletop_vla] stopped at step {trainer.step}; rerun to resume")
-        return
+        return None
     ema_policy = trainer.inference_model()
     ema_policy.save(run_dir / "policy.pt")
 
@@ -350,6 +338,54 @@ def main(cfg: DictConfig) -> None:
         f"Final training loss {history[-1]['loss']:.4f} (step {history[-1]['step']}).",
         "",
     ]
+    results["train_summary"] = "\n".join(lines)
+    write_json(run_dir / "results.json", results)
+    write_json(out_dir / "results.json", results)
+    return ema_policy, results, rows, lines
+
+
+@hydra.main(config_path="conf", config_name="config", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    run = start_run(cfg, "tabletop_vla", validate)
+    device, out_dir, start = run.device, run.out_dir, run.start
+
+    # 1-2. data, held-out episodes, vocabulary and norm stats
+    demos = open_demos(cfg)
+    check_dataset(demos, cfg)
+    data_cfg = demos.manifest["config"]
+    train_eps, held_eps = split_episodes(
+        demos, float(cfg.data.holdout), seed=int(cfg.data.split_seed)
+    )
+    instructions = sorted(set(demos.manifest["instructions"].values()))
+    policy_cfg = policy_config(
+        cfg,
+        image_size=data_cfg["image_size"],
+        action_dim=data_cfg["action_dim"],
+        state_dim=data_cfg["state_dim"],
+        vocab=WordTokenizer.build_vocab(instructions),
+    )
+    key = run_key(cfg, {"committed_steps": len(demos), **data_cfg})
+    run_dir = out_dir / "runs" / key
+    torch.manual_seed(int(cfg.train.seed))
+    policy = FlowVLAPolicy(policy_cfg, norm_stats=demos.norm_stats, device=device)
+    print(
+        f"[tabletop_vla] run {key}: {policy.num_parameters() / 1e6:.2f}M parameters, "
+        f"{len(train_eps)} train / {len(held_eps)} held-out episodes -> {run_dir}"
+    )
+
+    # 3-4. training (resumable by config hash) and the held-out v-MSE profile of the EMA
+    # weights; a finished run is read back from its cache
+    trained = load_finished_run(run_dir, cfg, policy_cfg, device)
+    if trained is None:
+        trained = train_and_profile(
+            cfg, run, demos, policy, policy_cfg, key, run_dir, train_eps, held_eps
+        )
+        if trained is None:
+            return
+    else:
+        print(f"[tabletop_vla] cached: run {key} finished; read from {run_dir}")
+    ema_policy, results, rows, lines = trained
+    schedule = policy_cfg.schedule
 
     # 5. closed-loop success at each fs, paired on the same init states and noise
     if cfg.closed_loop is not None:
