@@ -519,3 +519,13 @@ def test_expert_succeeds_on_every_init_state(suite):
         seed_of = partial(expert_episode_seed, spec.suite, spec.index)  # the writer's seeds
         wins = sum(_expert_episodes(spec, range(50), seed_of))
         assert wins >= 49, f"{spec.name}: expert {wins}/50"
+
+
+def test_split_episodes_keeps_only_the_asked_tasks(small_dataset):
+    from torchrl_flowvla.data.tabletop_demos import DatasetError, TabletopDemos, split_episodes
+
+    demos = TabletopDemos(small_dataset)
+    train, held = split_episodes(demos, 0.5, tasks=[("goal", 8)])
+    assert len(train) == 1 and len(held) == 1 and not set(train) & set(held)
+    with pytest.raises(DatasetError, match="no episodes of the tasks"):
+        split_episodes(demos, 0.5, tasks=[("goal", 7)])

@@ -353,8 +353,11 @@ def main(cfg: DictConfig) -> None:
     demos = open_demos(cfg)
     check_dataset(demos, cfg)
     data_cfg = demos.manifest["config"]
-    train_eps, held_eps = split_episodes(
-        demos, float(cfg.data.holdout), seed=int(cfg.data.split_seed)
+    train_eps, held_eps = split_episodes(  # only the configured suites and tasks
+        demos,
+        float(cfg.data.holdout),
+        seed=int(cfg.data.split_seed),
+        tasks=[(s, int(t)) for s in cfg.data.suites for t in cfg.data.tasks],
     )
     instructions = sorted(set(demos.manifest["instructions"].values()))
     policy_cfg = policy_config(

@@ -32,7 +32,7 @@ import json
 import math
 import shutil
 import time
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from functools import partial
 from pathlib import Path
 
@@ -789,15 +789,27 @@ class ChunkLoader:
         self.generator.set_state(state["generator"])
 
 
-def split_episodes(demos: TabletopDemos, holdout: float, *, seed: int = 0):
+def split_episodes(
+    demos: TabletopDemos,
+    holdout: float,
+    *,
+    seed: int = 0,
+    tasks: Iterable[tuple[str, int]] | None = None,
+):
     """Whole episodes held out for validation: ``round(holdout * n)`` of each task's ``n``
-    episodes (at least one when ``holdout > 0``), chosen by a seeded permutation.
+    episodes (at least one when ``holdout > 0``), chosen by a seeded permutation. With
+    ``tasks`` (``(suite, task)`` pairs) only those tasks' episodes are used.
     Returns ``(train_episode_ids, heldout_episode_ids)``."""
     if not 0.0 <= holdout < 1.0:
         raise ValueError(f"holdout must be in [0, 1), got {holdout!r}")
+    keep = None if tasks is None else {(str(s), int(t)) for s, t in tasks}
     by_task: dict[int, list[int]] = {}
     for row in demos.manifest["episodes"]:
+        if keep is not None and (row["suite"], row["task"]) not in keep:
+            continue
         by_task.setdefault(row["task_id"], []).append(row["episode"])
+    if not by_task:
+        raise DatasetError(f"{demos.path} holds no episodes of the tasks {sorted(keep or ())}")
     g = torch.Generator().manual_seed(int(seed))
     train, held = [], []
     for tid in sorted(by_task):

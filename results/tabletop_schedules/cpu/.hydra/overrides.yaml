@@ -1,0 +1,3 @@
+- preset=cpu
+- data_path=/tmp/demos_v2
+- out_dir=results/tabletop_schedules/cpu
