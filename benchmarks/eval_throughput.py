@@ -1,16 +1,14 @@
-"""Closed-loop evaluation throughput: env steps/s with the policy in the loop, against the
-same workers stepping a constant action. Everything is measured side by side in one run
-(these machines are noisy, so compare the ratios):
+"""Closed-loop evaluation throughput: env steps/s with the policy in the loop (fs=1 and
+fs=10, r=10), against the same workers stepping a constant action ("raw"), for both
+evaluator backends. Everything is measured side by side in one run (these machines are
+noisy, so compare the ratios):
 
-- ``raw xW``: the evaluator's envs (a ``ParallelEnv`` of W spawned workers, one in-process
-  env for W=1) stepped with a constant action through ``step_and_maybe_reset``;
-- ``eval xW, fs=F``: the evaluator's loop, ``make_eval_actor(policy, r)`` (seeded episode
-  noise, then the policy batched across the workers) at ``fs=F``;
-- ``MultiSyncCollector xW``: the same policy and envs run by TorchRL's collector, one
-  policy copy per worker process (no batching across workers).
+- ``batched``: lockstep workers (a spawned ``ParallelEnv``; one in-process env for 1
+  worker), the policy queried in this process, batched across the workers;
+- ``collector``: ``MultiSyncCollector``, each worker runs its env and its own policy copy.
 
-Reported: eval/raw (the target is >= 0.8), the scaling from 1 to 2 workers, fs=10 against
-fs=1, and the collector against the ParallelEnv loop.
+Reported: fs=1 / raw (the target is >= 0.8), fs=10 / fs=1, the scaling from 1 to 2
+workers, and the collector against the batched backend.
 
     python benchmarks/eval_throughput.py --checkpoint PATH --steps 1000
 """
@@ -25,6 +23,7 @@ from functools import partial
 import torch
 
 import torchrl_flowvla  # noqa: F401  (sets MUJOCO_GL)
+from torchrl_flowvla.compat import shutdown_collector
 from torchrl_flowvla.envs.jobs import EpisodeQueue
 from torchrl_flowvla.evaluation.closed_loop import (
     make_eval_actor,
@@ -59,11 +58,18 @@ def _policy(checkpoint: str | None) -> FlowVLAPolicy:
 
 
 def _jobs(n: int) -> list:
-    return [("goal", k % 10, (k // 10) % 50) for k in range(n)]
+    """The evaluator's order: 50 init states of one task, then the next task."""
+    return [("goal", (k // 50) % 10, k % 50) for k in range(n)]
 
 
-def steps_per_s(policy, workers: int, steps: int, *, fs: int | None) -> float:
-    """Env steps/s summed over the workers; ``fs=None`` steps a constant action."""
+class _ZeroAction(torch.nn.Module):
+    def forward(self, state):
+        return torch.zeros(*state.shape[:-1], 4)
+
+
+def batched_steps_per_s(policy, workers: int, steps: int, *, fs: int | None) -> float:
+    """The batched backend: lockstep workers (``ParallelEnv``; one in-process env for 1),
+    the policy in this process. Env steps/s over all workers; ``fs=None``: constant action."""
     with tempfile.TemporaryDirectory() as root:
         env = make_eval_workers(policy, EpisodeQueue(root, _jobs(10_000)), workers)
         actor = make_eval_actor(policy, 10, seed=0)
@@ -84,89 +90,65 @@ def steps_per_s(policy, workers: int, steps: int, *, fs: int | None) -> float:
     return rate
 
 
-def collector_steps_per_s(policy, workers: int, steps: int) -> float:
+def collector_steps_per_s(policy, workers: int, steps: int, *, fs: int | None) -> float:
+    """The collector backend: ``MultiSyncCollector``, env and policy copy in each worker."""
+    from tensordict.nn import TensorDictModule
     from torchrl.collectors import MultiSyncCollector
+
+    from torchrl_flowvla.evaluation.closed_loop import _collector_env
 
     with tempfile.TemporaryDirectory() as root:
         queue = EpisodeQueue(root, _jobs(10_000))
-        make = partial(_collector_env, queue, policy.config.H, policy.config.action_dim)
-        actor = make_eval_actor(policy, 10, seed=0)
-        frames = 200 * workers
+        make = partial(_collector_env, make_eval_env, queue, policy.config.H, 4)
+        if fs is None:
+            actor = TensorDictModule(_ZeroAction(), [("observation", "state")], ["action"])
+        else:
+            policy.fs = fs
+            actor = make_eval_actor(policy, 10, seed=0)
         collector = MultiSyncCollector(
-            [make] * workers,
-            actor,
-            frames_per_batch=frames,
-            total_frames=-1,
+            [make] * workers, actor, frames_per_batch=100 * workers, total_frames=-1
         )
         it = iter(collector)
-        next(it)  # warm-up batch (worker start-up)
+        next(it)  # worker start-up
         start = time.perf_counter()
         done = 0
         while done < steps * workers:
             done += next(it).numel()
         rate = done / (time.perf_counter() - start)
-        collector.shutdown()
+        shutdown_collector(collector)
     return rate
-
-
-def _collector_env(queue, H, action_dim):
-    import torch as _torch
-    from torchrl.data import Composite, Unbounded
-    from torchrl.envs import Compose, InitTracker, StepCounter, TensorDictPrimer, TransformedEnv
-
-    _torch.set_num_threads(1)
-    primer = TensorDictPrimer(
-        Composite(
-            {
-                ("vla_action", "chunk"): Unbounded((H, action_dim)),
-                "counter": Unbounded((1,), dtype=_torch.int32),
-            }
-        ),
-        expand_specs=True,
-    )
-    return TransformedEnv(make_eval_env(queue), Compose(InitTracker(), primer, StepCounter()))
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument(
-        "--checkpoint", default=None, help="a policy.pt (default: untrained, cpu shape)"
-    )
+    parser.add_argument("--checkpoint", default=None, help="a policy.pt (default: untrained)")
     parser.add_argument("--steps", type=int, default=1000, help="env steps per worker per measure")
-    parser.add_argument("--no-collector", action="store_true")
     args = parser.parse_args()
     policy = _policy(args.checkpoint)
     rates = {}
     with torch_threads(1):
-        for w in (1, 2):
-            rates[f"raw x{w}"] = steps_per_s(policy, w, args.steps, fs=None)
-            rates[f"eval x{w}, fs=1"] = steps_per_s(policy, w, args.steps, fs=1)
-            rates[f"eval x{w}, fs=10"] = steps_per_s(policy, w, args.steps, fs=10)
-        if not args.no_collector:
-            rates["MultiSyncCollector x2, fs=1"] = collector_steps_per_s(policy, 2, args.steps)
+        for fs in (None, 1, 10):
+            name = "raw" if fs is None else f"fs={fs}"
+            rates[("batched", 1, name)] = batched_steps_per_s(policy, 1, args.steps, fs=fs)
+            rates[("batched", 2, name)] = batched_steps_per_s(policy, 2, args.steps, fs=fs)
+            rates[("collector", 2, name)] = collector_steps_per_s(policy, 2, args.steps, fs=fs)
     print(
         f"policy: {policy.num_parameters() / 1e6:.2f}M parameters, r=10, H={policy.config.H}, "
-        f"{args.steps} steps per worker per measure, 1 torch thread in the main process\n"
+        f"{args.steps} steps per worker per measure, jobs ordered as the evaluator's\n"
     )
-    print("| setup | env steps/s (all workers) |\n|---|---|")
-    for name, rate in rates.items():
-        print(f"| {name} | {rate:.0f} |")
-    print("\n| ratio | value |\n|---|---|")
-    for w in (1, 2):
+    print("| backend | workers | raw | fs=1 | fs=10 | fs=1 / raw | fs=10 / fs=1 |")
+    print("|---|---|---|---|---|---|---|")
+    for backend, w in (("batched", 1), ("batched", 2), ("collector", 2)):
+        raw, one, ten = (rates[(backend, w, n)] for n in ("raw", "fs=1", "fs=10"))
         print(
-            f"| eval x{w} fs=1 / raw x{w} | {rates[f'eval x{w}, fs=1'] / rates[f'raw x{w}']:.2f} |"
+            f"| {backend} | {w} | {raw:.0f} | {one:.0f} | {ten:.0f} | {one / raw:.2f} | {ten / one:.2f} |"
         )
-        print(
-            f"| eval x{w} fs=10 / eval x{w} fs=1 | "
-            f"{rates[f'eval x{w}, fs=10'] / rates[f'eval x{w}, fs=1']:.2f} |"
-        )
-    print(f"| raw x2 / raw x1 | {rates['raw x2'] / rates['raw x1']:.2f} |")
-    print(f"| eval x2 / eval x1 (fs=1) | {rates['eval x2, fs=1'] / rates['eval x1, fs=1']:.2f} |")
-    if "MultiSyncCollector x2, fs=1" in rates:
-        print(
-            f"| MultiSyncCollector x2 / eval x2 (fs=1) | "
-            f"{rates['MultiSyncCollector x2, fs=1'] / rates['eval x2, fs=1']:.2f} |"
-        )
+    b1 = rates[("batched", 1, "fs=1")]
+    print(
+        f"\n2 workers / 1 (fs=1): batched {rates[('batched', 2, 'fs=1')] / b1:.2f}, "
+        f"collector {rates[('collector', 2, 'fs=1')] / b1:.2f}; collector / batched at 2 "
+        f"workers (fs=1): {rates[('collector', 2, 'fs=1')] / rates[('batched', 2, 'fs=1')]:.2f}"
+    )
 
 
 if __name__ == "__main__":

@@ -153,9 +153,14 @@ def test_a_killed_evaluation_resumes_only_the_missing_episodes(evaluated, tmp_pa
     assert [r["final_state"] for r in resumed] == [r["final_state"] for r in rows]  # same seeds
 
 
-def test_results_do_not_depend_on_the_worker_count(evaluated, tmp_path):
+@pytest.mark.parametrize("backend", ["collector", "batched"])
+def test_results_do_not_depend_on_the_worker_count(evaluated, tmp_path, backend):
+    """Two workers, through either backend, run the same episodes as one: same steps, and
+    the same end state up to float rounding (batched queries)."""
     policy, out, rows = evaluated
-    two = Evaluator(policy, quick_config(workers=2), tmp_path, label={"schedule": "uniform"}).run()
+    two = Evaluator(
+        policy, quick_config(workers=2), tmp_path, label={"schedule": "uniform"}, backend=backend
+    ).run()
     assert [(r["fs"], r["task"], r["init_index"], r["steps"]) for r in two] == [
         (r["fs"], r["task"], r["init_index"], r["steps"]) for r in rows
     ]
@@ -233,6 +238,11 @@ def test_cli_writes_rows_summary_and_figure(tmp_path):
 def test_bad_config_is_refused(fields, match):
     with pytest.raises(ValueError, match=match):
         quick_config(**fields)
+
+
+def test_unknown_backend_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="backend must be auto, collector or batched"):
+        Evaluator(tiny_policy(), quick_config(), tmp_path, backend="ray")
 
 
 def test_replan_longer_than_the_horizon_is_refused(tmp_path):

@@ -237,6 +237,9 @@ def _shutdown(collector) -> None:
             if proc.is_alive():
                 proc.kill()
         raise
+    finally:  # see torchrl_flowvla.compat.shutdown_collector: a scheme's __del__ can deadlock
+        for scheme in list((getattr(collector, "_weight_sync_schemes", None) or {}).values()):
+            scheme.shutdown()
 
 
 def _open_storage(path: Path, max_size: int, committed: int) -> LazyMemmapStorage:

@@ -34,6 +34,7 @@ from torchrl.envs import EnvBase, ParallelEnv, SerialEnv, StepCounter, Transform
 from torchrl.modules import MultiStepActorWrapper
 from tqdm.auto import tqdm
 
+from torchrl_flowvla.compat import shutdown_collector
 from torchrl_flowvla.components.keys import NOISE
 from torchrl_flowvla.envs import SUITES, TASKS_PER_SUITE, TabletopEnv, get_task
 from torchrl_flowvla.envs import tasks as T
@@ -277,6 +278,11 @@ class Evaluator:
         env_factory: builds one worker's env from ``(queue, image_size=, wrist=, max_steps=)``;
             must be importable by spawned workers. Defaults to :func:`make_eval_env`.
         progress: show a progress bar.
+        backend: ``"collector"`` (a ``MultiSyncCollector``: each worker runs its env and its
+            own policy copy), ``"batched"`` (lockstep ``ParallelEnv`` workers, the policy in
+            this process batched across them) or ``"auto"``: the collector for several
+            workers on a CPU policy (measured 1.6x faster here, benchmarks/README.md), else
+            batched. Results do not depend on it (same jobs, same noise).
         threads: torch threads of this process during the run (restored after). A query is
             a batch of at most ``workers`` rows: one thread is fastest, and two threads beside
             busy workers (or another job) on a 2-core CPU measured a hundred times slower.
@@ -292,6 +298,7 @@ class Evaluator:
         overwrite: bool = False,
         env_factory: Callable[..., EnvBase] = make_eval_env,
         progress: bool = True,
+        backend: str = "auto",
         threads: int | None = 1,
     ) -> None:
         config.check_policy(policy)
@@ -299,6 +306,12 @@ class Evaluator:
         self.out_dir = Path(out_dir)
         self.label = dict(label or {})
         self.env_factory, self.progress, self.threads = env_factory, progress, threads
+        if backend not in ("auto", "collector", "batched"):
+            raise ValueError(f"backend must be auto, collector or batched, got {backend!r}")
+        if backend == "auto":
+            on_cpu = policy.action_low.device.type == "cpu"
+            backend = "collector" if config.workers > 1 and on_cpu else "batched"
+        self.backend = backend
         self.jobs = config.jobs()
         self._in_flight: list = []
         self._check_env()
@@ -407,7 +420,8 @@ class Evaluator:
 
     def _run_pending(self, pending: dict, total: int, already: int) -> None:
         queue = EpisodeQueue(self.out_dir / "queue", next(v for v in pending.values() if v))
-        env = self._make_env(queue)
+        batched = self.backend == "batched"
+        env = self._make_env(queue) if batched else None
         bar = tqdm(total=total, initial=already, desc="episodes", disable=not self.progress)
         successes = [r["success"] for r in self.finished()]
         fs_before = self.policy.fs
@@ -417,7 +431,11 @@ class Evaluator:
                     continue
                 queue.load(jobs)
                 self.policy.fs = fs
-                self._run_pass(env, fs, jobs, bar, successes)
+                state = _PassState(fs, jobs, _video_jobs(jobs, self.config.videos), bar, successes)
+                if batched:
+                    self._run_pass_batched(env, state)
+                else:
+                    self._run_pass_collector(queue, state)
         except EvaluationError:
             raise
         except Exception as err:
@@ -429,63 +447,111 @@ class Evaluator:
         finally:
             self.policy.fs = fs_before
             bar.close()
-            try:
-                env.close(raise_if_closed=False)
-            except Exception:  # noqa: BLE001 - a crashed worker may refuse a clean close
-                pass
+            if env is not None:
+                try:
+                    env.close(raise_if_closed=False)
+                except Exception:  # noqa: BLE001 - a crashed worker may refuse a clean close
+                    pass
 
-    def _run_pass(self, env, fs: int, jobs: list, bar, successes: list) -> None:
-        cfg, H = self.config, self.policy.config.H
-        actor = make_eval_actor(self.policy, cfg.replan, seed=cfg.seed)
-        video_jobs = _video_jobs(jobs, cfg.videos)
-        frames: dict[int, list] = {}
-        n_done = 0
+    def _run_pass_batched(self, env, state: _PassState) -> None:
+        """Lockstep workers, the policy in this process batched across them."""
+        actor = make_eval_actor(self.policy, self.config.replan, seed=self.config.seed)
         td = env.reset()
         started = [time.perf_counter()] * env.batch_size[0]
-        while n_done < len(jobs):
+        while state.n_done < len(state.jobs):
             running = td.get(EVAL_JOB).reshape(-1).tolist()
-            self._in_flight = [jobs[j] for j in running if j >= 0]
+            self._in_flight = [state.jobs[j] for j in running if j >= 0]
             for w, j in enumerate(running):
-                if j in video_jobs:
-                    frames.setdefault(j, []).append(_frame(td[w]))
+                if j in state.video_jobs:
+                    state.frames.setdefault(j, []).append(_frame(td[w]))
             td = actor(td)
             step, td = env.step_and_maybe_reset(td)
             nxt = step.get("next")
             finished = nxt.get("done").reshape(-1).tolist()
             now = time.perf_counter()
             for w, (j, is_done) in enumerate(zip(running, finished, strict=True)):
-                if not is_done:
-                    continue
-                if j >= 0:
-                    suite, task, init = jobs[j]
-                    success = bool(nxt.get("success")[w].item())
-                    row = {
-                        "suite": suite,
-                        "task": task,
-                        "task_id": T.SUITES.index(suite) * TASKS_PER_SUITE + task,
-                        "init_index": init,
-                        "fs": fs,
-                        "r": cfg.replan,
-                        "H": H,
-                        "seed": cfg.seed,
-                        **self.label,
-                        "success": success,
-                        "steps": int(nxt.get(STEP_COUNT)[w].item()),
-                        "wall_s": round(now - started[w], 3),
-                        "final_state": [
-                            round(v, 5) for v in nxt.get(("observation", "state"))[w].tolist()
-                        ],
-                    }
-                    self._append(row)
-                    successes.append(success)
-                    n_done += 1
-                    bar.update(1)
-                    bar.set_postfix(fs=fs, success=f"{np.mean(successes):.0%}")
-                    if j in frames:
-                        frames[j].append(_frame(nxt[w]))
-                        self._write_video(frames.pop(j), row, str(nxt[w]["language_instruction"]))
-                started[w] = now
+                if is_done:
+                    if j >= 0:
+                        self._record(state, j, nxt[w], now - started[w])
+                    started[w] = now
         self._in_flight = []
+
+    def _run_pass_collector(self, queue: EpisodeQueue, state: _PassState) -> None:
+        """``MultiSyncCollector``: each worker runs its env and its own copy of the policy (no
+        per-step inter-process traffic); batches of ``[workers, T]`` steps come back."""
+        from torchrl.collectors import MultiSyncCollector
+
+        cfg, W, T_batch = self.config, self.config.workers, 100
+        factory = partial(
+            _collector_env,
+            self.env_factory,
+            queue,
+            self.policy.config.H,
+            self.policy.config.action_dim,
+            image_size=self.policy.config.image_size,
+            wrist="wrist_image" in self.policy.config.cameras,
+            max_steps=cfg.max_steps,
+        )
+        actor = make_eval_actor(self.policy, cfg.replan, seed=cfg.seed)
+        collector = MultiSyncCollector(
+            [factory] * W, actor, frames_per_batch=W * T_batch, total_frames=-1
+        )
+        frames: dict[int, list] = {}
+        try:
+            start = time.perf_counter()
+            for batch in collector:
+                batch = batch.reshape(W, -1)
+                per_step = (time.perf_counter() - start) / batch.shape[1]
+                start = time.perf_counter()
+                for w in range(W):
+                    row = batch[w]
+                    jobs_now = row.get(EVAL_JOB).reshape(-1).tolist()
+                    done = row.get(("next", "done")).reshape(-1).tolist()
+                    for t, (j, is_done) in enumerate(zip(jobs_now, done, strict=True)):
+                        if j in state.video_jobs:
+                            frames.setdefault(j, []).append(_frame(row[t]))
+                        if is_done and j >= 0:
+                            state.frames[j] = frames.pop(j, [])
+                            nxt = row[t].get("next")
+                            self._record(state, j, nxt, per_step * int(nxt.get(STEP_COUNT).item()))
+                self._in_flight = [
+                    job for job in state.jobs if (state.fs, *job) not in state.recorded
+                ][:W]
+                if state.n_done >= len(state.jobs):
+                    break
+        finally:
+            shutdown_collector(collector)
+        self._in_flight = []
+
+    def _record(self, state: _PassState, j: int, nxt: TensorDictBase, wall: float) -> None:
+        """Appends the row of the finished episode of job ``j`` (``nxt``: its last step)."""
+        cfg = self.config
+        suite, task, init = state.jobs[j]
+        success = bool(nxt.get("success").item())
+        row = {
+            "suite": suite,
+            "task": task,
+            "task_id": T.SUITES.index(suite) * TASKS_PER_SUITE + task,
+            "init_index": init,
+            "fs": state.fs,
+            "r": cfg.replan,
+            "H": self.policy.config.H,
+            "seed": cfg.seed,
+            **self.label,
+            "success": success,
+            "steps": int(nxt.get(STEP_COUNT).item()),
+            "wall_s": round(wall, 3),
+            "final_state": [round(v, 5) for v in nxt.get(("observation", "state")).tolist()],
+        }
+        self._append(row)
+        state.recorded.add((state.fs, suite, task, init))
+        state.successes.append(success)
+        state.n_done += 1
+        state.bar.update(1)
+        state.bar.set_postfix(fs=state.fs, success=f"{np.mean(state.successes):.0%}")
+        if j in state.frames:
+            state.frames[j].append(_frame(nxt))
+            self._write_video(state.frames.pop(j), row, str(nxt["language_instruction"]))
 
     def _write_video(self, frames: list, row: dict, instruction: str) -> None:
         from torchrl_flowvla.evaluation.videos import write_episode_video
@@ -497,6 +563,37 @@ class Evaluator:
             instruction=instruction,
             success=row["success"],
         )
+
+
+@dataclasses.dataclass
+class _PassState:
+    """One fs pass over its jobs: progress, running success, frames of recorded videos."""
+
+    fs: int
+    jobs: list
+    video_jobs: set
+    bar: object
+    successes: list
+    n_done: int = 0
+    frames: dict = dataclasses.field(default_factory=dict)
+    recorded: set = dataclasses.field(default_factory=set)
+
+
+def _collector_env(env_factory, queue, H: int, action_dim: int, **kwargs) -> TransformedEnv:
+    """One collector worker's env: the evaluation env with InitTracker, the chunk primer and
+    a StepCounter (the transforms the batched path adds in the main process)."""
+    from torchrl.data import Composite, Unbounded
+    from torchrl.envs import Compose, InitTracker, TensorDictPrimer
+
+    primer = TensorDictPrimer(
+        Composite(
+            {CHUNK_KEY: Unbounded((H, action_dim)), "counter": Unbounded((1,), dtype=torch.int32)}
+        ),
+        expand_specs=True,
+    )
+    return TransformedEnv(
+        env_factory(queue, **kwargs), Compose(InitTracker(), primer, StepCounter())
+    )
 
 
 def _video_jobs(jobs: list, k: int) -> set[int]:

@@ -39,7 +39,7 @@ policy:
   normalization: quantile
   drop: []
 train:
-  steps: 8000
+  steps: 16000
   batch_size: 64
   lr: 0.0003
   final_lr: 3.0e-05

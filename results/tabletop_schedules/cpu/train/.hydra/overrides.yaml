@@ -7,4 +7,4 @@
 - logger=none
 - closed_loop={suites:[spatial,object,goal,long],tasks:[0,1],init_states:10,replan:10,seed:0,workers:2,videos:0,max_steps:null,fs:[1,10]}
 - data.tasks=[0,1]
-- train.steps=8000
+- train.steps=16000
