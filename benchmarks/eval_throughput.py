@@ -119,6 +119,39 @@ def collector_steps_per_s(policy, workers: int, steps: int, *, fs: int | None) -
     return rate
 
 
+def _plain_env():
+    from torchrl_flowvla.envs import TabletopEnv
+
+    return TabletopEnv("goal", 0)
+
+
+def _textless_env():
+    from torchrl.envs import ExcludeTransform, TransformedEnv
+
+    return TransformedEnv(_plain_env(), ExcludeTransform("language_instruction"))
+
+
+def round_trip_steps_per_s(kind: str, workers: int, steps: int, *, text: bool = True) -> float:
+    """Constant-action steps/s of goal/0 in ``SerialEnv`` or ``ParallelEnv`` (``text=False``
+    drops the instruction string): isolates the ``ParallelEnv`` per-step round trip."""
+    from torchrl.envs import ParallelEnv, SerialEnv
+
+    make = _plain_env if text else _textless_env
+    if kind == "serial":
+        env = SerialEnv(workers, make)
+    else:
+        env = ParallelEnv(workers, make, mp_start_method="spawn")
+    td = env.reset()
+    for k in range(WARMUP + steps):
+        if k == WARMUP:
+            start = time.perf_counter()
+        td.set("action", torch.zeros(*env.batch_size, 4))
+        _, td = env.step_and_maybe_reset(td)
+    rate = steps * workers / (time.perf_counter() - start)
+    env.close()
+    return rate
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoint", default=None, help="a policy.pt (default: untrained)")
