@@ -42,6 +42,8 @@ def quick_config(**kwargs) -> EvalConfig:
 
 
 def read_rows(path):
+    if not (path / "episodes.jsonl").exists():
+        return []
     return [json.loads(line) for line in (path / "episodes.jsonl").read_text().splitlines()]
 
 
@@ -189,6 +191,23 @@ def test_a_crash_names_its_job_and_keeps_finished_episodes(tmp_path):
     with pytest.raises(EvaluationError, match=r"\('goal', 1, 0\).*2 finished episodes.*resume"):
         evaluator.run()
     assert len(read_rows(tmp_path)) == 2
+
+
+def test_a_collector_worker_crash_is_reported_and_resumable(tmp_path):
+    config = quick_config(fs=[1], workers=2)
+    evaluator = Evaluator(
+        tiny_policy(), config, tmp_path, env_factory=_crashing_env, progress=False
+    )
+    assert evaluator.backend == "collector"
+    with pytest.raises(
+        EvaluationError, match=r"failed.*while running jobs \[.*\('goal', 1, 0\).*resume"
+    ):
+        evaluator.run()
+    kept = read_rows(tmp_path)
+    assert len(kept) < 4
+    assert ("goal", 1, 0) not in {(r["suite"], r["task"], r["init_index"]) for r in kept}
+    rows = Evaluator(tiny_policy(), config, tmp_path, progress=False).run()  # a healthy env
+    assert len(rows) == 4
 
 
 def test_cli_writes_rows_summary_and_figure(tmp_path):

@@ -81,6 +81,11 @@ class EpisodeQueue:
             self._write(counter, generation, position + 1)
         return position, jobs[position]
 
+    def claimed(self) -> int:
+        """How many jobs of the current generation have been claimed."""
+        with self._locked() as counter:
+            return self._read(counter)[1]
+
     def peek(self) -> Job | None:
         """The queue's first job (claimed or not), or None when it holds none."""
         with self._locked() as counter:

@@ -498,30 +498,42 @@ class Evaluator:
         )
         frames: dict[int, list] = {}
         try:
-            start = time.perf_counter()
-            for batch in collector:
-                batch = batch.reshape(W, -1)
-                per_step = (time.perf_counter() - start) / batch.shape[1]
-                start = time.perf_counter()
-                for w in range(W):
-                    row = batch[w]
-                    jobs_now = row.get(EVAL_JOB).reshape(-1).tolist()
-                    done = row.get(("next", "done")).reshape(-1).tolist()
-                    for t, (j, is_done) in enumerate(zip(jobs_now, done, strict=True)):
-                        if j in state.video_jobs:
-                            frames.setdefault(j, []).append(_frame(row[t]))
-                        if is_done and j >= 0:
-                            state.frames[j] = frames.pop(j, [])
-                            nxt = row[t].get("next")
-                            self._record(state, j, nxt, per_step * int(nxt.get(STEP_COUNT).item()))
-                self._in_flight = [
-                    job for job in state.jobs if (state.fs, *job) not in state.recorded
-                ][:W]
-                if state.n_done >= len(state.jobs):
-                    break
+            self._run_collector_batches(collector, state, frames)
+        except Exception:
+            claimed = state.jobs[: queue.claimed()]  # claimed by a worker, never recorded
+            self._in_flight = [j for j in claimed if (state.fs, *j) not in state.recorded]
+            raise
         finally:
             shutdown_collector(collector)
         self._in_flight = []
+
+    def _run_collector_batches(self, collector, state: _PassState, frames: dict) -> None:
+        """Records the episodes that end in each ``[workers, T]`` batch until the pass is done."""
+        W = self.config.workers
+        start = time.perf_counter()
+        for batch in collector:
+            batch = batch.reshape(W, -1)
+            per_step = (time.perf_counter() - start) / batch.shape[1]
+            start = time.perf_counter()
+            for w in range(W):
+                row = batch[w]
+                jobs_now = row.get(EVAL_JOB).reshape(-1).tolist()
+                done = row.get(("next", "done")).reshape(-1).tolist()
+                for t, (j, is_done) in enumerate(zip(jobs_now, done, strict=True)):
+                    if j in state.video_jobs:
+                        frames.setdefault(j, []).append(_frame(row[t]))
+                    if is_done and j >= 0:
+                        state.frames[j] = frames.pop(j, [])
+                        nxt = row[t].get("next")
+                        self._record(state, j, nxt, per_step * int(nxt.get(STEP_COUNT).item()))
+            last = batch.get(EVAL_JOB)[:, -1].reshape(-1).tolist()  # each worker's job now
+            self._in_flight = [
+                state.jobs[j]
+                for j in last
+                if j >= 0 and (state.fs, *state.jobs[j]) not in state.recorded
+            ]
+            if state.n_done >= len(state.jobs):
+                break
 
     def _record(self, state: _PassState, j: int, nxt: TensorDictBase, wall: float) -> None:
         """Appends the row of the finished episode of job ``j`` (``nxt``: its last step)."""
