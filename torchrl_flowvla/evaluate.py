@@ -15,7 +15,8 @@ weights), so success can be read against training steps.
 Options (``key=value``): checkpoint (required), suites, tasks, init_states, init_indices,
 fs, replan, seed, workers, videos, max_steps, out_dir, overwrite, schedule (a label for the
 tables; read from the run's results.json beside the checkpoint when absent), device,
-threads.
+threads (torch threads of this process; 1 by default during the episodes), backend
+(auto | collector | batched, see docs/evaluation.md).
 """
 
 from __future__ import annotations
@@ -49,6 +50,7 @@ OPTIONS = {
     "schedule": None,
     "device": "cpu",
     "threads": None,
+    "backend": "auto",
 }
 EVAL_FIELDS = (
     "suites",
@@ -113,7 +115,13 @@ def main(argv: list[str] | None = None) -> list[dict]:
     policy = load_policy(checkpoint, opts["device"])
     schedule = opts["schedule"] or schedule_label(checkpoint) or policy.config.schedule
     evaluator = Evaluator(
-        policy, config, opts["out_dir"], label={"schedule": schedule}, overwrite=opts["overwrite"]
+        policy,
+        config,
+        opts["out_dir"],
+        label={"schedule": schedule},
+        overwrite=opts["overwrite"],
+        backend=opts["backend"],
+        threads=int(opts["threads"] or 1),
     )
     rows = evaluator.run()
     summary = write_report(
