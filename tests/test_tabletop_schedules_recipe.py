@@ -29,7 +29,7 @@ def run(*overrides):
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
     out = tmp_path_factory.mktemp("schedules")
-    done = run("preset=ci", f"out_dir={out}", "schedules=[uniform,pure_noise]")
+    done = run("preset=ci", f"out_dir={out}", "schedules=[uniform,pure_noise]", "parallel_runs=2")
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     return out, done.stdout
 
@@ -71,6 +71,7 @@ def test_a_rerun_reads_every_cell_from_the_cache(study):
         (["closed_loop.init_states=0"], "init_states must be an integer >= 1"),
         (["fs=[0,10]"], "fs must be an integer >= 1"),
         (["train_overrides=[steps]"], "key=value"),
+        (["parallel_runs=0"], "parallel_runs must be an integer >= 1"),
     ],
 )
 def test_bad_config_is_refused_before_training(overrides, match):

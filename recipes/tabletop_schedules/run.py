@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import hydra
@@ -67,6 +68,12 @@ def validate(cfg: DictConfig) -> None:
     """Every schedule and the evaluation are checked before any training starts."""
     if not cfg.schedules:
         raise ValueError("schedules is empty")
+    if (
+        isinstance(cfg.parallel_runs, bool)
+        or not isinstance(cfg.parallel_runs, int)
+        or cfg.parallel_runs < 1
+    ):
+        raise ValueError(f"parallel_runs must be an integer >= 1, got {cfg.parallel_runs!r}")
     specs = [make_time_sampler(s).spec for s in cfg.schedules]
     if len(set(specs)) != len(specs):
         raise ValueError(f"schedules lists one schedule twice: {specs}")
@@ -209,14 +216,13 @@ def main(cfg: DictConfig) -> None:
     out_dir = run.out_dir
 
     # 1-2. one policy per schedule and its closed-loop cells (each cached and resumable)
+    specs = [make_time_sampler(s).spec for s in cfg.schedules]
+    with ThreadPoolExecutor(max_workers=int(cfg.parallel_runs)) as pool:  # runs are processes
+        ev_dirs = list(pool.map(lambda spec: train_and_evaluate(cfg, spec, out_dir), specs))
     rows = []
-    for schedule in [make_time_sampler(s).spec for s in cfg.schedules]:
-        ev_dir = train_and_evaluate(cfg, schedule, out_dir)
+    for schedule, ev_dir in zip(specs, ev_dirs, strict=True):
         rows += read_episodes(ev_dir)
-        print(
-            f"[tabletop_schedules] {schedule}: {len(read_episodes(ev_dir))} episodes ({ev_dir})",
-            flush=True,
-        )
+        print(f"[tabletop_schedules] {schedule}: {len(read_episodes(ev_dir))} episodes ({ev_dir})")
 
     # 3. tables, figure, the paper's numbers and its claims
     suites = [s for s in SUITES if s in {r["suite"] for r in rows}]

@@ -9,6 +9,8 @@ out_dir: runs/tabletop_schedules/${hydra:runtime.choices.preset}
 device: cpu
 logger: none
 threads: 1             # per process: the training and the evaluator (see tabletop_vla)
+parallel_runs: 1       # schedules trained at once, each its own process: 2 one-thread
+                       # trainings ran 6.2 steps/s each here, one two-thread 9.5
 
 schedules: [uniform, "shift(3)", "shift(4)", "shift(8)", pure_noise]
 fs: [1, 10]

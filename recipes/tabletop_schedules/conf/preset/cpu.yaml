@@ -6,6 +6,7 @@
 # 20 min of training per schedule at one thread; every policy and cell is cached.
 train_preset: cpu
 train_overrides: ["data.tasks=[0,1]", "train.steps=8000"]
+parallel_runs: 2
 closed_loop:
   tasks: [0, 1]
   init_states: 10

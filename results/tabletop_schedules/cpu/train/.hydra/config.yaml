@@ -19,7 +19,7 @@ data:
   action_dim: 4
   holdout: 0.1
   split_seed: 0
-schedule: uniform
+schedule: shift(4.0, uniform)
 policy:
   H: 10
   model_action_dim: 32
