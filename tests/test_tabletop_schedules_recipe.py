@@ -50,6 +50,7 @@ def test_each_schedule_is_trained_and_evaluated_on_the_same_episodes(study):
     summary = (out / "summary.md").read_text()
     assert "The paper (standard LIBERO" in summary and "| uniform | 10 | 93.2 |" in summary
     assert "(4) pure noise is competitive" in summary and "McNemar p" in summary
+    assert "First bar (uniform, fs=10, mean over goal >= 60%): 0.0%" in summary  # ci: meaningless
     assert (out / "figure_schedules.png").stat().st_size > 0
 
 

@@ -151,6 +151,24 @@ def paper_table(suites: list[str]) -> str:
     return "\n".join(lines)
 
 
+def first_bar(rows: list[dict], bar: float = 0.6) -> str:
+    """The issue's first bar: uniform at fs=10 must reach ``bar`` mean success over spatial,
+    object and goal (the mean of the suite rates) before the table counts as a result."""
+    rates = success_rates(
+        [r for r in rows if r["schedule"] == "uniform" and r["fs"] == 10], lambda r: r["suite"]
+    )
+    suites = [s for s in ("spatial", "object", "goal") if s in rates]
+    if not suites:
+        return "First bar: no uniform fs=10 cell on spatial, object or goal yet."
+    mean = sum(rates[s]["rate"] for s in suites) / len(suites)
+    verdict = "met" if mean >= bar else "NOT met: the table below is not yet a result"
+    detail = ", ".join(f"{s} {100 * rates[s]['rate']:.1f}" for s in suites)
+    return (
+        f"First bar (uniform, fs=10, mean over {', '.join(suites)} >= {100 * bar:.0f}%): "
+        f"{100 * mean:.1f}% ({detail}): {verdict}."
+    )
+
+
 def claims(rows: list[dict]) -> list[str]:
     """The paper's four claims, each checked on our episodes with a paired test."""
     by = {}
@@ -243,6 +261,8 @@ def main(cfg: DictConfig) -> None:
         f"H={rows[0]['H']}, paired: every cell runs the same init states and noise seeds. "
         f"Policies from tabletop_vla preset `{cfg.train_preset}`. Wall time {run.elapsed:.0f} s "
         "(cached cells cost nothing).",
+        "",
+        first_bar(rows),
         "",
         "## Ours: success (%), Wilson 95% half-width",
         "",
