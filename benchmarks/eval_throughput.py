@@ -156,6 +156,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoint", default=None, help="a policy.pt (default: untrained)")
     parser.add_argument("--steps", type=int, default=1000, help="env steps per worker per measure")
+    parser.add_argument("--round-trip", action="store_true", help="also isolate ParallelEnv's cost")
     args = parser.parse_args()
     policy = _policy(args.checkpoint)
     rates = {}
@@ -182,6 +183,25 @@ def main() -> None:
         f"collector {rates[('collector', 2, 'fs=1')] / b1:.2f}; collector / batched at 2 "
         f"workers (fs=1): {rates[('collector', 2, 'fs=1')] / rates[('batched', 2, 'fs=1')]:.2f}"
     )
+    if args.round_trip:
+        with torch_threads(1):
+            trip = {
+                "SerialEnv x1": round_trip_steps_per_s("serial", 1, args.steps),
+                "ParallelEnv x1": round_trip_steps_per_s("parallel", 1, args.steps),
+                "ParallelEnv x1, no instruction": round_trip_steps_per_s(
+                    "parallel", 1, args.steps, text=False
+                ),
+                "ParallelEnv x2": round_trip_steps_per_s("parallel", 2, args.steps),
+                "ParallelEnv x2, no instruction": round_trip_steps_per_s(
+                    "parallel", 2, args.steps, text=False
+                ),
+            }
+        print("\nThe ParallelEnv round trip (goal/0, constant action, steps/s, all workers):\n")
+        print("| env | steps/s |\n|---|---|")
+        for name, rate in trip.items():
+            print(f"| {name} | {rate:.0f} |")
+        extra_ms = 1000 * (1 / trip["ParallelEnv x1"] - 1 / trip["SerialEnv x1"])
+        print(f"\nParallelEnv x1 adds {extra_ms:.1f} ms per step to the in-process env.")
 
 
 if __name__ == "__main__":
