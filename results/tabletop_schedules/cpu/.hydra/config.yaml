@@ -2,6 +2,7 @@ out_dir: results/tabletop_schedules/cpu
 device: cpu
 logger: none
 threads: 1
+parallel_runs: 2
 schedules:
 - uniform
 - shift(3)
@@ -17,7 +18,7 @@ train_preset: cpu
 data_path: /tmp/demos_v2
 train_overrides:
 - data.tasks=[0,1]
-- train.steps=8000
+- train.steps=16000
 closed_loop:
   suites:
   - spatial

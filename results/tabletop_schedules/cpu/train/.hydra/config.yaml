@@ -19,7 +19,7 @@ data:
   action_dim: 4
   holdout: 0.1
   split_seed: 0
-schedule: shift(4.0, uniform)
+schedule: shift(8.0, uniform)
 policy:
   H: 10
   model_action_dim: 32

@@ -113,7 +113,7 @@ hydra:
     - hydra.mode=RUN
     task:
     - preset=cpu
-    - schedule='shift(4.0, uniform)'
+    - schedule='shift(8.0, uniform)'
     - out_dir=results/tabletop_schedules/cpu/train
     - data.path=/tmp/demos_v2
     - device=cpu
@@ -125,7 +125,7 @@ hydra:
   job:
     name: train
     chdir: false
-    override_dirname: closed_loop={suites:[spatial,object,goal,long],tasks:[0,1],init_states:10,replan:10,seed:0,workers:2,videos:0,max_steps:null,fs:[1,10]},data.path=/tmp/demos_v2,data.tasks=[0,1],device=cpu,logger=none,out_dir=results/tabletop_schedules/cpu/train,preset=cpu,schedule='shift(4.0,
+    override_dirname: closed_loop={suites:[spatial,object,goal,long],tasks:[0,1],init_states:10,replan:10,seed:0,workers:2,videos:0,max_steps:null,fs:[1,10]},data.path=/tmp/demos_v2,data.tasks=[0,1],device=cpu,logger=none,out_dir=results/tabletop_schedules/cpu/train,preset=cpu,schedule='shift(8.0,
       uniform)',threads=1,train.steps=16000
     id: ???
     num: ???

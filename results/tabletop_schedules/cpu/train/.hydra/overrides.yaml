@@ -1,5 +1,5 @@
 - preset=cpu
-- schedule='shift(4.0, uniform)'
+- schedule='shift(8.0, uniform)'
 - out_dir=results/tabletop_schedules/cpu/train
 - data.path=/tmp/demos_v2
 - device=cpu
