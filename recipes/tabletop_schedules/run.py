@@ -210,7 +210,7 @@ def claims(rows: list[dict]) -> list[str]:
         if (s, 10) in by and uniform10:
             c, _ = cmp(uniform10, by[(s, 10)])
             drops[s] = c["diff"]
-    if drops:
+    if drops and any(s.startswith("shift(8") for s in drops):
         worst = min(drops, key=drops.get)
         detail = ", ".join(f"{s}: {100 * d:+.1f}" for s, d in drops.items())
         out.append(
