@@ -594,18 +594,11 @@ class _PassState:
 def _collector_env(env_factory, queue, H: int, action_dim: int, **kwargs) -> TransformedEnv:
     """One collector worker's env: the evaluation env with InitTracker, the chunk primer and
     a StepCounter (the transforms the batched path adds in the main process)."""
-    from torchrl.data import Composite, Unbounded
-    from torchrl.envs import Compose, InitTracker, TensorDictPrimer
+    from torchrl_flowvla.policies.flow_vla import chunk_transforms
 
-    primer = TensorDictPrimer(
-        Composite(
-            {CHUNK_KEY: Unbounded((H, action_dim)), "counter": Unbounded((1,), dtype=torch.int32)}
-        ),
-        expand_specs=True,
-    )
-    return TransformedEnv(
-        env_factory(queue, **kwargs), Compose(InitTracker(), primer, StepCounter())
-    )
+    env = TransformedEnv(env_factory(queue, **kwargs), chunk_transforms(H, action_dim))
+    env.append_transform(StepCounter())
+    return env
 
 
 def _video_jobs(jobs: list, k: int) -> set[int]:

@@ -597,11 +597,16 @@ def make_actor(policy: FlowVLAPolicy, replan_steps: int | None = None) -> MultiS
 def actor_transforms(policy: FlowVLAPolicy) -> Compose:
     """``InitTracker`` plus a ``TensorDictPrimer`` for the chunk cache and replan counter, as
     ``MultiStepActorWrapper`` needs them in the env's specs (a ``ParallelEnv`` included)."""
-    cfg = policy.config
+    return chunk_transforms(policy.config.H, policy.config.action_dim)
+
+
+def chunk_transforms(H: int, action_dim: int) -> Compose:
+    """:func:`actor_transforms` from the chunk shape alone (for env factories that must not
+    hold the policy, e.g. a collector's workers)."""
     primer = TensorDictPrimer(
         Composite(
             {
-                CHUNK_KEY: Unbounded((cfg.H, cfg.action_dim)),
+                CHUNK_KEY: Unbounded((H, action_dim)),
                 "counter": Unbounded((1,), dtype=torch.int32),
             }
         ),
