@@ -26,12 +26,11 @@ import sys
 from pathlib import Path
 
 import torch
-from omegaconf import OmegaConf
 
 import torchrl_flowvla  # noqa: F401  (sets MUJOCO_GL)
+from torchrl_flowvla.cli import load_policy, parse_options
 from torchrl_flowvla.evaluation.closed_loop import EvalConfig, Evaluator
 from torchrl_flowvla.evaluation.tables import write_report
-from torchrl_flowvla.policies import FlowVLAPolicy
 
 OPTIONS = {
     "checkpoint": None,
@@ -68,32 +67,7 @@ EVAL_FIELDS = (
 
 def parse(argv: list[str]) -> dict:
     """``key=value`` arguments over :data:`OPTIONS`; an unknown key is refused by name."""
-    given = OmegaConf.to_container(OmegaConf.from_cli(argv), resolve=True)
-    unknown = sorted(set(given) - set(OPTIONS))
-    if unknown:
-        raise SystemExit(f"unknown option(s) {unknown}; the options are {sorted(OPTIONS)}")
-    opts = {**OPTIONS, **given}
-    if not opts["checkpoint"]:
-        raise SystemExit("checkpoint=PATH is required (a policy.pt written by a recipe)")
-    return opts
-
-
-def load_policy(checkpoint: Path, device: str) -> FlowVLAPolicy:
-    """A ``policy.pt`` (:meth:`FlowVLAPolicy.save`), or a Trainer checkpoint of a FlowVLAPolicy
-    (its EMA weights when it has them: what the recipes ship), loaded without unpickling code."""
-    raw = torch.load(checkpoint, map_location="cpu", weights_only=True)
-    if isinstance(raw, dict) and {"model", "config"} <= set(raw) and "policy" in raw["config"]:
-        from torchrl_flowvla.training.trainer import load_checkpoint
-
-        raw = load_checkpoint(checkpoint)
-        if raw.get("ema") is not None:
-            state = {
-                k.removeprefix("module."): v for k, v in raw["ema"].items() if k != "n_averaged"
-            }
-        else:
-            state = raw["model"]
-        raw = {"config": raw["config"]["policy"], "state_dict": state}
-    return FlowVLAPolicy.from_checkpoint(raw, device=device)
+    return parse_options(argv, OPTIONS)
 
 
 def schedule_label(checkpoint: Path) -> str | None:
@@ -109,8 +83,6 @@ def main(argv: list[str] | None = None) -> list[dict]:
     if opts["threads"]:
         torch.set_num_threads(int(opts["threads"]))
     checkpoint = Path(opts["checkpoint"])
-    if not checkpoint.exists():
-        raise SystemExit(f"checkpoint={checkpoint} does not exist")
     config = EvalConfig(**{k: opts[k] for k in EVAL_FIELDS})
     policy = load_policy(checkpoint, opts["device"])
     schedule = opts["schedule"] or schedule_label(checkpoint) or policy.config.schedule

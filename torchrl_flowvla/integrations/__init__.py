@@ -1,0 +1,1 @@
+"""Bridges to other tools: OpenPI's websocket policy protocol (:mod:`.openpi`)."""
