@@ -11,7 +11,6 @@ import pytest
 import torch
 from tensordict import NonTensorData, TensorDict
 
-from torchrl_flowvla.components.encoders import WordTokenizer
 from torchrl_flowvla.components.keys import NOISE
 from torchrl_flowvla.envs import suite_tasks
 from torchrl_flowvla.integrations.openpi import (
@@ -21,7 +20,6 @@ from torchrl_flowvla.integrations.openpi import (
     serve_in_thread,
     unpackb,
 )
-from torchrl_flowvla.policies import FlowVLAConfig, FlowVLAPolicy
 
 openpi_client = pytest.importorskip("openpi_client.websocket_client_policy")
 websockets_sync = pytest.importorskip("websockets.sync.client")
@@ -31,13 +29,8 @@ S, H, D = 32, 6, 8
 
 
 @pytest.fixture(scope="module")
-def policy():
-    torch.manual_seed(0)
-    cfg = FlowVLAConfig(
-        d_model=32, depth=2, heads=2, mlp_dim=64, encoder_width=8, image_size=S, H=H,
-        model_action_dim=D, vocab=WordTokenizer.build_vocab(INSTRUCTIONS),
-    )  # fmt: skip
-    return FlowVLAPolicy(cfg)
+def policy(served_policy):
+    return served_policy
 
 
 def request(seed=0, **extra):

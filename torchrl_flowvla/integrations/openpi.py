@@ -98,6 +98,11 @@ class PolicyAdapter:
         policy: the policy (queried in eval mode, under ``no_grad``).
         fs: Euler steps when a request names none (default: the policy's ``fs``).
         key_map: request key -> canonical key (default :data:`OPENPI_LIBERO_KEYS`).
+        resize: resize images of another square size to ``image_size`` (bilinear,
+            antialiased); by default such an image is refused, since a policy should see
+            what it was trained on.
+        seed: seeds the decoding noise of requests that carry none (default: torch's
+            global generator).
     """
 
     def __init__(
@@ -106,8 +111,12 @@ class PolicyAdapter:
         *,
         fs: int | None = None,
         key_map: Mapping[str, str | tuple] | None = None,
+        resize: bool = False,
+        seed: int | None = None,
     ) -> None:
         self.policy = policy
+        self.resize = bool(resize)
+        self.generator = None if seed is None else torch.Generator().manual_seed(int(seed))
         self.fs = check_flow_steps(policy.fs if fs is None else fs)
         self.key_map = dict(OPENPI_LIBERO_KEYS if key_map is None else key_map)
         needed = {tuple(k) if isinstance(k, list) else k for k in policy.encoder.in_keys}
@@ -177,28 +186,63 @@ class PolicyAdapter:
         size = self.policy.config.image_size
         if image.dtype != np.uint8:
             raise RequestError(f"{name!r} is {image.dtype}; images are uint8")
-        if image.shape == (size, size, 3):
+        square = image.ndim == 3 and image.shape[0] == image.shape[1]
+        if image.ndim == 3 and image.shape[-1] == 3 and square:
             image = image.transpose(2, 0, 1)
-        elif image.shape != (3, size, size):
+        elif not (image.ndim == 3 and image.shape[0] == 3 and image.shape[1] == image.shape[2]):
             raise RequestError(
                 f"{name!r} has shape {image.shape}; the policy expects ({size}, {size}, 3) or "
-                f"(3, {size}, {size}) (image_size={size}; the server does not resize)"
+                f"(3, {size}, {size}) (image_size={size})"
             )
-        return torch.from_numpy(np.array(image, copy=True))  # contiguous and writable
+        out = torch.from_numpy(np.array(image, copy=True))  # contiguous and writable
+        if out.shape[-1] != size:
+            if not self.resize:
+                raise RequestError(
+                    f"{name!r} has shape {tuple(np.asarray(value).shape)}; the policy expects "
+                    f"({size}, {size}, 3) or (3, {size}, {size}) (image_size={size}; "
+                    "resize=True resizes)"
+                )
+            out = torch.nn.functional.interpolate(
+                out[None].float(), size=(size, size), mode="bilinear", antialias=True
+            )[0]
+            out = out.round().clamp(0, 255).to(torch.uint8)
+        return out
+
+    def request_fs(self, obs: Mapping) -> int:
+        """The request's ``"fs"``, or the adapter's."""
+        fs = obs.get("fs") if isinstance(obs, Mapping) else None
+        if fs is None:
+            return self.fs
+        try:
+            return check_flow_steps(int(fs))
+        except (TypeError, ValueError) as err:
+            raise RequestError(f"'fs' must be an integer >= 1, got {fs!r}") from err
 
     def infer(self, obs: Mapping) -> dict:
         """``{"actions": [H, action_dim] float32}`` for one request."""
-        td = self.observation(obs)
-        fs = obs.get("fs")
-        if fs is not None:
-            try:
-                fs = check_flow_steps(int(fs))
-            except (TypeError, ValueError) as err:
-                raise RequestError(f"'fs' must be an integer >= 1, got {obs['fs']!r}") from err
+        return self.infer_batch([obs])[0]
+
+    def infer_batch(self, batch: list[Mapping]) -> list[dict]:
+        """One batched policy query per ``fs`` in ``batch``; a reply per request, in order."""
+        tds = [self.observation(obs) for obs in batch]
+        fss = [self.request_fs(obs) for obs in batch]
+        replies: list[dict | None] = [None] * len(batch)
         device = self.policy.action_low.device
-        out = self.policy(td.to(device), fs=fs or self.fs)
-        chunk = out.get(("vla_action", "chunk"))
-        return {"actions": chunk.float().cpu().numpy()}
+        for fs in dict.fromkeys(fss):
+            idx = [i for i, f in enumerate(fss) if f == fs]
+            group = [tds[i] for i in idx]
+            with_noise = [NOISE in td.keys(True) for td in group]
+            if any(with_noise) and not all(with_noise):  # draw the missing x0 here
+                shape = (self.policy.config.H, self.policy.config.model_action_dim)
+                for td in group:
+                    if NOISE not in td.keys(True):
+                        td.set(NOISE, torch.randn(shape, generator=self.generator))
+            td = torch.stack(group).to(device)
+            out = self.policy(td, fs=fs, generator=self.generator)
+            chunks = out.get(("vla_action", "chunk")).float().cpu().numpy()
+            for j, i in enumerate(idx):
+                replies[i] = {"actions": chunks[j]}
+        return replies
 
 
 # ---------------------------------------------------------------- the websocket server
