@@ -260,8 +260,8 @@ def test_bad_config_is_refused(fields, match):
 
 
 def test_unknown_backend_is_refused(tmp_path):
-    with pytest.raises(ValueError, match="backend must be auto, collector or batched"):
-        Evaluator(tiny_policy(), quick_config(), tmp_path, backend="ray")
+    with pytest.raises(ValueError, match="backend must be auto, collector, batched or ray"):
+        Evaluator(tiny_policy(), quick_config(), tmp_path, backend="slurm")
 
 
 def test_replan_longer_than_the_horizon_is_refused(tmp_path):

@@ -12,7 +12,7 @@ from torchrl.data.vla import validate_vla_tensordict
 from torchrl.envs import ParallelEnv, SerialEnv
 from torchrl.envs.utils import check_env_specs
 
-from torchrl_flowvla.envs import PERTURBATIONS, SUITES, make_env, suite_tasks
+from torchrl_flowvla.envs import PERTURBATIONS, SUITES, TabletopEnv, make_env, suite_tasks
 from torchrl_flowvla.envs.experts import ScriptedExpert
 from torchrl_flowvla.envs.perturbations import make_variant
 from torchrl_flowvla.envs.tabletop import expert_episode_seed
@@ -529,3 +529,19 @@ def test_split_episodes_keeps_only_the_asked_tasks(small_dataset):
     assert len(train) == 1 and len(held) == 1 and not set(train) & set(held)
     with pytest.raises(DatasetError, match="no episodes of the tasks"):
         split_episodes(demos, 0.5, tasks=[("goal", 7)])
+
+
+def test_release_render_context_lets_another_thread_render_the_same_frame():
+    """A Ray actor builds its env on one thread and steps it on another: with the context
+    released after each frame, the other thread renders exactly what this one does."""
+    import threading
+
+    env = TabletopEnv("goal", 0, init_state_mode="fixed", release_render_context=True)
+    env.reset()
+    here = env.render("agentview").copy()
+    there = {}
+    worker = threading.Thread(target=lambda: there.setdefault("frame", env.render("agentview")))
+    worker.start()
+    worker.join()
+    assert np.array_equal(there["frame"], here)
+    assert np.array_equal(env.render("agentview"), here)

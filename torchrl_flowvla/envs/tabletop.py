@@ -25,6 +25,7 @@ rebuilds its scene on every call).
 
 from __future__ import annotations
 
+import os
 import zlib
 from collections.abc import Sequence
 
@@ -52,6 +53,16 @@ def task_id(suite: str, task: int) -> int:
 def expert_episode_seed(suite: str, task: int, init_index: int, expert_seed: int = 0) -> int:
     """The scripted expert's seed for one episode: stable across runs and processes."""
     return zlib.crc32(f"{suite}/{int(task)}/{int(init_index)}/{int(expert_seed)}".encode())
+
+
+def _release_egl_context() -> None:
+    """Makes no EGL context current in this thread (a no-op off EGL)."""
+    if os.environ.get("MUJOCO_GL") != "egl":
+        return
+    from mujoco import egl
+    from OpenGL import EGL
+
+    EGL.eglMakeCurrent(egl.EGL_DISPLAY, EGL.EGL_NO_SURFACE, EGL.EGL_NO_SURFACE, EGL.EGL_NO_CONTEXT)
 
 
 class TabletopEnv(EnvBase):
@@ -86,6 +97,10 @@ class TabletopEnv(EnvBase):
         jobs: an :class:`~torchrl_flowvla.envs.jobs.EpisodeQueue` to claim one job per
             episode from (the evaluator's mode). Overrides suite, task and the init-state
             mode; suite and task may then be None (the first job's task is loaded).
+        release_render_context: release the renderer's EGL context after each frame, so
+            the env may render from any thread (a Ray actor builds it on one thread and
+            steps it on another; a context current in one thread fails in the next, and a
+            second renderer in the same process draws garbage). Costs about 0.2 ms a frame.
         device: device of the output tensordicts.
     """
 
@@ -107,6 +122,7 @@ class TabletopEnv(EnvBase):
         expert_seed: int = 0,
         schedule: Sequence[tuple[str, int, int]] | None = None,
         jobs: EpisodeQueue | None = None,
+        release_render_context: bool = False,
         device: torch.device | str = "cpu",
     ):
         super().__init__(device=device, batch_size=torch.Size([]))
@@ -158,6 +174,7 @@ class TabletopEnv(EnvBase):
         self._episode = 0
         self._rng = np.random.default_rng(0)
         self._renderer: mujoco.Renderer | None = None
+        self.release_render_context = bool(release_render_context)
         self._load(suite, task)
         self._make_specs()
 
@@ -227,7 +244,10 @@ class TabletopEnv(EnvBase):
     def render(self, camera: str) -> np.ndarray:
         """``[S, S, 3]`` uint8 frame of ``camera``, from the one reused renderer."""
         self._renderer.update_scene(self.physics.data.ptr, camera=camera)
-        return self._renderer.render()
+        frame = self._renderer.render()
+        if self.release_render_context:
+            _release_egl_context()
+        return frame
 
     def _image(self, camera: str) -> torch.Tensor:
         return torch.from_numpy(self.render(camera)).permute(2, 0, 1).contiguous()

@@ -173,14 +173,17 @@ def make_eval_env(
     image_size: int = 64,
     wrist: bool = True,
     max_steps: int | None = None,
+    release_render_context: bool = False,
 ) -> TabletopEnv:
     """One worker's env: a :class:`TabletopEnv` that claims its episodes from ``queue``
-    (module-level, so spawned ``ParallelEnv`` workers can import it)."""
+    (module-level, so spawned ``ParallelEnv`` workers can import it).
+    ``release_render_context``: see :class:`TabletopEnv` (the Ray backend sets it)."""
     return TabletopEnv(
         jobs=queue,
         image_size=image_size,
         wrist_camera="wrist" if wrist else None,
         max_steps=max_steps,
+        release_render_context=release_render_context,
     )
 
 
@@ -275,17 +278,24 @@ class Evaluator:
     Keyword Args:
         label: free-form metadata written into each row (e.g. ``{"schedule": "shift(4)"}``).
         overwrite: discard results of a different config found in ``out_dir`` (else refused).
-        env_factory: builds one worker's env from ``(queue, image_size=, wrist=, max_steps=)``;
-            must be importable by spawned workers. Defaults to :func:`make_eval_env`.
+        env_factory: builds one worker's env from ``(queue, image_size=, wrist=, max_steps=)``
+            (and ``release_render_context=True`` for the Ray backend); must be importable by
+            spawned workers. Defaults to :func:`make_eval_env`.
         progress: show a progress bar.
         backend: ``"collector"`` (a ``MultiSyncCollector``: each worker runs its env and its
             own policy copy), ``"batched"`` (lockstep ``ParallelEnv`` workers, the policy in
             this process batched across them) or ``"auto"``: the collector for several
             workers on a CPU policy (measured 1.6x faster here, benchmarks/README.md), else
-            batched. Results do not depend on it (same jobs, same noise).
+            batched; or ``"ray"``: TorchRL's ``RayCollector``, one Ray actor per worker, on a
+            local instance or the cluster at ``ray_address``
+            (:mod:`~torchrl_flowvla.evaluation.ray_backend`). Results do not depend on it
+            (same jobs, same noise).
         threads: torch threads of this process during the run (restored after). A query is
             a batch of at most ``workers`` rows: one thread is fastest, and two threads beside
             busy workers (or another job) on a 2-core CPU measured a hundred times slower.
+        ray_address: the Ray cluster of the ``"ray"`` backend (``HOST:PORT``,
+            ``ray://HOST:PORT`` or ``"auto"``); None starts a local instance. An address
+            that does not answer is refused before any episode runs.
     """
 
     def __init__(
@@ -300,14 +310,23 @@ class Evaluator:
         progress: bool = True,
         backend: str = "auto",
         threads: int | None = 1,
+        ray_address: str | None = None,
     ) -> None:
         config.check_policy(policy)
         self.policy, self.config = policy, config
         self.out_dir = Path(out_dir)
         self.label = dict(label or {})
         self.env_factory, self.progress, self.threads = env_factory, progress, threads
-        if backend not in ("auto", "collector", "batched"):
-            raise ValueError(f"backend must be auto, collector or batched, got {backend!r}")
+        if backend not in ("auto", "collector", "batched", "ray"):
+            raise ValueError(f"backend must be auto, collector, batched or ray, got {backend!r}")
+        if ray_address is not None and backend != "ray":
+            raise ValueError(f"ray_address={ray_address!r} needs backend='ray', got {backend!r}")
+        if backend == "ray":
+            from torchrl_flowvla.evaluation.ray_backend import check_ray_address
+
+            if ray_address is not None:
+                check_ray_address(ray_address)
+        self.ray_address = ray_address
         if backend == "auto":
             on_cpu = policy.action_low.device.type == "cpu"
             backend = "collector" if config.workers > 1 and on_cpu else "batched"
@@ -419,7 +438,14 @@ class Evaluator:
         )
 
     def _run_pending(self, pending: dict, total: int, already: int) -> None:
-        queue = EpisodeQueue(self.out_dir / "queue", next(v for v in pending.values() if v))
+        first = next(v for v in pending.values() if v)
+        if self.backend == "ray":
+            from torchrl_flowvla.evaluation.ray_backend import RayEpisodeQueue, connect_ray
+
+            connect_ray(self.ray_address, self.config.workers)
+            queue = RayEpisodeQueue(str(self.out_dir / "queue"), first)
+        else:
+            queue = EpisodeQueue(self.out_dir / "queue", first)
         batched = self.backend == "batched"
         env = self._make_env(queue) if batched else None
         bar = tqdm(total=total, initial=already, desc="episodes", disable=not self.progress)
@@ -447,6 +473,8 @@ class Evaluator:
         finally:
             self.policy.fs = fs_before
             bar.close()
+            if hasattr(queue, "close"):
+                queue.close()
             if env is not None:
                 try:
                     env.close(raise_if_closed=False)
@@ -477,9 +505,10 @@ class Evaluator:
         self._in_flight = []
 
     def _run_pass_collector(self, queue: EpisodeQueue, state: _PassState) -> None:
-        """``MultiSyncCollector``: each worker runs its env and its own copy of the policy (no
-        per-step inter-process traffic); batches of ``[workers, T]`` steps come back."""
-        from torchrl.collectors import MultiSyncCollector
+        """``MultiSyncCollector`` (or ``RayCollector``): each worker runs its env and its own
+        copy of the policy (no per-step inter-process traffic); batches of ``[workers, T]``
+        steps come back."""
+        from torchrl.collectors import Collector, MultiSyncCollector
 
         cfg, W, T_batch = self.config, self.config.workers, 100
         factory = partial(
@@ -491,11 +520,26 @@ class Evaluator:
             image_size=self.policy.config.image_size,
             wrist="wrist_image" in self.policy.config.cameras,
             max_steps=cfg.max_steps,
+            **({"release_render_context": True} if self.backend == "ray" else {}),
         )
         actor = make_eval_actor(self.policy, cfg.replan, seed=cfg.seed)
-        collector = MultiSyncCollector(
-            [factory] * W, actor, frames_per_batch=W * T_batch, total_frames=-1
-        )
+        if self.backend == "ray":
+            from torchrl.collectors.distributed import RayCollector
+
+            collector = RayCollector(
+                [factory] * W,
+                actor,
+                collector_class=Collector,
+                num_collectors=W,
+                sync=True,
+                frames_per_batch=W * T_batch,
+                total_frames=2**62,
+                remote_configs={"num_cpus": 1},
+            )
+        else:
+            collector = MultiSyncCollector(
+                [factory] * W, actor, frames_per_batch=W * T_batch, total_frames=-1
+            )
         frames: dict[int, list] = {}
         try:
             self._run_collector_batches(collector, state, frames)
