@@ -19,6 +19,7 @@ data_path: /tmp/demos_v2
 train_overrides:
 - data.tasks=[0,1]
 - train.steps=16000
+- train.lr=1e-3
 closed_loop:
   suites:
   - spatial

@@ -19,7 +19,7 @@ data:
   action_dim: 4
   holdout: 0.1
   split_seed: 0
-schedule: shift(8.0, uniform)
+schedule: shift(4.0, uniform)
 policy:
   H: 10
   model_action_dim: 32
@@ -41,7 +41,7 @@ policy:
 train:
   steps: 16000
   batch_size: 64
-  lr: 0.0003
+  lr: 0.001
   final_lr: 3.0e-05
   warmup_steps: 300
   backbone_lr_mult: 1.0

@@ -1,5 +1,5 @@
 - preset=cpu
-- schedule='shift(8.0, uniform)'
+- schedule='shift(4.0, uniform)'
 - out_dir=results/tabletop_schedules/cpu/train
 - data.path=/tmp/demos_v2
 - device=cpu
@@ -8,3 +8,4 @@
 - closed_loop={suites:[spatial,object,goal,long],tasks:[0,1],init_states:10,replan:10,seed:0,workers:2,videos:0,max_steps:null,fs:[1,10]}
 - data.tasks=[0,1]
 - train.steps=16000
+- train.lr=1e-3
