@@ -32,6 +32,7 @@ from omegaconf import DictConfig, OmegaConf
 import torchrl_flowvla  # noqa: F401  (sets MUJOCO_GL before torchrl imports mujoco)
 from torchrl_flowvla.components import make_time_sampler, velocity_profile
 from torchrl_flowvla.components.encoders import WordTokenizer
+from torchrl_flowvla.data.lerobot_format import LeRobotDemos, is_lerobot_dataset
 from torchrl_flowvla.data.tabletop_demos import (
     DatasetError,
     TabletopDemos,
@@ -143,9 +144,15 @@ def eval_key(config: EvalConfig) -> str:
     return hashlib.sha256(json.dumps(config.identity(), sort_keys=True).encode()).hexdigest()[:12]
 
 
-def open_demos(cfg: DictConfig) -> TabletopDemos:
-    """The dataset, written first with the expert writer when it is missing."""
+def open_demos(cfg: DictConfig) -> TabletopDemos | LeRobotDemos:
+    """The dataset: a LeRobot-format root (``meta/info.json``, columns mapped by
+    ``data.key_map``), or the tabletop demos, written first with the expert writer when they
+    are missing."""
     path = Path(cfg.data.path)
+    if is_lerobot_dataset(path):
+        key_map = cfg.data.get("key_map")
+        key_map = None if key_map is None else OmegaConf.to_container(key_map, resolve=True)
+        return LeRobotDemos(path, key_map=key_map, action_dim=int(cfg.data.action_dim))
     if not (path / "manifest.json").exists():
         if not cfg.data.write_if_missing:
             raise DatasetError(
@@ -183,6 +190,8 @@ def run_key(cfg: DictConfig, dataset: dict) -> str:
     keep["schedule"] = make_time_sampler(cfg.schedule).spec
     keep["data"].pop("path")
     keep["data"].pop("write_if_missing")
+    if keep["data"].get("key_map") is None:  # absent or null: hashes as before it existed
+        keep["data"].pop("key_map", None)
     keep["data"].pop("image_size")
     keep["data"].pop("action_dim")
     keep["train"].pop("stop_after")

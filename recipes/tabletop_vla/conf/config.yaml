@@ -11,7 +11,10 @@ threads: null          # torch threads; 1 when other jobs share the CPU (2 threa
 resume: true           # continue a cached run of the same config from its last checkpoint
 
 data:
-  path: data/tabletop  # the demo dataset (python -m torchrl_flowvla.data.tabletop_demos)
+  path: data/tabletop  # the demo dataset (python -m torchrl_flowvla.data.tabletop_demos), or a
+                       # LeRobot-format root (meta/info.json; torchrl_flowvla.data.lerobot_format)
+  key_map: null        # LeRobot column -> canonical key; null: physical-intelligence/libero's
+                       # names (image, wrist_image, state, actions, task)
   write_if_missing: true
   suites: [spatial, object, goal, long]
   tasks: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]

@@ -1,0 +1,100 @@
+"""LeRobot-format datasets: the tabletop demos exported to LeRobot's v2.1 layout read back
+as the same steps, norm stats and training batches as the native loader; the tabletop
+recipe trains from one; bad datasets are refused naming what is wrong."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+pytest.importorskip("datasets")
+
+from torchrl_flowvla.data.lerobot_format import LeRobotDemos, export_lerobot  # noqa: E402
+from torchrl_flowvla.data.tabletop_demos import TabletopDemos, write_demos  # noqa: E402
+from torchrl_flowvla.io import DatasetError  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def datasets_pair(tmp_path_factory):
+    base = tmp_path_factory.mktemp("lerobot")
+    write_demos(base / "native", suites=["goal"], tasks=[6, 8], n_per_task=4, progress=False,
+                num_workers=1)  # fmt: skip
+    native = TabletopDemos(base / "native")
+    export_lerobot(native, base / "lerobot")
+    return native, base / "lerobot"
+
+
+def test_the_export_reads_back_as_the_same_steps_and_stats(datasets_pair):
+    native, root = datasets_pair
+    info = json.loads((root / "meta" / "info.json").read_text())
+    assert info["codebase_version"] == "v2.1" and info["total_episodes"] == native.num_episodes
+    assert info["features"]["image"]["dtype"] == "image"
+    assert len(list((root / "data").rglob("*.parquet"))) == native.num_episodes
+    ours = LeRobotDemos(root)
+    a, b = native.storage[: len(native)], ours.storage[: len(ours)]
+    assert set(a.keys(True, True)) == set(b.keys(True, True))
+    for key in a.keys(True, True):
+        assert torch.equal(a.get(key), b.get(key)), key
+    assert ours.norm_stats == native.norm_stats
+    assert ours.manifest["instructions"] == native.manifest["instructions"]
+    drop = lambda rows: [{k: v for k, v in r.items() if k != "init_index"} for r in rows]  # noqa: E731
+    assert drop(ours.manifest["episodes"]) == drop(native.manifest["episodes"])
+
+
+def test_training_batches_equal_the_native_loaders(datasets_pair):
+    native, root = datasets_pair
+    ours = LeRobotDemos(root)
+    for sampling in ("steps", "episodes"):
+        x = native.chunk_loader(4, 16, seed=3, sampling=sampling)
+        y = ours.chunk_loader(4, 16, seed=3, sampling=sampling)
+        for _ in range(3):
+            bx, by = x.sample(), y.sample()
+            assert set(bx.keys(True, True)) == set(by.keys(True, True))
+            for key in bx.exclude("language_instruction").keys(True, True):
+                assert torch.equal(bx.get(key), by.get(key)), (sampling, key)
+            assert bx["language_instruction"].tolist() == by["language_instruction"].tolist()
+
+
+def test_the_tabletop_recipe_trains_from_a_lerobot_dataset(datasets_pair, tmp_path):
+    _, root = datasets_pair
+    done = subprocess.run(
+        [sys.executable, str(ROOT / "recipes" / "tabletop_vla" / "train.py"), "preset=ci",
+         f"out_dir={tmp_path}", f"data.path={root}", "train.steps=10", "closed_loop=null"],
+        cwd=ROOT, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    results = json.loads((run_dir / "results.json").read_text())
+    assert results["steps"] == 10 and (run_dir / "policy.pt").exists()
+
+
+def test_bad_lerobot_datasets_are_refused(datasets_pair, tmp_path):
+    _, root = datasets_pair
+    with pytest.raises(
+        DatasetError, match="no column 'cam_high' \\(mapped to \\('observation', 'image'\\)\\)"
+    ):
+        LeRobotDemos(root, key_map={"cam_high": ("observation", "image"), "wrist_image": ("observation", "wrist_image"),
+                                    "state": ("observation", "state"), "actions": "action", "task": "language_instruction"})  # fmt: skip
+    with pytest.raises(DatasetError, match=r"maps no column to \('observation', 'wrist_image'\)"):
+        LeRobotDemos(root, key_map={"image": ("observation", "image")})
+    with pytest.raises(
+        DatasetError, match="actions have width 4, the config asks for action_dim=7"
+    ):
+        LeRobotDemos(root, action_dim=7)
+    with pytest.raises(DatasetError, match="not a LeRobot dataset"):
+        LeRobotDemos(tmp_path)
+    broken = tmp_path / "broken"
+    shutil.copytree(root, broken)
+    (broken / "meta" / "episodes.jsonl").unlink()
+    with pytest.raises(DatasetError, match="episodes.jsonl is missing"):
+        LeRobotDemos(broken)
+    with pytest.raises(FileExistsError, match="exists"):
+        export_lerobot(TabletopDemos(datasets_pair[0].path), root)

@@ -1,0 +1,384 @@
+"""LeRobot-format datasets: export the tabletop demos to it, and train from a local one.
+
+The layout is LeRobot's v2.1 on-disk format, the one ``physical-intelligence/libero``
+(OpenPI's LIBERO training set) uses::
+
+    meta/info.json        codebase_version, fps, features (dtype, shape, names), paths
+    meta/tasks.jsonl      {"task_index", "task"} per instruction
+    meta/episodes.jsonl   {"episode_index", "tasks", "length", ...} per episode
+    data/chunk-000/episode_000000.parquet   one row per frame
+
+Frame columns: ``image`` and ``wrist_image`` (HF ``Image`` features, PNG, ``[S, S, 3]``),
+``state`` ``[8]``, ``actions`` ``[A]``, ``timestamp``, ``frame_index``, ``episode_index``,
+``index``, ``task_index``. The ``lerobot`` package itself cannot be installed here (it
+pins torch 2.10 with CUDA wheels and needs torchvision), so :func:`export_lerobot` writes
+the format from its spec with Hugging Face ``datasets``, as LeRobot's v2 writer does.
+
+:class:`LeRobotDemos` reads a local root (nothing is downloaded) with ``datasets`` and maps
+its columns onto the canonical VLA keys with TorchRL's ``lerobot_columns_to_tensordict``
+and a key map (:data:`LIBERO_KEY_MAP` by default). It exposes what
+:class:`~torchrl_flowvla.data.tabletop_demos.TabletopDemos` does (``storage``,
+``manifest``, ``norm_stats``), so :class:`ChunkLoader`, :func:`split_episodes` and the
+tabletop recipe train from it unchanged.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from tensordict.utils import NestedKey
+from torchrl.data import TensorStorage
+from torchrl.data.datasets.lerobot import lerobot_columns_to_tensordict
+
+from torchrl_flowvla.data.tabletop_demos import TabletopDemos, _stats
+from torchrl_flowvla.io import DatasetError, atomic_write_text, write_json
+
+__all__ = ["LIBERO_KEY_MAP", "LeRobotDemos", "export_lerobot", "is_lerobot_dataset"]
+
+#: dataset column -> canonical key, as ``physical-intelligence/libero`` names its columns
+LIBERO_KEY_MAP: dict[str, NestedKey] = {
+    "image": ("observation", "image"),
+    "wrist_image": ("observation", "wrist_image"),
+    "state": ("observation", "state"),
+    "actions": "action",
+    "task": "language_instruction",
+}
+CODEBASE_VERSION = "v2.1"
+CHUNKS_SIZE = 1000
+DATA_PATH = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
+# per-frame columns of ours beyond LeRobot's required ones (LeRobot keeps extra features)
+EXTRA = {"next.done": "bool", "next.reward": "float32", "next.success": "bool",
+         "init_index": "int64"}  # fmt: skip
+
+
+def is_lerobot_dataset(path: str | Path) -> bool:
+    return (Path(path) / "meta" / "info.json").exists()
+
+
+# ------------------------------------------------------------------------------ export
+def _hwc(steps: TensorDict, key: NestedKey) -> list[np.ndarray]:
+    """``[n, 3, S, S]`` frames as ``n`` HWC arrays (what an HF ``Image`` feature encodes)."""
+    return list(steps.get(key).permute(0, 2, 3, 1).numpy())
+
+
+def export_lerobot(demos: TabletopDemos, root: str | Path, *, fps: int = 10) -> Path:
+    """Writes ``demos`` as a LeRobot v2.1 dataset at ``root`` (refused if it exists). The
+    dataset is built beside ``root`` and renamed into place, so a killed export leaves no
+    half-written dataset."""
+    from datasets import Dataset, Features, Image, Sequence, Value
+
+    root = Path(root)
+    if root.exists():
+        raise FileExistsError(f"{root} exists; export into a new directory")
+    tmp = root.with_name(root.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    cfg = demos.manifest["config"]
+    s, state_dim, action_dim = cfg["image_size"], cfg["state_dim"], cfg["action_dim"]
+    task_ids = sorted({row["task_id"] for row in demos.manifest["episodes"]})
+    task_index = {tid: k for k, tid in enumerate(task_ids)}
+    features = Features(
+        {
+            "image": Image(),
+            "wrist_image": Image(),
+            "state": Sequence(Value("float32"), length=state_dim),
+            "actions": Sequence(Value("float32"), length=action_dim),
+            "timestamp": Value("float32"),
+            "frame_index": Value("int64"),
+            "episode_index": Value("int64"),
+            "index": Value("int64"),
+            "task_index": Value("int64"),
+            **{k: Value(v) for k, v in EXTRA.items()},
+        }
+    )
+    episodes, index = [], 0
+    for k, row in enumerate(demos.manifest["episodes"]):
+        steps = demos.storage[row["start"] : row["start"] + row["length"]]
+        n = row["length"]
+        table = {
+            "image": _hwc(steps, ("observation", "image")),
+            "wrist_image": _hwc(steps, ("observation", "wrist_image")),
+            "state": steps["observation", "state"].numpy().tolist(),
+            "actions": steps["action"].numpy().tolist(),
+            "timestamp": (np.arange(n) / fps).astype(np.float32).tolist(),
+            "frame_index": list(range(n)),
+            "episode_index": [k] * n,
+            "index": list(range(index, index + n)),
+            "task_index": [task_index[row["task_id"]]] * n,
+            "next.done": steps["next", "done"].reshape(-1).tolist(),
+            "next.reward": steps["next", "reward"].reshape(-1).tolist(),
+            "next.success": steps["next", "success"].reshape(-1).tolist(),
+            "init_index": steps["init_index"].tolist(),
+        }
+        path = tmp / DATA_PATH.format(episode_chunk=k // CHUNKS_SIZE, episode_index=k)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        Dataset.from_dict(table, features=features).to_parquet(str(path))
+        episodes.append(
+            {
+                "episode_index": k,
+                "tasks": [demos.instruction(row["task_id"])],
+                "length": n,
+                # ours, so an exported tabletop dataset keeps its suites and tasks
+                "suite": row["suite"],
+                "task": row["task"],
+                "task_id": row["task_id"],
+            }
+        )
+        index += n
+    image = {"dtype": "image", "shape": [s, s, 3], "names": ["height", "width", "channel"]}
+    info = {
+        "codebase_version": CODEBASE_VERSION,
+        "robot_type": "torchrl_flowvla_tabletop",
+        "total_episodes": len(episodes),
+        "total_frames": index,
+        "total_tasks": len(task_ids),
+        "total_videos": 0,
+        "total_chunks": (len(episodes) - 1) // CHUNKS_SIZE + 1,
+        "chunks_size": CHUNKS_SIZE,
+        "fps": fps,
+        "splits": {"train": f"0:{len(episodes)}"},
+        "data_path": DATA_PATH,
+        "video_path": None,
+        "features": {
+            "image": image,
+            "wrist_image": image,
+            "state": {"dtype": "float32", "shape": [state_dim], "names": ["state"]},
+            "actions": {"dtype": "float32", "shape": [action_dim], "names": ["actions"]},
+            "timestamp": {"dtype": "float32", "shape": [1], "names": None},
+            "frame_index": {"dtype": "int64", "shape": [1], "names": None},
+            "episode_index": {"dtype": "int64", "shape": [1], "names": None},
+            "index": {"dtype": "int64", "shape": [1], "names": None},
+            "task_index": {"dtype": "int64", "shape": [1], "names": None},
+            **{k: {"dtype": v, "shape": [1], "names": None} for k, v in EXTRA.items()},
+        },
+    }
+    write_json(tmp / "meta" / "info.json", info)
+    tasks = [{"task_index": task_index[t], "task": demos.instruction(t)} for t in task_ids]
+    atomic_write_text(tmp / "meta" / "tasks.jsonl", "".join(json.dumps(t) + "\n" for t in tasks))
+    atomic_write_text(
+        tmp / "meta" / "episodes.jsonl", "".join(json.dumps(e) + "\n" for e in episodes)
+    )
+    tmp.rename(root)
+    return root
+
+
+# ------------------------------------------------------------------------------ reading
+def _read_jsonl(path: Path) -> list[dict]:
+    if not path.exists():
+        raise DatasetError(f"{path} is missing: not a LeRobot v2 dataset")
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+class LeRobotDemos:
+    """A local LeRobot-format dataset in :class:`TabletopDemos`' shape.
+
+    Args:
+        root: the dataset directory (``meta/info.json``, ``data/``).
+
+    Keyword Args:
+        key_map: dataset column -> canonical key (default :data:`LIBERO_KEY_MAP`); the
+            columns mapped to ``("observation", "image" | "wrist_image" | "state")``,
+            ``"action"`` and ``"language_instruction"`` are required.
+        action_dim: the action width the caller expects; a dataset of another width is
+            refused.
+    """
+
+    REQUIRED = (
+        ("observation", "image"),
+        ("observation", "wrist_image"),
+        ("observation", "state"),
+        "action",
+        "language_instruction",
+    )
+
+    def __init__(
+        self,
+        root: str | Path,
+        *,
+        key_map: Mapping[str, NestedKey] | None = None,
+        action_dim: int | None = None,
+    ) -> None:
+        self.path = Path(root)
+        meta = self.path / "meta"
+        if not (meta / "info.json").exists():
+            raise DatasetError(f"{self.path} is not a LeRobot dataset (no meta/info.json)")
+        self.info = json.loads((meta / "info.json").read_text())
+        self.key_map = {
+            k: tuple(v) if isinstance(v, list) else v
+            for k, v in (LIBERO_KEY_MAP if key_map is None else key_map).items()
+        }
+        features = self.info.get("features", {})
+        columns = {**features, "task": {"dtype": "string"}}  # the task comes from task_index
+        for target in self.REQUIRED:
+            names = [k for k, v in self.key_map.items() if v == target]
+            if not names:
+                raise DatasetError(f"the key map maps no column to {target!r} ({self.key_map})")
+            if names[0] not in columns:
+                raise DatasetError(
+                    f"{self.path} has no column {names[0]!r} (mapped to {target!r}); its "
+                    f"columns are {sorted(features)}"
+                )
+        self._load(action_dim)
+
+    def _column(self, target: NestedKey) -> str:
+        return next(k for k, v in self.key_map.items() if v == target)
+
+    def _load(self, action_dim: int | None) -> None:
+        from datasets import load_dataset
+
+        files = sorted(str(p) for p in (self.path / "data").rglob("*.parquet"))
+        if not files:
+            raise DatasetError(f"no parquet files under {self.path / 'data'}")
+        frames = load_dataset("parquet", data_files=files, split="train").with_format("torch")
+        tasks = {
+            int(t["task_index"]): t["task"] for t in _read_jsonl(self.path / "meta" / "tasks.jsonl")
+        }
+        episodes = _read_jsonl(self.path / "meta" / "episodes.jsonl")
+        wanted = [self._column(t) for t in self.REQUIRED if t != "language_instruction"]
+        wanted += ["episode_index", "frame_index", "task_index"]
+        wanted += [c for c in EXTRA if c in frames.column_names]
+        columns = {name: frames[name][:] for name in wanted}
+        order = torch.argsort(
+            columns["episode_index"] * 10**9 + columns["frame_index"], stable=True
+        )
+        columns = {k: v[order] for k, v in columns.items()}
+        columns["task"] = [tasks[int(i)] for i in columns["task_index"].tolist()]
+        data = lerobot_columns_to_tensordict(columns, key_map=dict(self.key_map))
+        for cam in ("image", "wrist_image"):  # CHW, as the envs emit them
+            image = data.get(("observation", cam))
+            if image.shape[-1] == 3 and image.shape[1] != 3:  # HWC (datasets' torch format
+                image = image.permute(0, 3, 1, 2).contiguous()  # gives CHW already)
+            data.set(("observation", cam), image)
+        action = data.get("action")
+        if action_dim is not None and action.shape[-1] != action_dim:
+            raise DatasetError(
+                f"{self.path}: actions have width {action.shape[-1]}, the config asks for "
+                f"action_dim={action_dim}"
+            )
+        self.storage, self.manifest = self._tabletop_layout(data, episodes, columns["task"])
+        self.norm_stats = {
+            "action": _stats(data.get("action")),
+            "state": _stats(data.get(("observation", "state"))),
+        }
+
+    def _tabletop_layout(self, data: TensorDict, episodes: list[dict], texts: list[str]):
+        """The storage and manifest of :class:`TabletopDemos` from the mapped frames."""
+        n = data.shape[0]
+        episode = data.get("episode").long()
+        starts = torch.cat([torch.tensor([0]), (episode[1:] != episode[:-1]).nonzero()[:, 0] + 1])
+        lengths = torch.diff(torch.cat([starts, torch.tensor([n])]))
+        meta = {int(e["episode_index"]): e for e in episodes}
+        task_index = data.get("task_index").long()
+        rows, instructions = [], {}
+        task_id = torch.empty(n, dtype=torch.int64)
+        for start, length in zip(starts.tolist(), lengths.tolist(), strict=True):
+            k = int(episode[start])
+            e = meta.get(k, {})
+            tid = int(e.get("task_id", task_index[start]))
+            task_id[start : start + length] = tid
+            instructions[str(tid)] = texts[start]
+            rows.append(
+                {
+                    "suite": e.get("suite", "lerobot"),
+                    "task": int(e.get("task", task_index[start])),
+                    "task_id": tid,
+                    "episode": k,
+                    "start": start,
+                    "length": length,
+                }
+            )
+        last = torch.zeros(n, 1, dtype=torch.bool)
+        last[(starts + lengths - 1)] = True
+        done = (
+            data.get(("next", "done")).reshape(n, 1).bool()
+            if ("next", "done") in data.keys(True)
+            else last
+        )
+        success = (
+            data.get(("next", "success")).reshape(n, 1).bool()
+            if ("next", "success") in data.keys(True)
+            else done
+        )
+        reward = (
+            data.get(("next", "reward")).reshape(n, 1).float()
+            if ("next", "reward") in data.keys(True)
+            else success.float()
+        )
+        init = (
+            data.get("init_index").long() if "init_index" in data.keys() else torch.full((n,), -1)
+        )
+        storage = TensorDict(
+            {
+                "observation": data.get("observation").select("image", "wrist_image", "state"),
+                "action": data.get("action").float(),
+                "next": {
+                    "done": done,
+                    "terminated": success,
+                    "truncated": done & ~success,
+                    "success": success,
+                    "reward": reward,
+                },  # fmt: skip
+                "episode": episode,
+                "task_id": task_id,
+                "init_index": init,
+                "step": data.get("frame").long(),
+            },
+            [n],
+        )
+        storage.set(("observation", "state"), storage.get(("observation", "state")).float())
+        s = storage.get(("observation", "image")).shape[-1]
+        manifest = {
+            "config": {
+                "format": "lerobot",
+                "codebase_version": self.info.get("codebase_version"),
+                "fingerprint": self._fingerprint(),
+                "fps": self.info.get("fps"),
+                "image_size": int(s),
+                "state_dim": int(storage.get(("observation", "state")).shape[-1]),
+                "action_dim": int(storage.get("action").shape[-1]),
+            },
+            "committed_steps": n,
+            "episodes": rows,
+            "instructions": instructions,
+        }
+        return TensorStorage(storage, max_size=n), manifest
+
+    def _fingerprint(self) -> str:
+        """A hash of the metadata and of each parquet file's name and size (what a run's
+        config hash names the dataset by)."""
+        import hashlib
+
+        h = hashlib.sha256()
+        for name in ("info.json", "tasks.jsonl", "episodes.jsonl"):
+            h.update((self.path / "meta" / name).read_bytes())
+        for f in sorted((self.path / "data").rglob("*.parquet")):
+            h.update(f"{f.relative_to(self.path)}:{f.stat().st_size}".encode())
+        h.update(json.dumps({str(k): str(v) for k, v in self.key_map.items()}).encode())
+        return h.hexdigest()[:16]
+
+    # the read side of TabletopDemos, shared
+    __len__ = TabletopDemos.__len__
+    num_episodes = TabletopDemos.num_episodes
+    instruction = TabletopDemos.instruction
+    chunk_loader = TabletopDemos.chunk_loader
+
+
+def main(argv: list[str] | None = None) -> None:
+    import argparse
+
+    parser = argparse.ArgumentParser(description="Export tabletop demos to LeRobot's format")
+    parser.add_argument("--demos", required=True, help="a tabletop dataset directory")
+    parser.add_argument("--out", required=True, help="the LeRobot dataset to write (new)")
+    parser.add_argument("--fps", type=int, default=10)
+    args = parser.parse_args(argv)
+    root = export_lerobot(TabletopDemos(args.demos), args.out, fps=args.fps)
+    print(f"wrote {root} ({LeRobotDemos(root).num_episodes} episodes)")
+
+
+if __name__ == "__main__":
+    main()
