@@ -4,6 +4,7 @@
 #   an installed torch (CPU or CUDA) is kept as it is.
 # - Then installs the package in editable mode with the dev, mnist, serve, ray and lerobot extras, and
 #   openpi-client (for the server tests) without its numpy<2 pin.
+# - With --with-libero, also builds .venv-libero for real LIBERO (scripts/setup_libero.sh).
 set -euo pipefail
 PY="${PYTHON:-python3}"
 cd "$(dirname "$0")/.."
@@ -18,4 +19,7 @@ fi
 # it with its dependencies would downgrade numpy, so it comes without them (dm-tree,
 # websockets, msgpack and pillow are already here).
 "$PY" -m pip install -q --no-deps "openpi-client==0.1.2"
+if [ "${1:-}" = "--with-libero" ]; then
+    bash scripts/setup_libero.sh  # real LIBERO in its own venv (mujoco<4): .venv-libero
+fi
 echo "[setup] done"
