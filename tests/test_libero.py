@@ -94,3 +94,39 @@ def test_a_random_init_policy_steps_the_env(env):
     policy.check_env(env)
     rollout = TransformedEnv(env, actor_transforms(policy)).rollout(4, make_actor(policy, 2))
     assert rollout["action"].shape == (4, 7) and rollout["action"].abs().max() <= 1
+
+
+def test_vla_eval_runs_its_libero_benchmark_against_our_server():
+    """vla-eval's own LIBERO benchmark (in-process, with the libero package) and episode
+    runner, querying a FlowVLAModelServer over localhost: a few steps of one episode."""
+    anyio = pytest.importorskip("anyio")
+    pytest.importorskip("vla_eval")
+    from anyio.from_thread import start_blocking_portal
+    from vla_eval.benchmarks.libero.benchmark import LIBEROBenchmark
+    from vla_eval.connection import Connection
+    from vla_eval.model_servers.serve import serve_async
+    from vla_eval.runners.sync_runner import SyncEpisodeRunner
+
+    from torchrl_flowvla.integrations.vla_eval import FlowVLAModelServer
+
+    bench = LIBEROBenchmark(suite="libero_spatial", send_wrist_image=True, send_state=True)
+    task = {**bench.get_tasks()[0], "episode_idx": 0}
+    torch.manual_seed(0)
+    cfg = FlowVLAConfig(
+        action_dim=7, state_dim=8, image_size=S, d_model=32, depth=1, heads=2, mlp_dim=64,
+        encoder_width=4, tokens_per_camera=4, vocab=WordTokenizer.build_vocab([task["name"]]),
+    )  # fmt: skip
+    server = FlowVLAModelServer(policy=FlowVLAPolicy(cfg), replan=2, resize=True)  # 256 -> 32
+    with start_blocking_portal() as portal:
+        future, port = portal.start_task(serve_async, server, "127.0.0.1", 0)
+
+        async def episode():
+            async with Connection(f"ws://127.0.0.1:{port}", max_retries=2) as conn:
+                return await SyncEpisodeRunner().run_episode(bench, task, conn, max_steps=3)
+
+        try:
+            result = anyio.run(episode)
+        finally:
+            future.cancel()
+            bench.cleanup()
+    assert result["steps"] == 3 and not result["metrics"]["success"]
