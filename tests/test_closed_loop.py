@@ -252,6 +252,9 @@ def test_cli_writes_rows_summary_and_figure(tmp_path):
         (dict(init_indices=[3, 50]), r"init indices must be integers in \[0, 50\), got 50"),
         (dict(init_states=51), "exceeds the 50 seeded init states"),
         (dict(workers=0), "workers must be an integer >= 1"),
+        (dict(suites=["goal", "libero_goal"]), "mixes tabletop and LIBERO suites"),
+        (dict(suites=["libero_goal"], tasks=[12]), r"libero_goal has tasks 0..9, got task 12"),
+        (dict(suites=["libero_nope"]), "unknown suite 'libero_nope'"),
     ],
 )
 def test_bad_config_is_refused(fields, match):

@@ -130,3 +130,26 @@ def test_vla_eval_runs_its_libero_benchmark_against_our_server():
             future.cancel()
             bench.cleanup()
     assert result["steps"] == 3 and not result["metrics"]["success"]
+
+
+def test_the_evaluator_runs_libero_jobs_with_a_random_init_policy(tmp_path):
+    """The closed-loop Evaluator on real LIBERO jobs: each episode from its init state,
+    paired fs, one JSONL row per episode."""
+    from torchrl_flowvla.evaluation.closed_loop import EvalConfig, Evaluator
+
+    torch.manual_seed(0)
+    suite = benchmark.get_benchmark_dict()["libero_spatial"]()
+    cfg = FlowVLAConfig(
+        action_dim=7, state_dim=8, image_size=S, H=4, d_model=32, depth=1, heads=2, mlp_dim=64,
+        encoder_width=4, tokens_per_camera=4,
+        vocab=WordTokenizer.build_vocab([suite.get_task(i).language for i in range(2)]),
+    )  # fmt: skip
+    config = EvalConfig(suites=["libero_spatial"], tasks=[0, 1], init_states=1, fs=[1, 2],
+                        replan=2, max_steps=3)  # fmt: skip
+    rows = Evaluator(FlowVLAPolicy(cfg), config, tmp_path, progress=False).run()
+    assert [(r["fs"], r["task"], r["init_index"]) for r in rows] == [
+        (fs, t, 0) for fs in (1, 2) for t in (0, 1)
+    ]
+    assert all(r["steps"] == 3 and not r["success"] and r["H"] == 4 for r in rows)
+    assert [r["task_id"] for r in rows] == [0, 1, 0, 1]
+    assert (tmp_path / "episodes.jsonl").read_text().count("\n") == 4

@@ -23,4 +23,4 @@ def test_real_libero_suite_passes_in_its_environment():
     )  # fmt: skip
     tail = done.stdout[-3000:] + done.stderr[-2000:]
     assert done.returncode == 0, tail
-    assert "6 passed" in done.stdout, tail
+    assert "7 passed" in done.stdout, tail

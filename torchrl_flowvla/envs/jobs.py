@@ -29,6 +29,11 @@ def check_jobs(jobs: Sequence, n_init_states: int = T.N_INIT_STATES) -> list[Job
         if len(job) != 3:
             raise ValueError(f"a job is (suite, task, init_index), got {job!r}")
         suite, task, init = job
+        if str(suite).startswith("libero_"):  # real LIBERO (envs/libero.py)
+            from torchrl_flowvla.envs.libero import check_libero_job
+
+            out.append(check_libero_job(suite, task, init))
+            continue
         T.get_task(str(suite), int(task))  # names a bad suite or task
         if isinstance(init, bool) or not 0 <= int(init) < n_init_states:
             raise ValueError(

@@ -24,12 +24,17 @@ import numpy as np
 import torch
 
 __all__ = [
+    "LiberoJobsEnv",
     "LIBERO_MAX_STEPS",
+    "LIBERO_N_TASKS",
     "LIBERO_SEED",
     "LIBERO_SETTLE_STEPS",
     "LIBERO_SUITES",
+    "check_libero_job",
     "libero_suite_name",
+    "libero_task_id",
     "make_libero_env",
+    "make_libero_eval_env",
     "quat_to_axis_angle",
 ]
 
@@ -42,6 +47,9 @@ LIBERO_MAX_STEPS = {
     "libero_90": 400,
 }
 LIBERO_SUITES = tuple(LIBERO_MAX_STEPS)
+LIBERO_N_TASKS = {"libero_spatial": 10, "libero_object": 10, "libero_goal": 10,
+                  "libero_10": 10, "libero_90": 90}  # fmt: skip
+LIBERO_N_INIT_STATES = 50
 SUITE_ALIASES = {"spatial": "libero_spatial", "object": "libero_object", "goal": "libero_goal",
                  "long": "libero_10", "10": "libero_10", "90": "libero_90"}  # fmt: skip
 LIBERO_SEED = 7
@@ -59,6 +67,27 @@ def libero_suite_name(suite: str) -> str:
             f"(or {sorted(SUITE_ALIASES)})"
         )
     return name
+
+
+def check_libero_job(suite: str, task: int, init: int) -> tuple[str, int, int]:
+    """A LIBERO evaluation job ``(suite, task, init_index)``; raises ``ValueError`` naming an
+    unknown suite (full names only: ``libero_spatial``, ...), a task outside the suite or an
+    init index outside ``[0, 50)``."""
+    if str(suite) not in LIBERO_MAX_STEPS:
+        raise ValueError(f"unknown LIBERO suite {suite!r}; known: {list(LIBERO_SUITES)}")
+    n = LIBERO_N_TASKS[str(suite)]
+    if isinstance(task, bool) or not 0 <= int(task) < n:
+        raise ValueError(f"{suite} has tasks 0..{n - 1}, got task {task!r}")
+    if isinstance(init, bool) or not 0 <= int(init) < LIBERO_N_INIT_STATES:
+        raise ValueError(
+            f"init_index must be in [0, {LIBERO_N_INIT_STATES}), got {init!r} for {suite}/{task}"
+        )
+    return str(suite), int(task), int(init)
+
+
+def libero_task_id(suite: str, task: int) -> int:
+    """A task's integer id in evaluation rows and noise seeds: ``100 * suite index + task``."""
+    return 100 * LIBERO_SUITES.index(suite) + int(task)
 
 
 def quat_to_axis_angle(quat: np.ndarray) -> np.ndarray:
@@ -202,3 +231,122 @@ def make_libero_env(
     )
     env.set_seed(int(seed))
     return env
+
+
+def _jobs_env_class():
+    from tensordict import TensorDict
+    from torchrl.data import Composite, Unbounded
+    from torchrl.envs import EnvBase
+
+    class _LiberoJobsEnv(EnvBase):
+        """Claims ``(suite, task, init_index)`` jobs from an
+        :class:`~torchrl_flowvla.envs.jobs.EpisodeQueue`, one per reset, and runs each on a
+        protocol env of its task (:func:`make_libero_env`, rebuilt when the task changes),
+        from exactly its init state. Emits ``("episode", "task_id" | "init_index" | "job")``
+        like :class:`~torchrl_flowvla.envs.TabletopEnv`; once the queue is empty it idles
+        (job -1, no physics)."""
+
+        def __init__(self, queue, *, image_size=256, wrist=True, max_steps=None,
+                     fast_render=False, device="cpu"):  # fmt: skip
+            super().__init__(device=device, batch_size=[])
+            first = queue.peek()
+            if first is None:
+                raise ValueError(f"the episode queue at {queue.root} holds no jobs")
+            self.jobs = queue
+            self._kwargs = {"image_size": image_size, "wrist": wrist, "fast_render": fast_render}
+            self._max_steps = max_steps
+            self._env, self._task, self._job = None, None, -1
+            self._init_index, self._last_obs = 0, None
+            self._load(*first[:2])
+            inner = self._env
+            self.observation_spec = inner.observation_spec.clone()
+            self.observation_spec["episode"] = Composite(
+                task_id=Unbounded(shape=(1,), dtype=torch.int64, device=self.device),
+                init_index=Unbounded(shape=(1,), dtype=torch.int64, device=self.device),
+                job=Unbounded(shape=(1,), dtype=torch.int64, device=self.device),
+                shape=(),
+            )
+            self.action_spec = inner.action_spec.clone()
+            self.reward_spec = inner.reward_spec.clone()
+            self.done_spec = inner.done_spec.clone()
+
+        @property
+        def instruction(self) -> str:
+            return self._env.instruction
+
+        def _load(self, suite: str, task: int) -> None:
+            if self._env is not None:
+                self._env.close()
+            self._env = make_libero_env(
+                suite, task, init_state_mode="fixed", max_steps=self._max_steps, **self._kwargs
+            )
+            self._task = (suite, task)
+
+        def _episode_keys(self, out):
+            out["episode"] = TensorDict(
+                {
+                    "task_id": torch.tensor([libero_task_id(*self._task)]),
+                    "init_index": torch.tensor([self._init_index]),
+                    "job": torch.tensor([self._job]),
+                },
+                [],
+            )
+            return out
+
+        def _idle(self, done: bool):
+            out = self._last_obs.clone()
+            out["episode", "job"] = torch.tensor([-1])
+            out["success"] = torch.zeros_like(out["success"])
+            flags = torch.tensor([[False], [done], [done]])
+            out.update({"terminated": flags[0], "truncated": flags[1], "done": flags[2]})
+            if done:
+                out["reward"] = torch.zeros(1)
+            return out
+
+        def _reset(self, tensordict=None, **kwargs):
+            claimed = self.jobs.claim()
+            if claimed is None:
+                self._job = -1
+                if self._last_obs is not None:
+                    return self._idle(done=False)
+            else:
+                self._job, (suite, task, self._init_index) = claimed
+                if (suite, task) != self._task:
+                    self._load(suite, task)
+            self._env.init_state_id = self._init_index
+            out = self._episode_keys(self._env._reset())
+            self._last_obs = out
+            return out
+
+        def _step(self, tensordict):
+            if self._job < 0 and self._last_obs is not None:
+                return self._idle(done=True)
+            return self._episode_keys(self._env._step(tensordict))
+
+        def _set_seed(self, seed):
+            self._env.set_seed(seed)
+
+        def close(self, *, raise_if_closed: bool = True):
+            if self._env is not None:
+                self._env.close()
+            super().close(raise_if_closed=raise_if_closed)
+
+    return _LiberoJobsEnv
+
+
+def LiberoJobsEnv(queue, **kwargs):  # noqa: N802 - a class built on first use (torchrl import)
+    """See :func:`_jobs_env_class`: LIBERO episodes claimed from an ``EpisodeQueue``."""
+    return _jobs_env_class()(queue, **kwargs)
+
+
+def make_libero_eval_env(
+    queue,
+    *,
+    image_size: int = 256,
+    wrist: bool = True,
+    max_steps: int | None = None,
+    release_render_context: bool = False,
+):
+    """The evaluator's env factory for LIBERO jobs (module-level, so spawned workers import
+    it); ``release_render_context`` is the tabletop's and does not apply."""
+    return LiberoJobsEnv(queue, image_size=image_size, wrist=wrist, max_steps=max_steps)

@@ -39,6 +39,12 @@ from torchrl_flowvla.components.keys import NOISE
 from torchrl_flowvla.envs import SUITES, TASKS_PER_SUITE, TabletopEnv, get_task
 from torchrl_flowvla.envs import tasks as T
 from torchrl_flowvla.envs.jobs import EpisodeQueue, check_jobs
+from torchrl_flowvla.envs.libero import (
+    LIBERO_N_TASKS,
+    LIBERO_SUITES,
+    libero_task_id,
+    make_libero_eval_env,
+)
 from torchrl_flowvla.io import atomic_write_text, write_json
 from torchrl_flowvla.policies import FlowVLAPolicy, actor_transforms
 from torchrl_flowvla.policies.flow_vla import CHUNK_KEY
@@ -77,8 +83,10 @@ class EvalConfig:
     """What to evaluate: the jobs, the decoders and the execution.
 
     Args:
-        suites: suites to run (spatial | object | goal | long).
-        tasks: task indices in [0, 10) per suite; None for all ten.
+        suites: suites to run: the tabletop's (spatial | object | goal | long), or real
+            LIBERO's (libero_spatial | libero_object | libero_goal | libero_10 | libero_90,
+            in the LIBERO environment: envs/libero.py), not both.
+        tasks: task indices per suite (tabletop: [0, 10)); None for all.
         init_states: init indices ``0..init_states-1`` per task (LIBERO's protocol: 50).
         init_indices: an explicit list of init indices instead (overrides ``init_states``).
         fs: Euler-step counts to evaluate, each on every job (the paired comparison).
@@ -110,12 +118,18 @@ class EvalConfig:
         if not self.suites:
             raise ValueError("suites is empty")
         for suite in self.suites:
-            if suite not in SUITES:
-                raise ValueError(f"unknown suite {suite!r}; the suites are {SUITES}")
+            if suite not in SUITES and suite not in LIBERO_SUITES:
+                raise ValueError(
+                    f"unknown suite {suite!r}; the suites are {SUITES} (tabletop) and "
+                    f"{LIBERO_SUITES} (real LIBERO)"
+                )
+        if len({s in LIBERO_SUITES for s in self.suites}) > 1:
+            raise ValueError(f"suites mixes tabletop and LIBERO suites: {self.suites}")
         for task in self.tasks or ():
             if isinstance(task, bool) or not isinstance(task, int):
                 raise ValueError(f"tasks must be integers, got {task!r}")
-            get_task(self.suites[0], task)  # names a task outside [0, 10)
+            if not self.libero:
+                get_task(self.suites[0], task)  # names a task outside [0, 10)
         _int_at_least("init_states", self.init_states, 1)
         if self.init_indices is None and self.init_states > T.N_INIT_STATES:
             raise ValueError(
@@ -139,12 +153,25 @@ class EvalConfig:
         if self.max_steps is not None:
             _int_at_least("max_steps", self.max_steps, 1)
         _int_at_least("seed", self.seed, 0)
+        self.jobs()  # names a bad task or init index before any work
+
+    @property
+    def libero(self) -> bool:
+        """Whether the jobs are real LIBERO's (else the tabletop's)."""
+        return self.suites[0] in LIBERO_SUITES
 
     def jobs(self) -> list[tuple[str, int, int]]:
         """Every ``(suite, task, init_index)``: suite-major, then task, then init index."""
-        tasks = self.tasks if self.tasks is not None else range(TASKS_PER_SUITE)
         inits = self.init_indices if self.init_indices is not None else range(self.init_states)
-        return check_jobs([(s, t, i) for s in self.suites for t in tasks for i in inits])
+        out = []
+        for s in self.suites:
+            n = LIBERO_N_TASKS[s] if self.libero else TASKS_PER_SUITE
+            out += [
+                (s, t, i)
+                for t in (self.tasks if self.tasks is not None else range(n))
+                for i in inits
+            ]
+        return check_jobs(out)
 
     def check_policy(self, policy: FlowVLAPolicy) -> None:
         """Raises ``ValueError`` if ``r > H``."""
@@ -279,6 +306,7 @@ class Evaluator:
         label: free-form metadata written into each row (e.g. ``{"schedule": "shift(4)"}``).
         overwrite: discard results of a different config found in ``out_dir`` (else refused).
         env_factory: builds one worker's env from ``(queue, image_size=, wrist=, max_steps=)``
+            (default: :func:`make_eval_env`, or :func:`make_libero_eval_env` for LIBERO jobs)
             (and ``release_render_context=True`` for the Ray backend); must be importable by
             spawned workers. Defaults to :func:`make_eval_env`.
         progress: show a progress bar.
@@ -306,7 +334,7 @@ class Evaluator:
         *,
         label: dict | None = None,
         overwrite: bool = False,
-        env_factory: Callable[..., EnvBase] = make_eval_env,
+        env_factory: Callable[..., EnvBase] | None = None,
         progress: bool = True,
         backend: str = "auto",
         threads: int | None = 1,
@@ -316,6 +344,8 @@ class Evaluator:
         self.policy, self.config = policy, config
         self.out_dir = Path(out_dir)
         self.label = dict(label or {})
+        if env_factory is None:
+            env_factory = make_libero_eval_env if config.libero else make_eval_env
         self.env_factory, self.progress, self.threads = env_factory, progress, threads
         if backend not in ("auto", "collector", "batched", "ray"):
             raise ValueError(f"backend must be auto, collector, batched or ray, got {backend!r}")
@@ -587,7 +617,9 @@ class Evaluator:
         row = {
             "suite": suite,
             "task": task,
-            "task_id": T.SUITES.index(suite) * TASKS_PER_SUITE + task,
+            "task_id": libero_task_id(suite, task)
+            if suite in LIBERO_SUITES
+            else T.SUITES.index(suite) * TASKS_PER_SUITE + task,
             "init_index": init,
             "fs": state.fs,
             "r": cfg.replan,
