@@ -5,6 +5,7 @@ threads: 1
 resume: true
 data:
   path: /tmp/demos_v2
+  key_map: null
   write_if_missing: true
   suites:
   - spatial
@@ -19,7 +20,7 @@ data:
   action_dim: 4
   holdout: 0.1
   split_seed: 0
-schedule: shift(4.0, uniform)
+schedule: pure_noise
 policy:
   H: 10
   model_action_dim: 32
@@ -74,7 +75,6 @@ closed_loop:
   max_steps: null
   fs:
   - 1
-  - 10
 eval:
   t_points: 21
   heldout_samples: 512
