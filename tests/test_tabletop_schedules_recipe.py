@@ -78,3 +78,20 @@ def test_a_rerun_reads_every_cell_from_the_cache(study):
 def test_bad_config_is_refused_before_training(overrides, match):
     with pytest.raises(ValueError, match=match):
         recipe.validate(recipe_config("tabletop_schedules", *overrides))
+
+
+def _rows(rates: dict, n: int = 10) -> list[dict]:
+    """Uniform fs=10 episodes with the given success rate per suite."""
+    return [
+        {"schedule": "uniform", "fs": 10, "suite": suite, "success": k < round(rate * n)}
+        for suite, rate in rates.items()
+        for k in range(n)
+    ]
+
+
+def test_first_bar_reports_a_weak_policy_as_not_met():
+    weak = recipe.first_bar(_rows({"spatial": 0.9, "object": 0.0, "goal": 0.8}))  # mean 56.7%
+    assert "56.7%" in weak and "NOT met" in weak
+    strong = recipe.first_bar(_rows({"spatial": 0.8, "object": 0.2, "goal": 0.9, "long": 0.0}))
+    assert "63.3%" in strong and ": met." in strong  # long does not count toward the bar
+    assert recipe.first_bar([]).startswith("First bar: no uniform fs=10 cell")

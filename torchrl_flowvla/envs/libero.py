@@ -22,9 +22,14 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from tensordict import TensorDict
+from torchrl.data import Composite, Unbounded
+from torchrl.envs import EnvBase
+from torchrl.envs.libs.libero import LiberoEnv  # importable without libero installed
 
 __all__ = [
     "LiberoJobsEnv",
+    "ProtocolLiberoEnv",
     "LIBERO_MAX_STEPS",
     "LIBERO_N_TASKS",
     "LIBERO_SEED",
@@ -157,37 +162,32 @@ class _FastRender:
         return self._frames(obs), reward, done, info
 
 
-def _protocol_env_class():
-    from torchrl.envs.libs.libero import LiberoEnv
+class ProtocolLiberoEnv(LiberoEnv):
+    """``LiberoEnv`` with the package's ``.npz`` init states, OpenPI's 8-D state and an
+    optional fast renderer (see the module docstring)."""
 
-    class ProtocolLiberoEnv(LiberoEnv):
-        """``LiberoEnv`` with the package's ``.npz`` init states, OpenPI's 8-D state and an
-        optional fast renderer (see the module docstring)."""
+    def __init__(self, task_suite, task_id, *, fast_render: bool = False, **kwargs):
+        self.fast_render = bool(fast_render)
+        super().__init__(task_suite, task_id, **kwargs)
 
-        def __init__(self, task_suite, task_id, *, fast_render: bool = False, **kwargs):
-            self.fast_render = bool(fast_render)
-            super().__init__(task_suite, task_id, **kwargs)
+    @staticmethod
+    def _load_init_states(suite, task) -> np.ndarray:
+        index = [t.name for t in suite.tasks].index(task.name)
+        return np.asarray(suite.get_task_init_states(index))  # np.load(allow_pickle=False)
 
-        @staticmethod
-        def _load_init_states(suite, task) -> np.ndarray:
-            index = [t.name for t in suite.tasks].index(task.name)
-            return np.asarray(suite.get_task_init_states(index))  # np.load(allow_pickle=False)
+    def _build_env(self, task_suite, task_id, camera_height, camera_width, env_kwargs):
+        env = super()._build_env(task_suite, task_id, camera_height, camera_width, env_kwargs)
+        return _FastRender(env, camera_height, camera_width) if self.fast_render else env
 
-        def _build_env(self, task_suite, task_id, camera_height, camera_width, env_kwargs):
-            env = super()._build_env(task_suite, task_id, camera_height, camera_width, env_kwargs)
-            return _FastRender(env, camera_height, camera_width) if self.fast_render else env
-
-        def _read_state(self, obs: dict) -> torch.Tensor:
-            state = np.concatenate(
-                [
-                    obs["robot0_eef_pos"],
-                    quat_to_axis_angle(obs["robot0_eef_quat"]),
-                    obs["robot0_gripper_qpos"],
-                ]
-            )
-            return torch.from_numpy(state).to(torch.float32)
-
-    return ProtocolLiberoEnv
+    def _read_state(self, obs: dict) -> torch.Tensor:
+        state = np.concatenate(
+            [
+                obs["robot0_eef_pos"],
+                quat_to_axis_angle(obs["robot0_eef_quat"]),
+                obs["robot0_gripper_qpos"],
+            ]
+        )
+        return torch.from_numpy(state).to(torch.float32)
 
 
 def make_libero_env(
@@ -215,7 +215,7 @@ def make_libero_env(
     ``max_steps`` defaults to the suite's protocol limit.
     """
     name = libero_suite_name(suite)
-    env = _protocol_env_class()(
+    env = ProtocolLiberoEnv(
         name,
         int(task),
         camera_height=int(image_size),
@@ -233,110 +233,98 @@ def make_libero_env(
     return env
 
 
-def _jobs_env_class():
-    from tensordict import TensorDict
-    from torchrl.data import Composite, Unbounded
-    from torchrl.envs import EnvBase
+class LiberoJobsEnv(EnvBase):
+    """Claims ``(suite, task, init_index)`` jobs from an
+    :class:`~torchrl_flowvla.envs.jobs.EpisodeQueue`, one per reset, and runs each on a
+    protocol env of its task (:func:`make_libero_env`, rebuilt when the task changes),
+    from exactly its init state. Emits ``("episode", "task_id" | "init_index" | "job")``
+    like :class:`~torchrl_flowvla.envs.TabletopEnv`; once the queue is empty it idles
+    (job -1, no physics)."""
 
-    class _LiberoJobsEnv(EnvBase):
-        """Claims ``(suite, task, init_index)`` jobs from an
-        :class:`~torchrl_flowvla.envs.jobs.EpisodeQueue`, one per reset, and runs each on a
-        protocol env of its task (:func:`make_libero_env`, rebuilt when the task changes),
-        from exactly its init state. Emits ``("episode", "task_id" | "init_index" | "job")``
-        like :class:`~torchrl_flowvla.envs.TabletopEnv`; once the queue is empty it idles
-        (job -1, no physics)."""
+    def __init__(self, queue, *, image_size=256, wrist=True, max_steps=None,
+                 fast_render=False, device="cpu"):  # fmt: skip
+        super().__init__(device=device, batch_size=[])
+        first = queue.peek()
+        if first is None:
+            raise ValueError(f"the episode queue at {queue.root} holds no jobs")
+        self.jobs = queue
+        self._kwargs = {"image_size": image_size, "wrist": wrist, "fast_render": fast_render}
+        self._max_steps = max_steps
+        self._env, self._task, self._job = None, None, -1
+        self._init_index, self._last_obs = 0, None
+        self._load(*first[:2])
+        inner = self._env
+        self.observation_spec = inner.observation_spec.clone()
+        self.observation_spec["episode"] = Composite(
+            task_id=Unbounded(shape=(1,), dtype=torch.int64, device=self.device),
+            init_index=Unbounded(shape=(1,), dtype=torch.int64, device=self.device),
+            job=Unbounded(shape=(1,), dtype=torch.int64, device=self.device),
+            shape=(),
+        )
+        self.action_spec = inner.action_spec.clone()
+        self.reward_spec = inner.reward_spec.clone()
+        self.done_spec = inner.done_spec.clone()
 
-        def __init__(self, queue, *, image_size=256, wrist=True, max_steps=None,
-                     fast_render=False, device="cpu"):  # fmt: skip
-            super().__init__(device=device, batch_size=[])
-            first = queue.peek()
-            if first is None:
-                raise ValueError(f"the episode queue at {queue.root} holds no jobs")
-            self.jobs = queue
-            self._kwargs = {"image_size": image_size, "wrist": wrist, "fast_render": fast_render}
-            self._max_steps = max_steps
-            self._env, self._task, self._job = None, None, -1
-            self._init_index, self._last_obs = 0, None
-            self._load(*first[:2])
-            inner = self._env
-            self.observation_spec = inner.observation_spec.clone()
-            self.observation_spec["episode"] = Composite(
-                task_id=Unbounded(shape=(1,), dtype=torch.int64, device=self.device),
-                init_index=Unbounded(shape=(1,), dtype=torch.int64, device=self.device),
-                job=Unbounded(shape=(1,), dtype=torch.int64, device=self.device),
-                shape=(),
-            )
-            self.action_spec = inner.action_spec.clone()
-            self.reward_spec = inner.reward_spec.clone()
-            self.done_spec = inner.done_spec.clone()
+    @property
+    def instruction(self) -> str:
+        return self._env.instruction
 
-        @property
-        def instruction(self) -> str:
-            return self._env.instruction
+    def _load(self, suite: str, task: int) -> None:
+        if self._env is not None:
+            self._env.close()
+        self._env = make_libero_env(
+            suite, task, init_state_mode="fixed", max_steps=self._max_steps, **self._kwargs
+        )
+        self._task = (suite, task)
 
-        def _load(self, suite: str, task: int) -> None:
-            if self._env is not None:
-                self._env.close()
-            self._env = make_libero_env(
-                suite, task, init_state_mode="fixed", max_steps=self._max_steps, **self._kwargs
-            )
-            self._task = (suite, task)
+    def _episode_keys(self, out):
+        out["episode"] = TensorDict(
+            {
+                "task_id": torch.tensor([libero_task_id(*self._task)]),
+                "init_index": torch.tensor([self._init_index]),
+                "job": torch.tensor([self._job]),
+            },
+            [],
+        )
+        return out
 
-        def _episode_keys(self, out):
-            out["episode"] = TensorDict(
-                {
-                    "task_id": torch.tensor([libero_task_id(*self._task)]),
-                    "init_index": torch.tensor([self._init_index]),
-                    "job": torch.tensor([self._job]),
-                },
-                [],
-            )
-            return out
+    def _idle(self, done: bool):
+        out = self._last_obs.clone()
+        out["episode", "job"] = torch.tensor([-1])
+        out["success"] = torch.zeros_like(out["success"])
+        flags = torch.tensor([[False], [done], [done]])
+        out.update({"terminated": flags[0], "truncated": flags[1], "done": flags[2]})
+        if done:
+            out["reward"] = torch.zeros(1)
+        return out
 
-        def _idle(self, done: bool):
-            out = self._last_obs.clone()
-            out["episode", "job"] = torch.tensor([-1])
-            out["success"] = torch.zeros_like(out["success"])
-            flags = torch.tensor([[False], [done], [done]])
-            out.update({"terminated": flags[0], "truncated": flags[1], "done": flags[2]})
-            if done:
-                out["reward"] = torch.zeros(1)
-            return out
+    def _reset(self, tensordict=None, **kwargs):
+        claimed = self.jobs.claim()
+        if claimed is None:
+            self._job = -1
+            if self._last_obs is not None:
+                return self._idle(done=False)
+        else:
+            self._job, (suite, task, self._init_index) = claimed
+            if (suite, task) != self._task:
+                self._load(suite, task)
+        self._env.init_state_id = self._init_index
+        out = self._episode_keys(self._env._reset())
+        self._last_obs = out
+        return out
 
-        def _reset(self, tensordict=None, **kwargs):
-            claimed = self.jobs.claim()
-            if claimed is None:
-                self._job = -1
-                if self._last_obs is not None:
-                    return self._idle(done=False)
-            else:
-                self._job, (suite, task, self._init_index) = claimed
-                if (suite, task) != self._task:
-                    self._load(suite, task)
-            self._env.init_state_id = self._init_index
-            out = self._episode_keys(self._env._reset())
-            self._last_obs = out
-            return out
+    def _step(self, tensordict):
+        if self._job < 0 and self._last_obs is not None:
+            return self._idle(done=True)
+        return self._episode_keys(self._env._step(tensordict))
 
-        def _step(self, tensordict):
-            if self._job < 0 and self._last_obs is not None:
-                return self._idle(done=True)
-            return self._episode_keys(self._env._step(tensordict))
+    def _set_seed(self, seed):
+        self._env.set_seed(seed)
 
-        def _set_seed(self, seed):
-            self._env.set_seed(seed)
-
-        def close(self, *, raise_if_closed: bool = True):
-            if self._env is not None:
-                self._env.close()
-            super().close(raise_if_closed=raise_if_closed)
-
-    return _LiberoJobsEnv
-
-
-def LiberoJobsEnv(queue, **kwargs):  # noqa: N802 - a class built on first use (torchrl import)
-    """See :func:`_jobs_env_class`: LIBERO episodes claimed from an ``EpisodeQueue``."""
-    return _jobs_env_class()(queue, **kwargs)
+    def close(self, *, raise_if_closed: bool = True):
+        if self._env is not None:
+            self._env.close()
+        super().close(raise_if_closed=raise_if_closed)
 
 
 def make_libero_eval_env(

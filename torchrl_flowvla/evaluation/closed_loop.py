@@ -36,7 +36,7 @@ from tqdm.auto import tqdm
 
 from torchrl_flowvla.compat import shutdown_collector
 from torchrl_flowvla.components.keys import NOISE
-from torchrl_flowvla.envs import SUITES, TASKS_PER_SUITE, TabletopEnv, get_task
+from torchrl_flowvla.envs import SUITES, TASKS_PER_SUITE, TabletopEnv, get_task, task_id
 from torchrl_flowvla.envs import tasks as T
 from torchrl_flowvla.envs.jobs import EpisodeQueue, check_jobs
 from torchrl_flowvla.envs.libero import (
@@ -306,9 +306,9 @@ class Evaluator:
         label: free-form metadata written into each row (e.g. ``{"schedule": "shift(4)"}``).
         overwrite: discard results of a different config found in ``out_dir`` (else refused).
         env_factory: builds one worker's env from ``(queue, image_size=, wrist=, max_steps=)``
-            (default: :func:`make_eval_env`, or :func:`make_libero_eval_env` for LIBERO jobs)
             (and ``release_render_context=True`` for the Ray backend); must be importable by
-            spawned workers. Defaults to :func:`make_eval_env`.
+            spawned workers. Defaults to :func:`make_eval_env`, or
+            :func:`make_libero_eval_env` for LIBERO jobs.
         progress: show a progress bar.
         backend: ``"collector"`` (a ``MultiSyncCollector``: each worker runs its env and its
             own policy copy), ``"batched"`` (lockstep ``ParallelEnv`` workers, the policy in
@@ -351,11 +351,10 @@ class Evaluator:
             raise ValueError(f"backend must be auto, collector, batched or ray, got {backend!r}")
         if ray_address is not None and backend != "ray":
             raise ValueError(f"ray_address={ray_address!r} needs backend='ray', got {backend!r}")
-        if backend == "ray":
+        if ray_address is not None:
             from torchrl_flowvla.evaluation.ray_backend import check_ray_address
 
-            if ray_address is not None:
-                check_ray_address(ray_address)
+            check_ray_address(ray_address)
         self.ray_address = ray_address
         if backend == "auto":
             on_cpu = policy.action_low.device.type == "cpu"
@@ -617,9 +616,7 @@ class Evaluator:
         row = {
             "suite": suite,
             "task": task,
-            "task_id": libero_task_id(suite, task)
-            if suite in LIBERO_SUITES
-            else T.SUITES.index(suite) * TASKS_PER_SUITE + task,
+            "task_id": (libero_task_id if suite in LIBERO_SUITES else task_id)(suite, task),
             "init_index": init,
             "fs": state.fs,
             "r": cfg.replan,
