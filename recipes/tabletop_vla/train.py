@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import time
 from pathlib import Path
 
@@ -62,6 +63,7 @@ from torchrl_flowvla.io import (
     write_json,
 )
 from torchrl_flowvla.policies import FlowVLAConfig, FlowVLAPolicy
+from torchrl_flowvla.policies.flow_vla import SchemaError
 from torchrl_flowvla.training.recipe import start_run
 from torchrl_flowvla.training.trainer import Trainer, TrainerConfig
 
@@ -182,6 +184,17 @@ def check_dataset(demos: TabletopDemos, cfg: DictConfig) -> None:
     missing = sorted(want - have)
     if missing:
         raise DatasetError(f"{demos.path} holds no episodes of {missing[:5]} (data.suites/tasks)")
+    lengths = [
+        e["length"]
+        for e in demos.manifest["episodes"]
+        if (e["suite"], e["task"]) in want and "length" in e
+    ]
+    if lengths and int(cfg.policy.H) > min(lengths):
+        raise DatasetError(
+            f"policy.H={cfg.policy.H} is longer than the shortest episode ({min(lengths)} "
+            f"steps) of data.suites/tasks in {demos.path}: the dataset cannot supply a full "
+            "chunk of every episode; lower policy.H or choose longer tasks"
+        )
 
 
 def run_key(cfg: DictConfig, dataset: dict) -> str:
@@ -242,7 +255,15 @@ def load_finished_run(run_dir: Path, cfg: DictConfig, policy_cfg, device):
     results = json.loads(path.read_text())
     if results.get("steps") != int(cfg.train.steps) or "train_summary" not in results:
         return None
-    policy = FlowVLAPolicy.from_checkpoint(run_dir / "policy.pt", expect=policy_cfg, device=device)
+    try:
+        policy = FlowVLAPolicy.from_checkpoint(
+            run_dir / "policy.pt", expect=policy_cfg, device=device
+        )
+    except SchemaError as err:  # a corrupt or foreign cached policy: refused and recomputed
+        aside = run_dir / "policy.pt.corrupt"
+        os.replace(run_dir / "policy.pt", aside)
+        print(f"[tabletop_vla] cached policy refused ({err}); moved to {aside}, recomputing")
+        return None
     rows = [r for r in results["rows"] if r["metric"] == "heldout_v_mse"]
     return policy, results, rows, results["train_summary"].split("\n")
 
@@ -388,6 +409,7 @@ def main(cfg: DictConfig) -> None:
     # 3-4. training (resumable by config hash) and the held-out v-MSE profile of the EMA
     # weights; a finished run is read back from its cache
     trained = load_finished_run(run_dir, cfg, policy_cfg, device)
+    cached = trained is not None
     if trained is None:
         trained = train_and_profile(
             cfg, run, demos, policy, policy_cfg, key, run_dir, train_eps, held_eps
@@ -469,6 +491,9 @@ def main(cfg: DictConfig) -> None:
             f"Total wall time {time.time() - start:.0f} s.",
             "",
         ]
+    if cached and cfg.closed_loop is None:  # a cache read: keep the summaries as written
+        print("\n".join(lines))
+        return
     atomic_write_text(run_dir / "summary.md", "\n".join(lines))
     atomic_write_text(out_dir / "summary.md", "\n".join(lines))
     print("\n".join(lines))

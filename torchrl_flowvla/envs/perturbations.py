@@ -20,7 +20,12 @@ thing only:
 ========================  ==========================================================
 
 The spatial suite's two blocks are identical, so ``object_colour`` and
-``swap_positions`` would change nothing there; they raise a ``ValueError`` instead.
+``swap_positions`` would change nothing there; they raise a ``ValueError`` instead
+(:func:`check_perturbation` says so before any env is built).
+
+``varied`` (:data:`VARIED`) is the distribution-shift set (the LIBERO-Plus analog): each
+episode gets its own seeded, fixed combination of camera shift, lighting, table texture, a
+distractor and init noise, each at a mild strength (:func:`make_varied_variant`).
 """
 
 from __future__ import annotations
@@ -50,7 +55,12 @@ PERTURBATIONS = (
     "swap_positions",
     "changed_task",
 )
+#: the distribution-shift mode: a seeded mild combination per episode
+VARIED = "varied"
+#: the factors ``varied`` combines
+VARIED_FACTORS = ("camera_shift", "lighting", "table_texture", "distractor", "init_noise")
 DISTRACTOR = sc.ObjectSpec("distractor", "can", "pink")
+LIGHT_DIR = (0.5, 0.6, -0.8)  # the lighting probe's light direction
 #: init-state streams: evaluation states, and the disjoint stream demonstrations start from
 INIT_SETS = {"eval": "", "demo": "demo"}
 
@@ -93,16 +103,9 @@ def make_variant(
     )
     if perturbation is None:
         return base
-    if perturbation not in PERTURBATIONS:
-        raise ValueError(f"unknown perturbation {perturbation!r}; expected one of {PERTURBATIONS}")
-    twins = spec.objects[0].colour == spec.objects[1].colour and (
-        spec.objects[0].shape == spec.objects[1].shape
-    )
-    if twins and perturbation in ("object_colour", "swap_positions"):
-        raise ValueError(
-            f"perturbation {perturbation!r} is not defined for {spec.name}: its target and "
-            "obj1 are identical, so it would change nothing"
-        )
+    check_perturbation(spec, perturbation)
+    if perturbation == VARIED:
+        raise ValueError("the varied mode is per episode: use make_varied_variant")
     look = sc.Look()
     if perturbation == "camera_shift":
         cam = np.asarray(look.camera_pos) + (-0.04, 0.1, -0.06)
@@ -113,9 +116,7 @@ def make_variant(
     if perturbation == "lighting":
         return dataclasses.replace(
             base,
-            look=dataclasses.replace(
-                look, light_diffuse=0.35, light_dir=(0.5, 0.6, -0.8), ambient=0.15
-            ),
+            look=dataclasses.replace(look, light_diffuse=0.35, light_dir=LIGHT_DIR, ambient=0.15),
         )
     if perturbation == "table_texture":
         return dataclasses.replace(
@@ -148,6 +149,76 @@ def make_variant(
     states = add_distractor(spec, base.init_states)
     spec = dataclasses.replace(spec, objects=(*spec.objects, DISTRACTOR))
     return dataclasses.replace(base, spec=spec, init_states=states)
+
+
+def check_perturbation(spec: TaskSpec, perturbation: str | None) -> None:
+    """Raises ``ValueError`` if ``perturbation`` is unknown or cannot apply to ``spec``
+    (cheap: builds nothing)."""
+    if perturbation is None or perturbation == VARIED:
+        return
+    if perturbation not in PERTURBATIONS:
+        raise ValueError(
+            f"unknown perturbation {perturbation!r}; expected one of {PERTURBATIONS} or {VARIED!r}"
+        )
+    twins = spec.objects[0].colour == spec.objects[1].colour and (
+        spec.objects[0].shape == spec.objects[1].shape
+    )
+    if twins and perturbation in ("object_colour", "swap_positions"):
+        raise ValueError(
+            f"perturbation {perturbation!r} is not defined for {spec.name}: its target and "
+            "obj1 are identical, so it would change nothing"
+        )
+
+
+def varied_factors(spec: TaskSpec, init_index: int) -> dict[str, float]:
+    """The ``varied`` mode's draw for one episode: each factor of :data:`VARIED_FACTORS`
+    present with probability 1/2 (at least one), at a strength in [0.3, 0.7] of its probe's;
+    seeded by (suite, task, init index), so it is fixed."""
+    rng = np.random.default_rng(init_state_seed(spec.suite, spec.index, f"varied{init_index}"))
+    present = rng.random(len(VARIED_FACTORS)) < 0.5
+    if not present.any():
+        present[rng.integers(len(VARIED_FACTORS))] = True
+    strengths = rng.uniform(0.3, 0.7, len(VARIED_FACTORS))
+    return {f: float(a) for f, a, p in zip(VARIED_FACTORS, strengths, present, strict=True) if p}
+
+
+def make_varied_variant(
+    spec: TaskSpec, init_index: int, n_init_states: int = 50, init_set: str = "eval"
+) -> Variant:
+    """The task under episode ``init_index``'s mild combination (:func:`varied_factors`):
+    the probes' changes scaled by each factor's strength (a blend toward the default look;
+    init noise ``1 + 2a`` times the task's; the distractor as the probe places it)."""
+    factors = varied_factors(spec, init_index)
+    salt = init_state_salt(init_set)
+    look = sc.Look()
+    changes = {}
+    if "camera_shift" in factors:
+        a = factors["camera_shift"]
+        changes["camera_pos"] = tuple(
+            np.asarray(look.camera_pos) + a * np.array((-0.04, 0.1, -0.06))
+        )
+        changes["camera_target"] = tuple(
+            np.asarray(look.camera_target) + a * np.array((0, 0.03, 0))
+        )
+    if "lighting" in factors:
+        a = factors["lighting"]
+        changes["light_diffuse"] = (1 - a) * look.light_diffuse + a * 0.35
+        changes["light_dir"] = tuple(
+            (1 - a) * np.asarray(look.light_dir) + a * np.asarray(LIGHT_DIR)
+        )
+        changes["ambient"] = (1 - a) * look.ambient + a * 0.15
+    if "table_texture" in factors:
+        a = factors["table_texture"]
+        changes["table_rgb"] = tuple(
+            (1 - a) * np.asarray(look.table_rgb) + a * np.asarray((0.72, 0.72, 0.68))
+        )
+        changes["table_checker"] = a >= 0.5
+    noise = spec.noise * (1 + 2 * factors.get("init_noise", 0.0))
+    states = make_init_states(spec, n_init_states, noise=noise, salt=salt)
+    if "distractor" in factors:
+        states = add_distractor(spec, states)
+        spec = dataclasses.replace(spec, objects=(*spec.objects, DISTRACTOR))
+    return Variant(spec, spec.goals, spec.instruction, dataclasses.replace(look, **changes), states)
 
 
 def recolour_instruction(text: str, a: sc.ObjectSpec, b: sc.ObjectSpec) -> str:

@@ -39,7 +39,12 @@ from torchrl.envs import EnvBase
 from torchrl_flowvla.envs import tasks as T
 from torchrl_flowvla.envs.experts import ScriptedExpert
 from torchrl_flowvla.envs.jobs import EpisodeQueue
-from torchrl_flowvla.envs.perturbations import init_state_salt, make_variant
+from torchrl_flowvla.envs.perturbations import (
+    VARIED,
+    init_state_salt,
+    make_variant,
+    make_varied_variant,
+)
 
 CAMERAS = ("agentview", "wrist")
 INIT_STATE_MODES = ("cycle", "fixed", "random")
@@ -88,7 +93,10 @@ class TabletopEnv(EnvBase):
         init_set: ``"eval"`` (the evaluation states, default) or ``"demo"``: a disjoint seeded
             stream that the demonstrations start from, so no demo starts where an evaluation
             episode does.
-        perturbation: a probe name from :data:`~torchrl_flowvla.envs.PERTURBATIONS`.
+        perturbation: a probe name from :data:`~torchrl_flowvla.envs.PERTURBATIONS`, or
+            ``"varied"``: each episode's own seeded mild combination of camera shift,
+            lighting, table texture, distractor and init noise (the scene is rebuilt at
+            each reset; :func:`~torchrl_flowvla.envs.perturbations.make_varied_variant`).
         expert: emit the scripted expert's action under ``("expert", "action")``.
         expert_seed: seeds the expert's randomness (mixed with task and init index).
         schedule: a list of (suite, task, init_index) jobs run one per episode, in order
@@ -179,9 +187,12 @@ class TabletopEnv(EnvBase):
         self._make_specs()
 
     # -- task loading ------------------------------------------------------------------
-    def _load(self, suite: str, task: int) -> None:
+    def _load(self, suite: str, task: int, init_index: int = 0) -> None:
         spec = T.get_task(suite, task)
-        variant = make_variant(spec, self.perturbation, self.n_init_states, self.init_set)
+        if self.perturbation == VARIED:
+            variant = make_varied_variant(spec, init_index, self.n_init_states, self.init_set)
+        else:
+            variant = make_variant(spec, self.perturbation, self.n_init_states, self.init_set)
         self.suite, self.task_index = suite, task
         self.spec, self.goals = variant.spec, variant.goals
         self.instruction = variant.instruction
@@ -324,6 +335,8 @@ class TabletopEnv(EnvBase):
         if self.jobs is not None and self._job < 0 and self._last_obs is not None:
             return self._idle_observation()
         state_index = max(self._init_index, 0) % len(self.init_states)
+        if self.perturbation == VARIED:  # this episode's own scene
+            self._load(self.suite, self.task_index, state_index)
         self.dm_task.init_state = self.init_states[state_index]
         time_step = self.dm_env.reset()
         if self.expert is not None:

@@ -22,6 +22,7 @@ import json
 import os
 import tempfile
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from functools import partial
 from pathlib import Path
@@ -45,8 +46,10 @@ from torchrl_flowvla.envs.libero import (
     libero_task_id,
     make_libero_eval_env,
 )
+from torchrl_flowvla.envs.perturbations import check_perturbation
 from torchrl_flowvla.io import atomic_write_text, write_json
 from torchrl_flowvla.policies import FlowVLAPolicy, actor_transforms
+from torchrl_flowvla.policies.config import COMPONENTS
 from torchrl_flowvla.policies.flow_vla import CHUNK_KEY
 
 __all__ = [
@@ -95,6 +98,13 @@ class EvalConfig:
         workers: env worker processes (1: one env in this process).
         videos: mp4 videos of the first ``videos`` jobs per task (per fs).
         max_steps: episode step limit; None for the suite's limit.
+        perturbation: a robustness probe of :data:`~torchrl_flowvla.envs.PERTURBATIONS`, or
+            ``"varied"`` (a seeded mild combination per episode, the distribution-shift
+            set); None for the standard scenes. Tabletop only; a probe that cannot apply to
+            a job's task is refused here.
+        mask: condition components (``image``, ``wrist``, ``language``, ``state``) masked
+            out of attention at every query (the evaluation-time ablation); the policy must
+            have them.
     """
 
     suites: Sequence[str] = SUITES
@@ -107,6 +117,8 @@ class EvalConfig:
     workers: int = 1
     videos: int = 0
     max_steps: int | None = None
+    perturbation: str | None = None
+    mask: Sequence[str] = ()
 
     def __post_init__(self) -> None:
         self.suites = [self.suites] if isinstance(self.suites, str) else list(self.suites)
@@ -153,7 +165,21 @@ class EvalConfig:
         if self.max_steps is not None:
             _int_at_least("max_steps", self.max_steps, 1)
         _int_at_least("seed", self.seed, 0)
-        self.jobs()  # names a bad task or init index before any work
+        self.mask = [self.mask] if isinstance(self.mask, str) else list(self.mask)
+        bad = [c for c in self.mask if c not in COMPONENTS]
+        if bad or len(set(self.mask)) != len(self.mask):
+            raise ValueError(
+                f"mask must list distinct components from {list(COMPONENTS)}, got {self.mask}"
+            )
+        jobs = self.jobs()  # names a bad task or init index before any work
+        if self.perturbation is not None:
+            if self.libero:
+                raise ValueError(
+                    f"perturbation={self.perturbation!r}: the probes are the tabletop's; "
+                    "LIBERO-Plus/Pro are their own suites"
+                )
+            for suite, task in dict.fromkeys(j[:2] for j in jobs):
+                check_perturbation(get_task(suite, task), self.perturbation)
 
     @property
     def libero(self) -> bool:
@@ -174,18 +200,57 @@ class EvalConfig:
         return check_jobs(out)
 
     def check_policy(self, policy: FlowVLAPolicy) -> None:
-        """Raises ``ValueError`` if ``r > H``."""
+        """Raises ``ValueError`` if ``r > H`` or ``mask`` names a component the policy lacks."""
         H = policy.config.H
         if self.replan > H:
             raise ValueError(f"replan={self.replan} exceeds the policy's horizon H={H}")
+        absent = [c for c in self.mask if c not in policy.config.components]
+        if absent:
+            raise ValueError(
+                f"mask={self.mask}: the policy has no {absent} component (trained with "
+                f"drop={list(policy.config.drop)}; it has {list(policy.config.components)})"
+            )
 
     def identity(self) -> dict:
-        """The fields that change results (not ``workers`` or ``videos``)."""
+        """The fields that change results (not ``workers`` or ``videos``; ``perturbation``
+        and ``mask`` only when set, so older cells keep their keys)."""
         out = dataclasses.asdict(self)
         for field in ("workers", "videos"):
             out.pop(field)
+        if out["perturbation"] is None:
+            out.pop("perturbation")
+        if not out["mask"]:
+            out.pop("mask")
         out["jobs"] = hashlib.sha256(json.dumps(self.jobs()).encode()).hexdigest()[:16]
         return out
+
+
+#: the fields and types every episode row has
+ROW_FIELDS = {"suite": str, "task": int, "init_index": int, "fs": int, "success": bool}
+
+
+def valid_row(row, config: EvalConfig) -> bool:
+    """Whether ``row`` is a well-formed episode row of ``config`` (its fields typed, its fs
+    and job among the config's)."""
+    if not isinstance(row, dict):
+        return False
+    for name, kind in ROW_FIELDS.items():
+        value = row.get(name)
+        if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
+            return False
+    return row["fs"] in config.fs and row.get("r", config.replan) == config.replan
+
+
+def quarantine(directory: Path, why: str) -> Path:
+    """Moves a corrupt cached cell's files aside (``<dir>/corrupt-<time>/``), with a
+    warning, so it is recomputed; returns where they went."""
+    aside = directory / f"corrupt-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
+    aside.mkdir(parents=True, exist_ok=True)
+    for name in (IDENTITY, JSONL):
+        if (directory / name).exists():
+            os.replace(directory / name, aside / name)
+    warnings.warn(f"{directory}: {why}; refused, moved to {aside} and recomputed", stacklevel=3)
+    return aside
 
 
 def _int_at_least(name: str, value, low: int) -> None:
@@ -201,16 +266,19 @@ def make_eval_env(
     wrist: bool = True,
     max_steps: int | None = None,
     release_render_context: bool = False,
+    perturbation: str | None = None,
 ) -> TabletopEnv:
     """One worker's env: a :class:`TabletopEnv` that claims its episodes from ``queue``
     (module-level, so spawned ``ParallelEnv`` workers can import it).
-    ``release_render_context``: see :class:`TabletopEnv` (the Ray backend sets it)."""
+    ``release_render_context``: see :class:`TabletopEnv` (the Ray backend sets it);
+    ``perturbation``: a probe, or ``"varied"`` (see :class:`EvalConfig`)."""
     return TabletopEnv(
         jobs=queue,
         image_size=image_size,
         wrist_camera="wrist" if wrist else None,
         max_steps=max_steps,
         release_render_context=release_render_context,
+        perturbation=perturbation,
     )
 
 
@@ -221,10 +289,12 @@ def make_eval_workers(
     *,
     env_factory: Callable[..., EnvBase] = make_eval_env,
     max_steps: int | None = None,
+    perturbation: str | None = None,
 ) -> TransformedEnv:
     """``workers`` envs claiming from ``queue`` (a spawned ``ParallelEnv``; one in-process
     env for 1), rendered for ``policy``, with ``InitTracker``, the chunk primer and a
-    ``StepCounter``: batch ``[workers]``."""
+    ``StepCounter``: batch ``[workers]``. ``perturbation`` is passed to ``env_factory``
+    only when set."""
     cfg = policy.config
     factory = partial(
         env_factory,
@@ -232,6 +302,7 @@ def make_eval_workers(
         image_size=cfg.image_size,
         wrist="wrist_image" in cfg.cameras,
         max_steps=max_steps,
+        **({"perturbation": perturbation} if perturbation is not None else {}),
     )
     if workers == 1:
         base = SerialEnv(1, factory)
@@ -368,11 +439,14 @@ class Evaluator:
     # -- checks before any episode ------------------------------------------------------------
     def _env_kwargs(self) -> dict:
         cfg = self.policy.config
-        return {
+        out = {
             "image_size": cfg.image_size,
             "wrist": "wrist_image" in cfg.cameras,
             "max_steps": self.config.max_steps,
         }
+        if self.config.perturbation is not None:
+            out["perturbation"] = self.config.perturbation
+        return out
 
     def _check_env(self) -> None:
         """Builds one env of the first job and checks the policy against its specs
@@ -387,8 +461,13 @@ class Evaluator:
     def _claim_out_dir(self, overwrite: bool) -> None:
         identity = {"policy": self._policy_digest(), "label": self.label, **self.config.identity()}
         path = self.out_dir / IDENTITY
+        old = None
         if path.exists():
-            old = json.loads(path.read_text())
+            try:
+                old = json.loads(path.read_text())
+            except (json.JSONDecodeError, UnicodeDecodeError):
+                quarantine(self.out_dir, f"{IDENTITY} is corrupt")
+        if old is not None:
             if old != identity:
                 if not overwrite:
                     diff = sorted(
@@ -414,22 +493,37 @@ class Evaluator:
         return self.out_dir / JSONL
 
     def finished(self) -> list[dict]:
-        """The rows already in ``episodes.jsonl`` (a torn last line from a kill is skipped)."""
+        """The rows already in ``episodes.jsonl``; a torn last line from a kill, or any row
+        that is not a well-formed episode of this evaluation, is skipped."""
         if not self.jsonl.exists():
             return []
         rows = []
-        for line in self.jsonl.read_text().splitlines():
+        for line in self.jsonl.read_bytes().decode("utf-8", "replace").splitlines():
             try:
-                rows.append(json.loads(line))
+                row = json.loads(line)
             except json.JSONDecodeError:
                 continue
+            if valid_row(row, self.config):
+                rows.append(row)
         return rows
 
     def _repair(self) -> None:
-        """Drops a torn last line (a kill mid-write) so that appended rows start clean."""
-        if self.jsonl.exists() and not self.jsonl.read_bytes().endswith(b"\n"):
-            text = "".join(json.dumps(r) + "\n" for r in self.finished())
-            atomic_write_text(self.jsonl, text)
+        """Rewrites ``episodes.jsonl`` with its well-formed rows only: a torn last line (a
+        kill mid-write) or a corrupt row is refused, with a warning, and its episode runs
+        again."""
+        if not self.jsonl.exists():
+            return
+        raw = self.jsonl.read_bytes()
+        rows = self.finished()
+        n_lines = len([line for line in raw.splitlines() if line.strip()])
+        if len(rows) != n_lines or not raw.endswith(b"\n"):
+            bad = n_lines - len(rows)
+            if bad > 1 or raw.endswith(b"\n"):
+                warnings.warn(
+                    f"{self.jsonl}: {bad} corrupt episode rows refused; they are rerun",
+                    stacklevel=2,
+                )
+            atomic_write_text(self.jsonl, "".join(json.dumps(r) + "\n" for r in rows))
 
     def _append(self, row: dict) -> None:
         with open(self.jsonl, "a") as f:
@@ -464,6 +558,7 @@ class Evaluator:
             self.config.workers,
             env_factory=self.env_factory,
             max_steps=self.config.max_steps,
+            perturbation=self.config.perturbation,
         )
 
     def _run_pending(self, pending: dict, total: int, already: int) -> None:
@@ -479,7 +574,8 @@ class Evaluator:
         env = self._make_env(queue) if batched else None
         bar = tqdm(total=total, initial=already, desc="episodes", disable=not self.progress)
         successes = [r["success"] for r in self.finished()]
-        fs_before = self.policy.fs
+        fs_before, masked_before = self.policy.fs, self.policy.encoder.masked
+        self.policy.mask_components(self.config.mask)
         try:
             for fs, jobs in pending.items():
                 if not jobs:
@@ -501,6 +597,7 @@ class Evaluator:
             ) from err
         finally:
             self.policy.fs = fs_before
+            self.policy.encoder.masked = masked_before
             bar.close()
             if hasattr(queue, "close"):
                 queue.close()
@@ -546,9 +643,7 @@ class Evaluator:
             queue,
             self.policy.config.H,
             self.policy.config.action_dim,
-            image_size=self.policy.config.image_size,
-            wrist="wrist_image" in self.policy.config.cameras,
-            max_steps=cfg.max_steps,
+            **self._env_kwargs(),
             **({"release_render_context": True} if self.backend == "ray" else {}),
         )
         actor = make_eval_actor(self.policy, cfg.replan, seed=cfg.seed)

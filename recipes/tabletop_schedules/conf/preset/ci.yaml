@@ -10,3 +10,4 @@ closed_loop:
   replan: 4            # the ci policy's H is 4
   workers: 1
   max_steps: 40
+schedules: [uniform, "shift(4)", pure_noise]   # what the studies' ci presets reuse

@@ -1,0 +1,304 @@
+"""What every study mode shares: cached policies, cached closed-loop cells and the tables.
+
+- A **policy** is a ``tabletop_vla`` run, trained once and cached by its config hash
+  (``<train_dir>/runs/<key>/policy.pt``); a killed training resumes from its last
+  checkpoint, and a corrupt cached ``policy.pt`` is refused and recomputed.
+- A **cell** is one closed-loop evaluation of one policy, cached by the hash of its
+  :class:`EvalConfig` identity and label (``<run>/closed_loop/<key>/episodes.jsonl``), resumed
+  per episode; corrupt rows or a corrupt identity are refused and rerun.
+
+Paper coordinate: ``t = 0`` is noise, ``t = 1`` is data.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import subprocess
+import sys
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+from omegaconf import DictConfig, OmegaConf
+
+from torchrl_flowvla.cli import load_policy
+from torchrl_flowvla.components import make_time_sampler
+from torchrl_flowvla.envs import SUITES
+from torchrl_flowvla.evaluation.closed_loop import EvalConfig, Evaluator
+from torchrl_flowvla.evaluation.tables import paired_comparison, success_rates
+from torchrl_flowvla.policies import FlowVLAPolicy
+from torchrl_flowvla.policies.flow_vla import SchemaError
+
+RECIPES = Path(__file__).resolve().parents[1]
+TRAIN = RECIPES / "tabletop_vla" / "train.py"
+SCHEDULES_CONF = RECIPES / "tabletop_schedules" / "conf"
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicySpec:
+    """One policy to train (or read from cache): its schedule, where its runs live and the
+    ``tabletop_vla`` overrides that make it (they, not this object, key the cache)."""
+
+    schedule: str
+    train_dir: str
+    overrides: tuple[str, ...] = ()
+    train_preset: str = "cpu"
+
+
+def schedule_study_policy(cfg: DictConfig, schedule: str) -> PolicySpec:
+    """The schedule study's policy of ``schedule`` at this preset: the exact command that
+    study trains it with (its preset's ``train_preset`` and ``train_overrides``), so it is a
+    cache hit when that study has run."""
+    base = OmegaConf.load(SCHEDULES_CONF / "config.yaml")
+    preset = OmegaConf.load(SCHEDULES_CONF / "preset" / f"{cfg.preset_name}.yaml")
+    train_preset = preset.get("train_preset", base.train_preset)
+    overrides = list(preset.get("train_overrides", base.train_overrides))
+    return PolicySpec(
+        make_time_sampler(schedule).spec,
+        str(Path(cfg.schedules_dir) / "train"),
+        tuple(str(o) for o in overrides),
+        str(train_preset),
+    )
+
+
+def trained_H(spec: PolicySpec) -> int:
+    """The chunk length ``H`` that ``spec`` trains (its tabletop_vla preset, then its
+    ``policy.H=`` override), known before any training."""
+    conf = RECIPES / "tabletop_vla" / "conf"
+    merged = OmegaConf.merge(
+        OmegaConf.load(conf / "config.yaml"),
+        OmegaConf.load(conf / "preset" / f"{spec.train_preset}.yaml"),
+    )
+    H = int(merged.policy.H)
+    for o in spec.overrides:
+        if o.startswith("policy.H="):
+            H = int(o.split("=", 1)[1])
+    return H
+
+
+def hydra_value(value) -> str:
+    """A Python value as a Hydra override value."""
+    if value is None:
+        return "null"
+    if isinstance(value, list | tuple):
+        return "[" + ",".join(hydra_value(v) for v in value) + "]"
+    return str(value)
+
+
+def train(cfg: DictConfig, spec: PolicySpec) -> Path:
+    """Trains ``spec`` (or reads it from cache) in a ``tabletop_vla`` process; returns its
+    run folder."""
+    command = [
+        sys.executable,
+        str(TRAIN),
+        f"preset={spec.train_preset}",
+        f"schedule='{spec.schedule}'",
+        f"out_dir={spec.train_dir}",
+        f"data.path={cfg.data_path}",
+        f"device={cfg.device}",
+        f"threads={hydra_value(cfg.threads)}",
+        "logger=none",
+        "closed_loop=null",  # the study evaluates (not part of the run's key)
+        "hydra.output_subdir=null",  # a cache read leaves the training folder as it was
+        *spec.overrides,
+    ]
+    print(f"[tabletop_studies] train: {' '.join(command[2:])}", flush=True)
+    lines = []
+    with subprocess.Popen(command, stdout=subprocess.PIPE, text=True) as child:
+        for line in child.stdout:  # the run's report, streamed (its progress bar is stderr)
+            if line.startswith("[tabletop_vla]"):
+                print(line, end="", flush=True)
+            lines.append(line)
+    if child.returncode != 0:
+        raise RuntimeError(
+            f"training {spec.schedule} {list(spec.overrides)} failed (exit "
+            f"{child.returncode}); rerun to resume. Last output:\n{''.join(lines[-30:])}"
+        )
+    key = next(x.split()[2].rstrip(":") for x in lines if x.startswith("[tabletop_vla] run "))
+    return Path(spec.train_dir) / "runs" / key
+
+
+def train_all(cfg: DictConfig, specs: Sequence[PolicySpec]) -> list[Path]:
+    """Every spec's run folder, ``cfg.parallel_runs`` trainings at once (each a process)."""
+    with ThreadPoolExecutor(max_workers=int(cfg.parallel_runs)) as pool:
+        return list(pool.map(lambda s: train(cfg, s), specs))
+
+
+def load(cfg: DictConfig, spec: PolicySpec, run_dir: Path) -> FlowVLAPolicy:
+    """The run's EMA policy; a corrupt ``policy.pt`` is moved aside and recomputed (the
+    training resumes from its last checkpoint, or starts again)."""
+    try:
+        return load_policy(run_dir / "policy.pt", cfg.device)
+    except SchemaError as err:
+        aside = run_dir / "policy.pt.corrupt"
+        os.replace(run_dir / "policy.pt", aside)
+        print(f"[tabletop_studies] {err}; moved to {aside}, recomputing", flush=True)
+        return load_policy(train(cfg, spec) / "policy.pt", cfg.device)
+
+
+def cell_key(config: EvalConfig, label: dict) -> str:
+    blob = json.dumps({"eval": config.identity(), "label": label}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+
+def evaluate(
+    cfg: DictConfig, policy: FlowVLAPolicy, run_dir: Path, label: dict, **fields
+) -> list[dict]:
+    """One cached closed-loop cell: ``cfg.closed_loop`` with ``fields`` over it, rows
+    labelled with ``label`` (and the cell's ``r``, ``H``, ``fs``)."""
+    base = OmegaConf.to_container(cfg.closed_loop, resolve=True)
+    config = EvalConfig(**{**base, "fs": list(cfg.fs), **fields})
+    ev_dir = run_dir / "closed_loop" / cell_key(config, label)
+    print(f"[tabletop_studies] cell {label} -> {ev_dir}", flush=True)
+    return Evaluator(policy, config, ev_dir, label=label, threads=1).run()
+
+
+def check_eval(cfg: DictConfig, H: int, **fields) -> EvalConfig:
+    """The cell's EvalConfig, checked against a policy of horizon ``H`` (``r <= H``) before
+    any work."""
+    base = OmegaConf.to_container(cfg.closed_loop, resolve=True)
+    config = EvalConfig(**{**base, "fs": list(cfg.fs), **fields})
+    if config.replan > H:
+        raise ValueError(f"replan r={config.replan} exceeds the policy's horizon H={H}")
+    return config
+
+
+def suites_of(rows: Sequence[dict]) -> list[str]:
+    present = {r["suite"] for r in rows}
+    return [s for s in SUITES if s in present]
+
+
+def pct(stats: dict | None) -> str:
+    """``rate [low, high]`` in percent (Wilson 95%), or a dash."""
+    if not stats:
+        return "-"
+    return f"{100 * stats['rate']:.1f} [{100 * stats['low']:.0f}, {100 * stats['high']:.0f}]"
+
+
+def mean_over_suites(rows: Sequence[dict]) -> float | None:
+    """The mean of the suite rates (the paper's "mean over suites"), or None."""
+    rates = success_rates(rows, lambda r: r["suite"])
+    return sum(v["rate"] for v in rates.values()) / len(rates) if rates else None
+
+
+def paired_text(rows_a: Sequence[dict], rows_b: Sequence[dict]) -> tuple[dict, str]:
+    """b against a on their shared episodes (exact McNemar), and a one-line account."""
+    c = paired_comparison(rows_a, rows_b)
+    return c, (
+        f"{100 * c['rate_b']:.1f}% vs {100 * c['rate_a']:.1f}% (diff {100 * c['diff']:+.1f} "
+        f"[{100 * c['diff_low']:+.1f}, {100 * c['diff_high']:+.1f}], McNemar "
+        f"p={c['p_value']:.3g}, n={c['n']})"
+    )
+
+
+def paper_rows(header: Sequence[str], rows: Sequence[Sequence]) -> str:
+    """A markdown table of the paper's numbers."""
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for row in rows:
+        lines.append(
+            "| " + " | ".join(f"{v:.1f}" if isinstance(v, float) else str(v) for v in row) + " |"
+        )
+    return "\n".join(lines)
+
+
+def long_policy(cfg: DictConfig, schedule: str, H: int, *, padded: bool = False) -> PolicySpec:
+    """A long-suite policy (the horizon and padded studies): ``cfg.long``'s suite and tasks,
+    chunk length ``H``, loss on all padded dims when ``padded`` ("Full32")."""
+    overrides = [
+        f"data.suites=[{cfg.long.suite}]",
+        f"data.tasks={hydra_value(list(cfg.long.tasks))}",
+        *[str(o) for o in cfg.long.train_overrides],
+        f"policy.H={int(H)}",
+    ]
+    if padded:
+        overrides.append("policy.supervise_padded=true")
+    return PolicySpec(
+        make_time_sampler(schedule).spec,
+        str(cfg.long_train_dir),
+        tuple(overrides),
+        str(cfg.long.train_preset),
+    )
+
+
+def long_cell(cfg: DictConfig, H: int, **fields) -> dict:
+    """The long-suite cell fields: ``cfg.long``'s suite and tasks, ``r = H`` unless given."""
+    return {"suites": [cfg.long.suite], "tasks": list(cfg.long.tasks), "replan": H, **fields}
+
+
+def check_horizons(cfg: DictConfig, horizons: Sequence[int]) -> None:
+    """Refuses an ``H`` the dataset cannot supply (longer than the shortest demo of the
+    long suite's tasks), when the dataset is already there (else the training refuses it)."""
+    for H in horizons:
+        if isinstance(H, bool) or not isinstance(H, int) or H < 1:
+            raise ValueError(f"horizons must be integers >= 1, got H={H!r}")
+    manifest = Path(cfg.data_path) / "manifest.json"
+    if not manifest.exists():
+        return
+    episodes = json.loads(manifest.read_text()).get("episodes", [])
+    want = {(str(cfg.long.suite), int(t)) for t in cfg.long.tasks}
+    lengths = [e["length"] for e in episodes if (e["suite"], e["task"]) in want and "length" in e]
+    if lengths and max(horizons) > min(lengths):
+        raise ValueError(
+            f"H={max(horizons)} is longer than the shortest demo ({min(lengths)} steps) of "
+            f"{cfg.long.suite} tasks {list(cfg.long.tasks)} in {cfg.data_path}: the dataset "
+            "cannot supply it"
+        )
+
+
+def compute_seconds(run_dirs: Sequence[Path], rows: Sequence[dict], workers: int) -> float:
+    """The study's compute: every policy's training wall time (its results.json) plus the
+    episodes' wall time over the worker count."""
+    train_s = 0.0
+    for d in dict.fromkeys(run_dirs):
+        path = Path(d) / "results.json"
+        if path.exists():
+            train_s += float(json.loads(path.read_text()).get("wall_seconds") or 0.0)
+    return train_s + sum(float(r.get("wall_s", 0.0)) for r in rows) / max(1, workers)
+
+
+def plot_rate_lines(
+    rows: Sequence[dict], x_key: str, path: Path, *, xlabel: str, title: str, log_x: bool = False
+) -> Path:
+    """Success against ``x_key``, one line per (schedule, fs) (solid fs=1, dashed else),
+    Wilson 95% intervals."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from torchrl_flowvla.io import save_figure
+
+    cells = success_rates(rows, lambda r: (r["schedule"], r["fs"], r[x_key]))
+    fig, ax = plt.subplots(figsize=(5.5, 3.4))
+    for s, fs in dict.fromkeys((k[0], k[1]) for k in cells):
+        pts = sorted((x, c) for (ss, f, x), c in cells.items() if ss == s and f == fs)
+        ax.errorbar(
+            [x for x, _ in pts],
+            [100 * c["rate"] for _, c in pts],
+            yerr=[
+                [100 * (c["rate"] - c["low"]) for _, c in pts],
+                [100 * (c["high"] - c["rate"]) for _, c in pts],
+            ],
+            marker="o",
+            capsize=3,
+            ls="-" if fs == 1 else "--",
+            label=f"{s}, fs={fs}",
+        )
+    xs = sorted({r[x_key] for r in rows})
+    if log_x:
+        ax.set_xscale("log")
+    ax.set_xticks(xs)
+    ax.set_xticklabels([str(x) for x in xs])
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(-5, 105)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=6)
+    ax.set_title(title)
+    fig.tight_layout()
+    out = save_figure(fig, path, dpi=120)
+    plt.close(fig)
+    return out

@@ -1,0 +1,177 @@
+"""Condition ablations (the paper's condition-ablations table): the H10 shift(4) policy of
+the schedule study with the image, the prompt, the wrist camera or the state removed, one at
+a time, two ways: trained without it (``policy.drop=[c]``) and the full model with it masked
+out of attention at evaluation (``EvalConfig.mask=[c]``)."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+from omegaconf import DictConfig
+from tabletop_studies.common import (
+    PolicySpec,
+    check_eval,
+    evaluate,
+    load,
+    mean_over_suites,
+    paired_text,
+    paper_rows,
+    schedule_study_policy,
+    suites_of,
+    train_all,
+    trained_H,
+)
+
+from torchrl_flowvla.evaluation.tables import (
+    plot_suite_trends,
+    result_rows,
+    schedule_table,
+    success_rates,
+)
+from torchrl_flowvla.policies.config import COMPONENTS
+
+NAMES = {"image": "no image", "language": "no prompt", "wrist": "no wrist", "state": "no state"}
+WAYS = ("drop", "mask")
+# The paper's table (standard LIBERO, one-step H10 alpha=4 tiny policy), success %.
+PAPER = {
+    "full": (96.4, 99.6, 96.8, 85.2),
+    "no image": (62.8, 82.4, 53.4, 31.6),
+    "no prompt": (81.2, 96.8, 11.0, 56.6),
+    "no wrist": (68.4, 95.2, 78.8, 52.6),
+    "no state": (0.2, 0.0, 0.4, 0.0),
+}
+
+
+def validate(cfg: DictConfig) -> None:
+    c = cfg.conditions
+    bad = [x for x in c.components if x not in COMPONENTS]
+    if bad or not c.components:
+        raise ValueError(
+            f"conditions.components names unknown components {bad or '(none)'}; known: "
+            f"{list(COMPONENTS)}"
+        )
+    bad = [w for w in c.ways if w not in WAYS]
+    if bad or not c.ways:
+        raise ValueError(f"conditions.ways must be drawn from {list(WAYS)}, got {list(c.ways)}")
+    full = schedule_study_policy(cfg, c.schedule)
+    check_eval(cfg, trained_H(full), fs=list(c.fs), mask=list(c.components))
+
+
+def run(cfg: DictConfig, run) -> dict:
+    c = cfg.conditions
+    full = schedule_study_policy(cfg, c.schedule)
+    drops = {
+        comp: dataclasses.replace(
+            full,
+            train_dir=str(Path(cfg.out_dir) / "train"),
+            overrides=(*full.overrides, f"policy.drop=[{comp}]"),
+        )
+        for comp in c.components
+    }
+    specs: list[PolicySpec] = [full, *(drops.values() if "drop" in c.ways else [])]
+    run_dirs = dict(zip(specs, train_all(cfg, specs), strict=True))
+
+    fs = list(c.fs)
+    rows = []
+    full_policy = load(cfg, full, run_dirs[full])
+    rows += evaluate(cfg, full_policy, run_dirs[full], {"recipe": "full"}, fs=fs)
+    for comp in c.components:
+        if "mask" in c.ways:
+            label = {"recipe": f"{NAMES[comp]} (mask)"}
+            rows += evaluate(cfg, full_policy, run_dirs[full], label, fs=fs, mask=[comp])
+        if "drop" in c.ways:
+            spec = drops[comp]
+            label = {"recipe": f"{NAMES[comp]} (drop)"}
+            rows += evaluate(cfg, load(cfg, spec, run_dirs[spec]), run_dirs[spec], label, fs=fs)
+    for r in rows:
+        r["schedule"] = full.schedule
+
+    suites = suites_of(rows)
+    claims = check_claims(rows, suites, fs[0])
+    plot_suite_trends(
+        rows,
+        Path(cfg.out_dir) / "figure_conditions.png",
+        recipe_key="recipe",
+        title=f"condition ablations, {full.schedule} H{full_policy.config.H} ({run.preset})",
+    )
+    paper = [
+        (name, *(v[k] for k, s in enumerate(("spatial", "object", "goal", "long")) if s in suites))
+        for name, v in PAPER.items()
+    ]
+    summary = [
+        f"# tabletop_conditions: condition ablations, preset `{run.preset}`",
+        "",
+        f"The schedule study's {full.schedule} H{full_policy.config.H} policy (`{run_dirs[full].name}`), and one "
+        f"policy per dropped component trained with the same config plus `policy.drop`. "
+        f"fs={fs}, r={cfg.closed_loop.replan}; every row runs the same init states and noise.",
+        "",
+        "## Ours: success (%), Wilson 95% half-width",
+        "",
+        schedule_table(rows, recipe_key="recipe"),
+        "",
+        "## The paper (standard LIBERO, its condition-ablations table, fs=1)",
+        "",
+        paper_rows(["condition", *suites], paper),
+        "",
+        "## The paper's claims at this scale",
+        "",
+        *[f"- {line}" for line in claims],
+    ]
+    return {
+        "rows": result_rows(rows, experiment="tabletop_conditions", recipe_key="recipe"),
+        "claims": claims,
+        "summary": summary,
+    }
+
+
+def check_claims(rows: list[dict], suites: list[str], fs: int) -> list[str]:
+    """No-state near zero; no-image non-trivial; no-prompt hurts goal most (each way)."""
+    at = [r for r in rows if r["fs"] == fs]
+    by = {}
+    for r in at:
+        by.setdefault(r["recipe"], []).append(r)
+    out = []
+    full = by.get("full", [])
+    for way in WAYS:
+        state = by.get(f"no state ({way})")
+        if state:
+            s = success_rates(state, lambda r: "all")["all"]
+            verdict = "holds" if s["high"] <= 0.15 else "does not hold"
+            out.append(
+                f"no state is catastrophic (near zero; Wilson upper bound <= 15%), {way}: "
+                f"{verdict}: {100 * s['rate']:.1f}% [{100 * s['low']:.1f}, {100 * s['high']:.1f}]"
+            )
+        image = by.get(f"no image ({way})")
+        if image:
+            s = success_rates(image, lambda r: "all")["all"]
+            verdict = "holds" if s["low"] > 0.05 else "does not hold"
+            out.append(
+                f"no image keeps non-trivial success (Wilson lower bound > 5%), {way}: "
+                f"{verdict}: {100 * s['rate']:.1f}% [{100 * s['low']:.1f}, {100 * s['high']:.1f}]"
+            )
+        prompt = by.get(f"no prompt ({way})")
+        if prompt and full and len(suites) > 1:
+            drops = {}
+            for suite in suites:
+                a = [r for r in full if r["suite"] == suite]
+                b = [r for r in prompt if r["suite"] == suite]
+                if a and b:
+                    drops[suite] = paired_text(a, b)
+            worst = min(drops, key=lambda s: drops[s][0]["diff"])
+            verdict = "holds" if worst == "goal" else f"does not hold (worst: {worst})"
+            detail = "; ".join(f"{s}: {t}" for s, (_, t) in drops.items())
+            out.append(f"no prompt hurts the goal suite most, {way}: {verdict}. {detail}")
+    for way in WAYS:
+        names = [n for n in by if n.endswith(f"({way})")]
+        if names and full:
+            base = mean_over_suites(full)
+            worse = sum(mean_over_suites(by[n]) < base for n in names)
+            out.append(
+                f"removing any component degrades success, {way}: "
+                f"{'holds' if worse == len(names) else f'{worse} of {len(names)} degrade'} "
+                f"(full {100 * base:.1f}%: "
+                + ", ".join(f"{n} {100 * mean_over_suites(by[n]):.1f}%" for n in names)
+                + ")"
+            )
+    return out

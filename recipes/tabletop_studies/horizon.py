@@ -1,0 +1,143 @@
+"""Action horizon (the paper's horizon figure): long-suite policies at H in {10, 20, 30, 40}
+under uniform and shift(4), each at fs=1 and fs=10 with the whole chunk executed (r = H)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from omegaconf import DictConfig
+from tabletop_studies.common import (
+    check_eval,
+    check_horizons,
+    compute_seconds,
+    evaluate,
+    load,
+    long_cell,
+    long_policy,
+    paired_text,
+    plot_rate_lines,
+    train_all,
+)
+
+from torchrl_flowvla.components import make_time_sampler
+from torchrl_flowvla.evaluation.tables import (
+    paired_table,
+    result_rows,
+    schedule_table,
+)
+
+# The paper's horizon trend is a figure without numbers; its text: "As the horizon grows ...
+# the one-step advantage shrinks. Under uniform ... multi-step decoding gradually
+# outperforms one-step. High-noise schedules still improve one-step relative to uniform at
+# the same horizon."
+
+
+def validate(cfg: DictConfig) -> None:
+    h = cfg.horizon
+    Hs = [int(x) for x in h.H]
+    if not Hs or len(set(Hs)) != len(Hs):
+        raise ValueError(f"horizon.H must list distinct horizons, got {list(h.H)}")
+    check_horizons(cfg, Hs)
+    for s in h.schedules:
+        make_time_sampler(s)
+    for H in Hs:
+        check_eval(cfg, H, **long_cell(cfg, H))
+
+
+def cells(cfg: DictConfig) -> list[tuple[int, str]]:
+    return [
+        (int(H), make_time_sampler(s).spec) for H in cfg.horizon.H for s in cfg.horizon.schedules
+    ]
+
+
+def run(cfg: DictConfig, run) -> dict:
+    grid = cells(cfg)
+    specs = [long_policy(cfg, s, H) for H, s in grid]
+    run_dirs = train_all(cfg, specs)
+    rows = []
+    for (H, s), spec, d in zip(grid, specs, run_dirs, strict=True):
+        label = {"recipe": f"H{H} {s}", "schedule": s}
+        rows += evaluate(cfg, load(cfg, spec, d), d, label, **long_cell(cfg, H))
+    claims = check_claims(rows, cfg)
+    plot_rate_lines(
+        rows,
+        "H",
+        Path(cfg.out_dir) / "figure_horizon.png",
+        xlabel="action horizon H (r = H)",
+        title=f"action horizon on {cfg.long.suite}",
+    )
+    fss = sorted({r["fs"] for r in rows})
+    summary = [
+        f"# tabletop_horizon: action horizon on the {cfg.long.suite} suite, preset `{run.preset}`",
+        "",
+        f"One policy per (H, schedule), trained on {cfg.long.suite} tasks "
+        f"{list(cfg.long.tasks)}; r = H (the whole chunk executed); every cell runs the same "
+        f"init states and noise seeds. Compute: {compute_seconds(run_dirs, rows, int(cfg.closed_loop.workers)):.0f} s "
+        "(training plus episodes).",
+        "",
+        "## Ours: success (%), Wilson 95% half-width",
+        "",
+        schedule_table(rows, recipe_key="recipe"),
+        "",
+        f"## Paired fs={fss[0]} against fs={fss[-1]}",
+        "",
+        paired_table(rows, fss[0], fss[-1], recipe_key="recipe"),
+        "",
+        "## The paper",
+        "",
+        "A figure without numbers (one-step success on LIBERO-Long against H10-H40): the "
+        "one-step advantage shrinks as H grows; under uniform, multi-step gradually "
+        "outperforms one-step; high noise still improves one-step over uniform at each H.",
+        "",
+        "## The paper's claims at this scale",
+        "",
+        *[f"- {c}" for c in claims],
+    ]
+    return {
+        "rows": result_rows(rows, experiment="tabletop_horizon", recipe_key="recipe"),
+        "claims": claims,
+        "summary": summary,
+    }
+
+
+def _pick(rows, H, schedule, fs):
+    return [r for r in rows if r["H"] == H and r["schedule"] == schedule and r["fs"] == fs]
+
+
+def check_claims(rows: list[dict], cfg: DictConfig) -> list[str]:
+    Hs = sorted({r["H"] for r in rows})
+    schedules = list(dict.fromkeys(r["schedule"] for r in rows))
+    fss = sorted({r["fs"] for r in rows})
+    out = []
+    if len(fss) < 2 or len(Hs) < 2:
+        return ["not testable: needs two fs and two horizons"]
+    lo, hi = fss[0], fss[-1]
+    for s in schedules:
+        adv = {H: paired_text(_pick(rows, H, s, hi), _pick(rows, H, s, lo)) for H in Hs}
+        first, last = adv[Hs[0]][0]["diff"], adv[Hs[-1]][0]["diff"]
+        out.append(
+            f"{s}: the one-step advantage (fs={lo} - fs={hi}) shrinks from H{Hs[0]} to "
+            f"H{Hs[-1]}: {'holds' if last < first else 'does not hold'} ("
+            + "; ".join(f"H{H}: {t}" for H, (_, t) in adv.items())
+            + ")"
+        )
+    uniform = make_time_sampler("uniform").spec
+    if uniform in schedules:
+        c, text = paired_text(_pick(rows, Hs[-1], uniform, hi), _pick(rows, Hs[-1], uniform, lo))
+        out.append(
+            f"under uniform, fs={hi} outperforms fs={lo} at H{Hs[-1]}: "
+            f"{'holds' if c['diff'] < 0 else 'does not hold'}: fs={lo} {text}"
+        )
+    for s in [x for x in schedules if x != uniform and uniform in schedules]:
+        wins, parts = 0, []
+        for H in Hs:
+            c, text = paired_text(_pick(rows, H, uniform, lo), _pick(rows, H, s, lo))
+            wins += c["diff"] >= 0
+            parts.append(f"H{H}: {text}")
+        out.append(
+            f"{s} beats uniform at fs={lo} at each H: "
+            f"{'holds' if wins == len(Hs) else f'holds at {wins} of {len(Hs)}'} ("
+            + "; ".join(parts)
+            + ")"
+        )
+    return out

@@ -1,0 +1,127 @@
+"""Padded-action supervision (the paper's padded-action control): long-suite policies under
+uniform and shift(3), the loss on the 4 physical action dims ("Mask4", the paper's Mask7)
+against all 32 padded dims ("Full32"), at fs=1 and fs=10."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from omegaconf import DictConfig
+from tabletop_studies.common import (
+    check_eval,
+    check_horizons,
+    compute_seconds,
+    evaluate,
+    load,
+    long_cell,
+    long_policy,
+    paired_text,
+    paper_rows,
+    train_all,
+)
+
+from torchrl_flowvla.components import make_time_sampler
+from torchrl_flowvla.evaluation.tables import (
+    plot_suite_trends,
+    rate_cell,
+    result_rows,
+    success_rates,
+)
+
+# The paper's table (LIBERO-Long, success %): recipe -> fs=1 Mask7, Full32, fs=10 Mask7, Full32.
+PAPER = {
+    "uniform": (70.2, 59.8, 80.8, 70.0),
+    "shift(3.0, uniform)": (78.0, 58.8, 52.4, 55.8),
+}
+SUPERVISION = {False: "Mask4", True: "Full32"}
+
+
+def validate(cfg: DictConfig) -> None:
+    H = int(cfg.padded.H)
+    check_horizons(cfg, [H])
+    for s in cfg.padded.schedules:
+        make_time_sampler(s)
+    check_eval(cfg, H, **long_cell(cfg, H))
+
+
+def run(cfg: DictConfig, run) -> dict:
+    H = int(cfg.padded.H)
+    grid = [(make_time_sampler(s).spec, p) for s in cfg.padded.schedules for p in (False, True)]
+    specs = [long_policy(cfg, s, H, padded=p) for s, p in grid]
+    run_dirs = train_all(cfg, specs)
+    rows = []
+    for (s, p), spec, d in zip(grid, specs, run_dirs, strict=True):
+        label = {"schedule": s, "supervision": SUPERVISION[p], "recipe": f"{s} {SUPERVISION[p]}"}
+        rows += evaluate(cfg, load(cfg, spec, d), d, label, **long_cell(cfg, H))
+    fss = sorted({r["fs"] for r in rows})
+    cells = success_rates(rows, lambda r: (r["schedule"], r["fs"], r["supervision"]))
+    head = [f"fs={fs} {sup}" for fs in fss for sup in SUPERVISION.values()]
+    lines = ["| schedule | " + " | ".join(head) + " |", "|---|" + "---|" * len(head)]
+    for s in dict.fromkeys(r["schedule"] for r in rows):
+        lines.append(
+            f"| {s} | "
+            + " | ".join(
+                rate_cell(cells.get((s, fs, sup))) for fs in fss for sup in SUPERVISION.values()
+            )
+            + " |"
+        )
+    claims = check_claims(rows)
+    plot_suite_trends(
+        rows,
+        Path(cfg.out_dir) / "figure_padded.png",
+        recipe_key="recipe",
+        title=f"padded-action supervision, H{H} on {cfg.long.suite}",
+    )
+    summary = [
+        f"# tabletop_padded: padded-action supervision on the {cfg.long.suite} suite, preset `{run.preset}`",
+        "",
+        f"Policies trained on {cfg.long.suite} tasks {list(cfg.long.tasks)} at H{H}; Mask4 = the "
+        "loss on the 4 physical dims (`policy.supervise_padded=false`), Full32 = on all 32 "
+        f"(`true`). r = H; the same init states and noise in every cell. Compute: "
+        f"{compute_seconds(run_dirs, rows, int(cfg.closed_loop.workers)):.0f} s.",
+        "",
+        "## Ours: success (%), Wilson 95% half-width",
+        "",
+        *lines,
+        "",
+        "## The paper (LIBERO-Long, its padded-action control; Mask7 there)",
+        "",
+        paper_rows(
+            ["schedule", "fs=1 Mask7", "fs=1 Full32", "fs=10 Mask7", "fs=10 Full32"],
+            [(s, *v) for s, v in PAPER.items()],
+        ),
+        "",
+        "## The paper's claims at this scale",
+        "",
+        *[f"- {c}" for c in claims],
+    ]
+    return {
+        "rows": result_rows(rows, experiment="tabletop_padded", recipe_key="recipe"),
+        "claims": claims,
+        "summary": summary,
+    }
+
+
+def check_claims(rows: list[dict]) -> list[str]:
+    """The paper: Mask beats Full32 at fs=1 for both recipes (its reason to mask)."""
+    out = []
+    for s in dict.fromkeys(r["schedule"] for r in rows):
+        for fs in sorted({r["fs"] for r in rows}):
+            mask = [
+                r
+                for r in rows
+                if r["schedule"] == s and r["fs"] == fs and r["supervision"] == "Mask4"
+            ]
+            full = [
+                r
+                for r in rows
+                if r["schedule"] == s and r["fs"] == fs and r["supervision"] == "Full32"
+            ]
+            if mask and full:
+                c, text = paired_text(full, mask)
+                verdict = "holds" if c["diff"] > 0 else "does not hold"
+                claim = (
+                    "(the paper's finding)" if fs == 1 else "(the paper: uniform yes, shift(3) no)"
+                )
+                out.append(f"{s}, fs={fs}: Mask4 beats Full32 {claim}: {verdict}: Mask4 {text}")
+    return out

@@ -1,0 +1,148 @@
+"""Replanning (the paper's H10 replanning table): the schedule study's five policies on the
+long suite, executing r in {1, 2, 5, 10} actions of each chunk before the next query, at
+fs=1 and fs=10. No retraining: the policies are the schedule study's (cache hits)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from omegaconf import DictConfig
+from tabletop_studies.common import (
+    check_eval,
+    compute_seconds,
+    evaluate,
+    load,
+    long_cell,
+    paired_text,
+    paper_rows,
+    plot_rate_lines,
+    schedule_study_policy,
+    train_all,
+    trained_H,
+)
+
+from torchrl_flowvla.components import make_time_sampler
+from torchrl_flowvla.evaluation.tables import rate_cell, result_rows, success_rates
+
+PAPER_R = (1, 2, 5, 10)
+# The paper's H10 replanning table (LIBERO-Long, success %): (recipe, fs) -> r=1, 2, 5, 10.
+PAPER = {
+    ("uniform", 1): (32.0, 38.4, 72.8, 70.2),
+    ("uniform", 10): (55.0, 58.0, 80.2, 80.8),
+    ("shift(3.0, uniform)", 1): (24.0, 33.2, 79.2, 78.0),
+    ("shift(3.0, uniform)", 10): (15.6, 25.4, 52.4, 52.4),
+    ("shift(4.0, uniform)", 1): (33.0, 45.0, 86.2, 85.2),
+    ("shift(4.0, uniform)", 10): (18.0, 29.0, 66.8, 63.4),
+    ("shift(8.0, uniform)", 1): (29.4, 39.8, 81.4, 78.0),
+    ("shift(8.0, uniform)", 10): (3.4, 7.0, 22.6, 22.6),
+    ("pure_noise", 1): (23.2, 33.2, 73.6, 72.8),
+}
+
+
+def _rs(cfg) -> list[int]:
+    rs = list(cfg.replan.r)
+    for r in rs:
+        if isinstance(r, bool) or not isinstance(r, int) or r < 1:
+            raise ValueError(f"replan.r must list integers >= 1, got {r!r}")
+    if not rs or len(set(rs)) != len(rs):
+        raise ValueError(f"replan.r must list distinct values, got {rs}")
+    return rs
+
+
+def _fs(cfg, spec: str) -> list[int]:
+    one = {make_time_sampler(s).spec for s in cfg.replan.one_step_only}
+    return [1] if spec in one else list(cfg.fs)
+
+
+def validate(cfg: DictConfig) -> None:
+    for s in cfg.replan.schedules:
+        spec = schedule_study_policy(cfg, s)
+        H = trained_H(spec)
+        for r in _rs(cfg):
+            if r > H:
+                raise ValueError(
+                    f"replan.r={r} exceeds the horizon H={H} of the {spec.schedule} policy"
+                )
+            check_eval(cfg, H, **long_cell(cfg, H, replan=r, fs=_fs(cfg, spec.schedule)))
+
+
+def run(cfg: DictConfig, run) -> dict:
+    specs = [schedule_study_policy(cfg, s) for s in cfg.replan.schedules]
+    run_dirs = train_all(cfg, specs)
+    rows = []
+    for spec, d in zip(specs, run_dirs, strict=True):
+        policy = load(cfg, spec, d)
+        H = policy.config.H
+        for r in _rs(cfg):
+            label = {"schedule": spec.schedule}
+            rows += evaluate(
+                cfg, policy, d, label, **long_cell(cfg, H, replan=r, fs=_fs(cfg, spec.schedule))
+            )
+    rs = _rs(cfg)
+    claims = check_claims(rows, rs)
+    plot_rate_lines(
+        rows,
+        "r",
+        Path(cfg.out_dir) / "figure_replan.png",
+        log_x=True,
+        xlabel="replan steps r (actions executed per query)",
+        title=f"replanning on {cfg.long.suite}",
+    )
+    cells = success_rates(rows, lambda r: (r["schedule"], r["fs"], r["r"]))
+    lines = [
+        "| schedule | fs | " + " | ".join(f"r={r}" for r in rs) + " |",
+        "|---|---|" + "---|" * len(rs),
+    ]
+    for s in dict.fromkeys(r["schedule"] for r in rows):
+        for fs in sorted({r["fs"] for r in rows if r["schedule"] == s}):
+            lines.append(
+                f"| {s} | {fs} | " + " | ".join(rate_cell(cells.get((s, fs, r))) for r in rs) + " |"
+            )
+    summary = [
+        f"# tabletop_replan: H10 replanning on the {cfg.long.suite} suite, preset `{run.preset}`",
+        "",
+        f"The schedule study's policies (no retraining) on {cfg.long.suite} tasks "
+        f"{list(cfg.long.tasks)}, {cfg.closed_loop.init_states} init states each; every cell "
+        "runs the same init states and noise seeds. Compute: "
+        f"{compute_seconds([], rows, int(cfg.closed_loop.workers)):.0f} s of episodes.",
+        "",
+        "## Ours: success (%), Wilson 95% half-width",
+        "",
+        *lines,
+        "",
+        "## The paper (LIBERO-Long, its H10 replanning table)",
+        "",
+        paper_rows(
+            ["schedule", "fs", *(f"r={r}" for r in PAPER_R)],
+            [(s, fs, *v) for (s, fs), v in PAPER.items()],
+        ),
+        "",
+        "## The paper's claims at this scale",
+        "",
+        *[f"- {c}" for c in claims],
+    ]
+    out_rows = []
+    for r in rs:
+        out_rows += result_rows([x for x in rows if x["r"] == r], experiment="tabletop_replan")
+    return {"rows": out_rows, "claims": claims, "summary": summary}
+
+
+def check_claims(rows: list[dict], rs: list[int]) -> list[str]:
+    """An unfavorable interval (r=1) looks substantially worse than r=H, paired."""
+    lo, hi = min(rs), max(rs)
+    if lo == hi:
+        return ["not testable: needs two replanning intervals"]
+    worse, parts, n = 0, [], 0
+    for s in dict.fromkeys(r["schedule"] for r in rows):
+        for fs in sorted({r["fs"] for r in rows if r["schedule"] == s}):
+            a = [r for r in rows if r["schedule"] == s and r["fs"] == fs and r["r"] == hi]
+            b = [r for r in rows if r["schedule"] == s and r["fs"] == fs and r["r"] == lo]
+            if a and b:
+                c, text = paired_text(a, b)
+                n += 1
+                worse += c["diff"] < 0
+                parts.append(f"{s} fs={fs}: r={lo} {text}")
+    return [
+        f"a checkpoint looks worse under r={lo} than under r={hi} (the paper: every recipe): "
+        f"{'holds' if worse == n else f'holds for {worse} of {n}'} (" + "; ".join(parts) + ")"
+    ]

@@ -1,0 +1,192 @@
+"""Robustness probes (the paper's LIBERO-Pro analog): the schedule study's shift(4) policy on
+each perturbation probe of ``envs/perturbations.py``, fs=1 against fs=10, per suite. A probe
+that cannot apply to a suite (``object_colour``, ``swap_positions`` on spatial's identical
+blocks) is reported "n/a" there; one that applies to none of the suites is refused."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from omegaconf import DictConfig
+from tabletop_studies.common import (
+    check_eval,
+    evaluate,
+    load,
+    paired_text,
+    schedule_study_policy,
+    train_all,
+    trained_H,
+)
+
+from torchrl_flowvla.envs import PERTURBATIONS, get_task
+from torchrl_flowvla.envs.perturbations import check_perturbation
+from torchrl_flowvla.evaluation.tables import result_rows, success_rates
+from torchrl_flowvla.io import save_figure
+
+# The paper's LIBERO-Pro cells (full-encoder policy, one-step success %): base suite ->
+# swap, object, language, task; and its summary numbers.
+PAPER = {
+    "spatial": (7.0, 95.2, 63.8, 51.4),
+    "object": (0.0, 89.4, 98.2, 9.4),
+    "goal": (3.4, 69.6, 76.8, 4.0),
+    "long": (0.0, 47.6, 91.6, 0.0),
+}
+PAPER_SUMMARY = (
+    "one-step 44.2% against ten-step 43.5% over all cells; 15 of 16 cells within 5 points"
+)
+
+
+def applicable(cfg: DictConfig, probe: str) -> list[str]:
+    """The configured suites on whose every task ``probe`` applies."""
+    tasks = cfg.closed_loop.tasks
+    out = []
+    for suite in cfg.closed_loop.suites:
+        try:
+            for t in tasks if tasks is not None else range(10):
+                check_perturbation(get_task(suite, int(t)), probe)
+        except ValueError:
+            continue
+        out.append(suite)
+    return out
+
+
+def validate(cfg: DictConfig) -> None:
+    probes = list(cfg.robustness.probes)
+    bad = [p for p in probes if p not in PERTURBATIONS]
+    if bad or not probes:
+        raise ValueError(
+            f"robustness.probes names unknown probes {bad or '(none)'}; known: {list(PERTURBATIONS)}"
+        )
+    H = trained_H(schedule_study_policy(cfg, cfg.robustness.schedule))
+    for p in probes:
+        suites = applicable(cfg, p)
+        if not suites:
+            raise ValueError(
+                f"probe {p!r} cannot apply to any of the suites {list(cfg.closed_loop.suites)} "
+                "(its target and obj1 are identical there)"
+            )
+        check_eval(cfg, H, suites=suites, perturbation=p)
+
+
+def run(cfg: DictConfig, run) -> dict:
+    spec = schedule_study_policy(cfg, cfg.robustness.schedule)
+    (run_dir,) = train_all(cfg, [spec])
+    policy = load(cfg, spec, run_dir)
+    rows = []
+    for p in cfg.robustness.probes:
+        rows += evaluate(
+            cfg,
+            policy,
+            run_dir,
+            {"schedule": spec.schedule, "probe": p},
+            suites=applicable(cfg, p),
+            perturbation=p,
+        )
+    claims, table = check_claims(rows, list(cfg.closed_loop.suites))
+    plot(rows, list(cfg.closed_loop.suites), Path(cfg.out_dir) / "figure_robustness.png")
+    summary = [
+        f"# tabletop_robustness: perturbation probes, preset `{run.preset}`",
+        "",
+        f"The schedule study's {spec.schedule} H{policy.config.H} policy (`{run_dir.name}`), no retraining; "
+        f"{cfg.closed_loop.init_states} init states per task, tasks {list(cfg.closed_loop.tasks)}; "
+        "fs=1 and fs=10 on the same init states and noise (paired).",
+        "",
+        *table,
+        "",
+        "## The paper (LIBERO-Pro, full-encoder policy, one-step success %)",
+        "",
+        "| base suite | swap | object | language | task |",
+        "|---|---|---|---|---|",
+        *[f"| {s} | " + " | ".join(f"{v:.1f}" for v in vals) + " |" for s, vals in PAPER.items()],
+        "",
+        f"Its summary: {PAPER_SUMMARY}. Our nearest probes: swap_positions (swap), "
+        "object_colour (object), paraphrase (language), changed_task (task).",
+        "",
+        "## The paper's claims at this scale",
+        "",
+        *[f"- {c}" for c in claims],
+    ]
+    return {
+        "rows": result_rows(rows, experiment="tabletop_robustness", recipe_key="probe"),
+        "claims": claims,
+        "summary": summary,
+    }
+
+
+def check_claims(rows: list[dict], suites: list[str]) -> tuple[list[str], list[str]]:
+    fss = sorted({r["fs"] for r in rows})
+    lo, hi = fss[0], fss[-1]
+    probes = list(dict.fromkeys(r["probe"] for r in rows))
+    rates = success_rates(rows, lambda r: (r["probe"], r["fs"], r["suite"]))
+    head = "| probe | " + " | ".join(suites) + " |"
+    sep = "|---|" + "---|" * len(suites)
+    one = [f"## fs={lo} success (%), Wilson 95% interval", "", head, sep]
+    diff = [f"## fs={lo} - fs={hi} (points), paired, exact McNemar p", "", head, sep]
+    within, n, rows_lo, rows_hi = 0, 0, [], []
+    for p in probes:
+        cells_one, cells_diff = [], []
+        for s in suites:
+            a = [r for r in rows if r["probe"] == p and r["suite"] == s and r["fs"] == hi]
+            b = [r for r in rows if r["probe"] == p and r["suite"] == s and r["fs"] == lo]
+            if not a or not b:
+                cells_one.append("n/a")
+                cells_diff.append("n/a")
+                continue
+            c = rates[(p, lo, s)]
+            cells_one.append(f"{100 * c['rate']:.0f} [{100 * c['low']:.0f}, {100 * c['high']:.0f}]")
+            cmp, _ = paired_text(a, b)
+            cells_diff.append(f"{100 * cmp['diff']:+.0f} (p={cmp['p_value']:.2g})")
+            n += 1
+            within += abs(cmp["diff"]) <= 0.05 + 1e-9
+            rows_lo += b
+            rows_hi += a
+        one.append(f"| {p} | " + " | ".join(cells_one) + " |")
+        diff.append(f"| {p} | " + " | ".join(cells_diff) + " |")
+    claims = []
+    if n:
+        c, text = paired_text(rows_hi, rows_lo)
+        claims.append(
+            f"one-step is not more brittle (the paper: 15 of 16 cells within 5 points): {within} "
+            f"of {n} cells within 5 points; over all cells fs={lo} {text}: "
+            f"{'holds' if c['diff'] >= 0 or c['p_value'] >= 0.05 else 'does not hold'} "
+            "(not significantly below)"
+        )
+    return claims, [*one, "", *diff]
+
+
+def plot(rows: list[dict], suites: list[str], path: Path) -> Path:
+    """Heatmaps: fs=1 success per (probe, suite), and fs=1 - fs=10."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fss = sorted({r["fs"] for r in rows})
+    probes = list(dict.fromkeys(r["probe"] for r in rows))
+    rates = success_rates(rows, lambda r: (r["probe"], r["fs"], r["suite"]))
+    one = np.full((len(probes), len(suites)), np.nan)
+    gap = np.full_like(one, np.nan)
+    for i, p in enumerate(probes):
+        for j, s in enumerate(suites):
+            if (p, fss[0], s) in rates and (p, fss[-1], s) in rates:
+                one[i, j] = 100 * rates[(p, fss[0], s)]["rate"]
+                gap[i, j] = one[i, j] - 100 * rates[(p, fss[-1], s)]["rate"]
+    fig, axes = plt.subplots(1, 2, figsize=(9, 0.45 * len(probes) + 1.6))
+    for ax, data, title, cmap, lim in (
+        (axes[0], one, f"fs={fss[0]} success (%)", "viridis", (0, 100)),
+        (axes[1], gap, f"fs={fss[0]} - fs={fss[-1]} (points)", "coolwarm", (-30, 30)),
+    ):
+        im = ax.imshow(data, cmap=cmap, vmin=lim[0], vmax=lim[1], aspect="auto")
+        for (i, j), v in np.ndenumerate(data):
+            ax.text(
+                j, i, "n/a" if np.isnan(v) else f"{v:.0f}", ha="center", va="center", fontsize=7
+            )
+        ax.set_xticks(range(len(suites)), suites)
+        ax.set_yticks(range(len(probes)), probes, fontsize=7)
+        ax.set_title(title, fontsize=9)
+        fig.colorbar(im, ax=ax, fraction=0.05)
+    fig.tight_layout()
+    out = save_figure(fig, path, dpi=120)
+    plt.close(fig)
+    return out

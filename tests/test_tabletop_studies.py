@@ -1,0 +1,205 @@
+"""The paper's remaining studies and the one-command reproduction, at the ci preset: every
+recipe runs in order, each study writes its table, figure and claims, PAPER.md covers every
+table and figure of the paper; bad input is refused before any work, and a corrupt cached
+cell or policy is refused and recomputed."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from recipe_utils import ROOT, recipe_config
+
+from torchrl_flowvla.envs import get_task
+from torchrl_flowvla.envs.perturbations import make_varied_variant, varied_factors
+from torchrl_flowvla.evaluation.closed_loop import EvalConfig
+from torchrl_flowvla.paper_report import SECTIONS
+from torchrl_flowvla.reproduce import STEPS, STUDIES
+
+STUDY = ROOT / "recipes" / "tabletop_studies" / "run.py"
+FIGURES = {
+    "conditions": "figure_conditions.png",
+    "horizon": "figure_horizon.png",
+    "replan": "figure_replan.png",
+    "padded": "figure_padded.png",
+    "robustness": "figure_robustness.png",
+    "shift_sweep": "figure_shift_sweep.png",
+    "profiles": "figure_profiles.png",
+}
+
+
+def run_study(study: str, root: Path) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, str(STUDY), f"study={study}", "preset=ci", f"root={root}"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+
+
+def study_module():
+    sys.path.insert(0, str(ROOT / "recipes"))
+    import tabletop_studies.run as run
+
+    return run
+
+
+@pytest.fixture(scope="module")
+def paper(tmp_path_factory):
+    root = tmp_path_factory.mktemp("paper")
+    done = subprocess.run(
+        [sys.executable, "-m", "torchrl_flowvla.reproduce", "preset=ci", f"root={root}"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=1200,
+    )
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    return root
+
+
+def test_reproduce_runs_every_recipe_in_order_and_writes_paper_md(paper):
+    record = json.loads((paper / "reproduce_ci.json").read_text())
+    assert list(record) == list(STEPS) and all(r["exit"] == 0 for r in record.values())
+    text = (paper / "PAPER.md").read_text()
+    for title, step, _ in SECTIONS:
+        assert f"## {title}" in text
+        if step is not None:
+            assert f"({step}/ci/summary.md)" in text
+    assert text.count("not testable here") >= 2  # the full encoder and the real robot
+    claims = [line for line in text.splitlines() if line.startswith("- ")]
+    assert claims and all("not testable" in c for c in claims)  # ci never claims a result
+
+
+def test_each_study_writes_results_summary_figure_and_claims(paper):
+    for study in STUDIES:
+        folder = paper / f"tabletop_{study}" / "ci"
+        results = json.loads((folder / "results.json").read_text())
+        assert results["experiment"] == f"tabletop_{study}" and results["rows"]
+        assert results["claims"], study
+        assert (folder / FIGURES[study]).stat().st_size > 0
+        summary = (folder / "summary.md").read_text()
+        assert "claims at this scale" in summary
+    rows = json.loads((paper / "tabletop_replan/ci/results.json").read_text())["rows"]
+    assert {r["r"] for r in rows} == {1, 4} and {r["fs"] for r in rows} == {1, 10}
+    conditions = (paper / "tabletop_conditions/ci/summary.md").read_text()
+    assert "no state (mask)" in conditions and "no state (drop)" in conditions
+    assert "| no state | 0.4 |" in conditions  # the paper's goal column beside ours
+    horizon = json.loads((paper / "tabletop_horizon/ci/results.json").read_text())["rows"]
+    assert {r["H"] for r in horizon} == {2, 4} and all(r["r"] == r["H"] for r in horizon)
+
+
+def test_a_corrupt_cached_cell_is_refused_and_recomputed(paper):
+    cells = sorted(paper.glob("tabletop_schedules/ci/train/runs/*/closed_loop/*/eval_config.json"))
+    robust = [c.parent for c in cells if '"perturbation": "lighting"' in c.read_text()]
+    assert len(robust) == 1
+    cell = robust[0]
+    before = (cell / "episodes.jsonl").read_text()
+    lines = before.splitlines()
+    lines[0] = '{"suite": "goal", "task": "six", "success": 3}'  # parses, but is no episode
+    (cell / "episodes.jsonl").write_text("\n".join(lines[:-1]) + "\n" + lines[-1][:10])
+    done = run_study("robustness", paper)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "corrupt episode rows refused" in done.stderr
+    after = sorted(
+        json.loads(x)["init_index"] for x in (cell / "episodes.jsonl").read_text().splitlines()
+    )
+    assert after == sorted(json.loads(x)["init_index"] for x in before.splitlines())
+    rerun = {
+        (
+            json.loads(x)["fs"],
+            json.loads(x)["init_index"],
+            json.loads(x)["task"],
+            json.loads(x)["success"],
+        )
+        for x in (cell / "episodes.jsonl").read_text().splitlines()
+    }
+    assert rerun == {
+        (
+            json.loads(x)["fs"],
+            json.loads(x)["init_index"],
+            json.loads(x)["task"],
+            json.loads(x)["success"],
+        )
+        for x in before.splitlines()
+    }  # recomputed, same numbers
+
+    (cell / "eval_config.json").write_text("{not json")
+    done = run_study("robustness", paper)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "eval_config.json is corrupt; refused" in done.stderr
+    assert list(cell.glob("corrupt-*/eval_config.json"))
+    assert json.loads((cell / "eval_config.json").read_text())["perturbation"] == "lighting"
+
+
+def test_a_corrupt_cached_policy_is_refused_and_recomputed(paper):
+    (policy,) = paper.glob("tabletop_conditions/ci/train/runs/*/policy.pt")
+    policy.write_bytes(b"not a checkpoint")
+    done = run_study("conditions", paper)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "cached policy refused" in done.stdout
+    assert policy.stat().st_size > 1000 and (policy.parent / "policy.pt.corrupt").exists()
+
+
+# -- bad input, refused before any work ----------------------------------------------------------
+def validate(*overrides, data_path=None):
+    cfg = recipe_config("tabletop_studies", *overrides)
+    cfg.root, cfg.preset_name = "/tmp/unused", "ci"
+    if data_path is not None:
+        cfg.data_path = str(data_path)
+    study_module().validate(cfg)
+
+
+def test_unknown_study_and_unknown_drop_component_are_refused():
+    with pytest.raises(ValueError, match="unknown study 'nope'"):
+        validate("study=nope")
+    with pytest.raises(ValueError, match=r"unknown components \['eyes'\]"):
+        validate("study=conditions", "conditions.components=[eyes]")
+
+
+def test_an_H_the_dataset_cannot_supply_is_refused(tmp_path):
+    episodes = [{"suite": "goal", "task": t, "length": 33} for t in (6, 8)]
+    (tmp_path / "manifest.json").write_text(json.dumps({"episodes": episodes}))
+    with pytest.raises(ValueError, match="H=40 is longer than the shortest demo"):
+        validate("study=horizon", "horizon.H=[4,40]", data_path=tmp_path)
+
+
+def test_r_above_H_is_refused():
+    with pytest.raises(ValueError, match="replan.r=8 exceeds the horizon H=4"):
+        validate("study=replan", "replan.r=[1,8]")
+
+
+def test_a_probe_that_cannot_apply_is_refused():
+    with pytest.raises(ValueError, match="cannot apply to any of the suites"):
+        validate(
+            "study=robustness",
+            "robustness.probes=[swap_positions]",
+            "closed_loop.suites=[spatial]",
+            "closed_loop.tasks=[0]",
+        )
+    with pytest.raises(ValueError, match="not defined for spatial/0"):
+        EvalConfig(suites=["spatial"], tasks=[0], perturbation="swap_positions")
+    with pytest.raises(ValueError, match="unknown perturbation 'fog'"):
+        EvalConfig(suites=["goal"], tasks=[6], perturbation="fog")
+    with pytest.raises(ValueError, match="mask must list distinct components"):
+        EvalConfig(suites=["goal"], tasks=[6], mask=["eyes"])
+
+
+def test_older_cells_keep_their_keys():
+    identity = EvalConfig(suites=["goal"], tasks=[6]).identity()
+    assert "perturbation" not in identity and "mask" not in identity
+    assert EvalConfig(suites=["goal"], tasks=[6], mask=["state"]).identity()["mask"] == ["state"]
+
+
+def test_the_varied_set_is_seeded_fixed_and_mild():
+    spec = get_task("goal", 6)
+    draws = [varied_factors(spec, i) for i in range(20)]
+    assert draws == [varied_factors(spec, i) for i in range(20)]  # fixed
+    assert all(d and all(0.3 <= a <= 0.7 for a in d.values()) for d in draws)
+    assert len({tuple(sorted(d)) for d in draws}) > 3  # combinations vary across episodes
+    k = next(i for i, d in enumerate(draws) if "distractor" in d)
+    assert len(make_varied_variant(spec, k).spec.objects) == len(spec.objects) + 1
