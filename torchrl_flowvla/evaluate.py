@@ -13,7 +13,9 @@ unless ``overwrite=true``.
 weights), so success can be read against training steps.
 
 Options (``key=value``): checkpoint (required), suites, tasks, init_states, init_indices,
-fs, replan, seed, workers, videos, max_steps, out_dir, overwrite, schedule (a label for the
+fs, replan, seed, workers, videos, max_steps, perturbation (a probe of
+``torchrl_flowvla.envs.PERTURBATIONS``, or ``varied``: the distribution-shift set), mask
+(condition components masked at every query, e.g. ``mask=[state]``), out_dir, overwrite, schedule (a label for the
 tables; read from the run's results.json beside the checkpoint when absent), device,
 threads (torch threads of this process; 1 by default during the episodes), backend
 (auto | collector | batched, see docs/evaluation.md).
@@ -44,6 +46,8 @@ OPTIONS = {
     "workers": 1,
     "videos": 0,
     "max_steps": None,
+    "perturbation": None,
+    "mask": [],
     "out_dir": "runs/evaluate",
     "overwrite": False,
     "schedule": None,
@@ -62,6 +66,8 @@ EVAL_FIELDS = (
     "workers",
     "videos",
     "max_steps",
+    "perturbation",
+    "mask",
 )
 
 

@@ -9,7 +9,9 @@ figures, with a line per claim (holds / does not hold / not testable here, and w
 Options (``key=value``): preset (ci | cpu | paper), root (every recipe writes
 ``<root>/<name>/<preset>``), data_path (the tabletop demos; written when missing; ignored at
 the ci preset, whose recipes write their own), device, steps (a subset of :data:`STEPS`, in
-their order), keep_going (go on past a failed step, and report it), report_only.
+their order), keep_going (go on past a failed step, and report it), report_only, jobs
+(steps of a stage run at once, each at one torch thread; their output goes to
+``<root>/logs/<step>.log``; default 1: the cpu studies already train two policies at once).
 
 Every step's wall time is recorded in ``<root>/reproduce_<preset>.json`` (atomically, as
 each finishes); cached steps cost seconds. The recipes live in the source checkout
@@ -22,6 +24,7 @@ import json
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from torchrl_flowvla.cli import parse_options
@@ -30,16 +33,16 @@ from torchrl_flowvla.io import write_json
 ROOT = Path(__file__).resolve().parents[1]
 RECIPES = ROOT / "recipes"
 STUDIES = ("conditions", "horizon", "replan", "padded", "robustness", "shift_sweep", "profiles")
-#: the steps, in dependency order: the studies reuse the schedule study's policies, and
-#: profiles reads every other result
-STEPS = (
-    "toy_ring",
-    "mnist_image_to_text",
-    "class_to_image",
-    "tabletop_vla",
-    "tabletop_schedules",
-    *(f"tabletop_{s}" for s in STUDIES),
+#: the steps in dependency stages: a stage's steps are independent of each other (and train
+#: into distinct folders); the studies reuse the schedule study's policies, padded and
+#: shift_sweep the horizon study's, and profiles reads every other result
+STAGES = (
+    ("toy_ring", "mnist_image_to_text", "class_to_image", "tabletop_vla", "tabletop_schedules"),
+    ("tabletop_conditions", "tabletop_horizon", "tabletop_replan", "tabletop_robustness"),
+    ("tabletop_padded", "tabletop_shift_sweep"),
+    ("tabletop_profiles",),
 )
+STEPS = tuple(step for stage in STAGES for step in stage)
 PRESETS = ("ci", "cpu", "paper")
 OPTIONS = {
     "preset": "cpu",
@@ -49,6 +52,7 @@ OPTIONS = {
     "steps": None,
     "keep_going": False,
     "report_only": False,
+    "jobs": 1,
 }
 
 
@@ -67,6 +71,9 @@ def parse(argv: list[str]) -> dict:
                 f"steps names unknown steps {bad or '(none)'}; the steps are {list(STEPS)}"
             )
         opts["steps"] = [s for s in STEPS if s in steps]
+    jobs = opts["jobs"]
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise ValueError(f"jobs must be an integer >= 1, got {jobs!r}")
     if not RECIPES.is_dir():
         raise ValueError(
             f"no recipes/ beside the package ({RECIPES}): reproduce runs from a source "
@@ -117,25 +124,45 @@ def command(opts: dict, step: str) -> list[str]:
     ]
 
 
+def run_step(opts: dict, step: str) -> tuple[str, int, float]:
+    """Runs one step (its output to this terminal, or to its log when steps run at once)."""
+    cmd = command(opts, step)
+    if opts["jobs"] > 1:
+        cmd.append("threads=1")  # two steps at once on a 2-core CPU: one thread each
+    print(f"[reproduce] {step}: {' '.join(cmd[1:])}", flush=True)
+    start = time.time()
+    if opts["jobs"] > 1:
+        log = Path(opts["root"]) / "logs" / f"{step}.log"
+        log.parent.mkdir(parents=True, exist_ok=True)
+        with open(log, "w") as f:
+            code = subprocess.call(cmd, stdout=f, stderr=subprocess.STDOUT)
+    else:
+        code = subprocess.call(cmd)
+    wall = time.time() - start
+    print(f"[reproduce] {step}: exit {code} after {wall:.0f} s", flush=True)
+    return step, code, wall
+
+
 def run_steps(opts: dict) -> dict:
     record_path = Path(opts["root"]) / f"reproduce_{opts['preset']}.json"
     record = json.loads(record_path.read_text()) if record_path.exists() else {}
-    for step in opts["steps"]:
-        cmd = command(opts, step)
-        print(f"[reproduce] {step}: {' '.join(cmd[1:])}", flush=True)
-        start = time.time()
-        code = subprocess.call(cmd)
-        wall = time.time() - start
-        record[step] = {
-            "wall_s": round(wall, 1),
-            "exit": code,
-            "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
-        }
-        write_json(record_path, record)
-        print(f"[reproduce] {step}: exit {code} after {wall:.0f} s", flush=True)
-        if code != 0 and not opts["keep_going"]:
+    failed = []
+    for stage in STAGES:
+        steps = [s for s in stage if s in opts["steps"]]
+        with ThreadPoolExecutor(max_workers=opts["jobs"]) as pool:
+            for step, code, wall in pool.map(lambda s: run_step(opts, s), steps):
+                record[step] = {
+                    "wall_s": round(wall, 1),
+                    "exit": code,
+                    "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                }
+                write_json(record_path, record)
+                if code != 0:
+                    failed.append(step)
+        if failed and not opts["keep_going"]:
             raise SystemExit(
-                f"step {step} failed (exit {code}); rerun to resume (cached work is kept)"
+                f"steps {failed} failed; rerun to resume (cached work is kept)"
+                + (f"; logs in {Path(opts['root']) / 'logs'}" if opts["jobs"] > 1 else "")
             )
     return record
 

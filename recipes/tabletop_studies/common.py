@@ -13,7 +13,9 @@ Paper coordinate: ``t = 0`` is noise, ``t = 1`` is data.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
+import importlib.util
 import json
 import os
 import subprocess
@@ -88,9 +90,58 @@ def hydra_value(value) -> str:
     return str(value)
 
 
+@functools.cache
+def _tabletop_vla():
+    """``recipes/tabletop_vla/train.py`` as a module (its ``run_key``)."""
+    spec = importlib.util.spec_from_file_location("tabletop_studies_tabletop_vla", TRAIN)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def cached_run(cfg: DictConfig, spec: PolicySpec) -> Path | None:
+    """The finished run folder of ``spec`` if it is cached, found without starting a
+    training process: ``tabletop_vla``'s config composed from its preset and the overrides
+    (Hydra's override grammar), hashed by its own ``run_key``. None when not finished (or
+    not computable here, e.g. a LeRobot dataset): :func:`train` then asks the process."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    from torchrl_flowvla.data.tabletop_demos import TabletopDemos
+
+    if not (Path(cfg.data_path) / "manifest.json").exists():
+        return None
+    conf = RECIPES / "tabletop_vla" / "conf"
+    tcfg = OmegaConf.merge(
+        OmegaConf.load(conf / "config.yaml"),
+        OmegaConf.load(conf / "preset" / f"{spec.train_preset}.yaml"),
+    )
+    OmegaConf.set_struct(tcfg, False)
+    for override in OverridesParser.create().parse_overrides(list(spec.overrides)):
+        OmegaConf.update(tcfg, override.key_or_group, override.value(), force_add=True)
+    tcfg.schedule, tcfg.out_dir, tcfg.data.path = spec.schedule, spec.train_dir, str(cfg.data_path)
+    try:
+        demos = TabletopDemos(cfg.data_path)
+        key = _tabletop_vla().run_key(
+            tcfg, {"committed_steps": len(demos), **demos.manifest["config"]}
+        )
+    except Exception:  # noqa: BLE001 - the training process is the authority
+        return None
+    run_dir = Path(spec.train_dir) / "runs" / key
+    try:
+        results = json.loads((run_dir / "results.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    done = results.get("steps") == int(tcfg.train.steps) and "train_summary" in results
+    return run_dir if done and (run_dir / "policy.pt").exists() else None
+
+
 def train(cfg: DictConfig, spec: PolicySpec) -> Path:
     """Trains ``spec`` (or reads it from cache) in a ``tabletop_vla`` process; returns its
     run folder."""
+    cached = cached_run(cfg, spec)
+    if cached is not None:
+        print(f"[tabletop_studies] cached policy {cached}", flush=True)
+        return cached
     command = [
         sys.executable,
         str(TRAIN),
@@ -135,7 +186,10 @@ def load(cfg: DictConfig, spec: PolicySpec, run_dir: Path) -> FlowVLAPolicy:
     except SchemaError as err:
         aside = run_dir / "policy.pt.corrupt"
         os.replace(run_dir / "policy.pt", aside)
-        print(f"[tabletop_studies] {err}; moved to {aside}, recomputing", flush=True)
+        print(
+            f"[tabletop_studies] cached policy refused ({err}); moved to {aside}, recomputing",
+            flush=True,
+        )
         return load_policy(train(cfg, spec) / "policy.pt", cfg.device)
 
 

@@ -7,6 +7,7 @@ defaults:
 
 out_dir: runs/class_to_image/${hydra:runtime.choices.preset}
 device: cpu
+threads: null           # torch threads (1 when other jobs share the CPU); not part of any hash
 amp: false
 compile: false
 logger: csv

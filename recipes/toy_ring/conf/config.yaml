@@ -5,6 +5,7 @@ defaults:
 
 out_dir: runs/toy_ring/${hydra:runtime.choices.preset}
 device: cpu
+threads: null           # torch threads (1 when other jobs share the CPU); not part of any hash
 amp: false            # bf16 autocast (opt-in)
 compile: false        # torch.compile the velocity head (opt-in)
 logger: csv           # csv | wandb (offline) | none

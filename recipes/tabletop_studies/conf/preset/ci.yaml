@@ -2,6 +2,9 @@
 # Proves every study's pipeline on tabletop_vla's ci policies (seconds each): 2 goal tasks x
 # 2 init states, 40-step episodes, short lists. Its rates mean nothing.
 data_path: ${schedules_dir}/data   # the schedule study's ci demos (written if missing)
+long_train_dir: ${schedules_dir}/train   # the ci "long" policies are goal ones: H4 ones are
+                                         # the schedule study's (cache hits)
+parallel_runs: 2
 closed_loop:
   suites: [goal]
   tasks: [6, 8]
