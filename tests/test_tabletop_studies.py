@@ -52,7 +52,7 @@ def study_module():
 def paper(tmp_path_factory):
     root = tmp_path_factory.mktemp("paper")
     done = subprocess.run(
-        [sys.executable, "-m", "torchrl_flowvla.reproduce", "preset=ci", f"root={root}"],
+        [sys.executable, "-m", "torchrl_flowvla.reproduce", "preset=ci", f"root={root}", "jobs=2"],
         cwd=ROOT,
         capture_output=True,
         text=True,

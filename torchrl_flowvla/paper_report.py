@@ -238,6 +238,13 @@ CHECKERS = {
 }
 
 
+def _training_s(run_dir: Path) -> float:
+    try:
+        return float(json.loads((run_dir / "results.json").read_text()).get("wall_seconds") or 0.0)
+    except (OSError, json.JSONDecodeError):
+        return 0.0
+
+
 def write_paper(root: str | Path, preset: str) -> Path:
     root = Path(root)
     record_path = root / f"reproduce_{preset}.json"
@@ -250,26 +257,41 @@ def write_paper(root: str | Path, preset: str) -> Path:
         "recipe's summary and figure), and a line per claim. Paper coordinate: t=0 noise, "
         "t=1 data.",
         "",
-        "## Wall time per step",
+        "## Compute per step",
         "",
-        "| step | this invocation (s) | compute recorded by the recipe (s) | status |",
+        "Compute counts cached work: for the tabletop steps, the training wall time of every "
+        "policy the step used (each run's results.json) plus its episodes' wall time over the "
+        "evaluation workers; for the others, the recipe's recorded wall time. The total counts "
+        "a policy shared by several steps once.",
+        "",
+        "| step | compute (s) | last invocation (s) | status |",
         "|---|---|---|---|",
     ]
-    for _, step, _ in SECTIONS:
-        if step is None:
-            continue
+    seen: dict[str, float] = {}
+    total = 0.0
+    from torchrl_flowvla.reproduce import STEPS
+
+    for step in STEPS:
         folder = root / step / preset
         rec = record.get(step, {})
-        wall = "-"
+        compute = None
         if (folder / "results.json").exists():
             data = json.loads((folder / "results.json").read_text())
-            if isinstance(data, dict) and data.get("wall_time_s") is not None:
-                wall = f"{float(data['wall_time_s']):.0f}"
+            if isinstance(data, dict) and "policies" in data:
+                compute = float(data.get("compute_s") or 0.0)
+                total += float(data.get("episodes_s") or 0.0)
+                for p in data["policies"]:
+                    seen.setdefault(p, _training_s(Path(p)))
+            elif isinstance(data, dict) and data.get("wall_time_s") is not None:
+                compute = float(data["wall_time_s"])
+                total += compute
         status = "done" if (folder / "summary.md").exists() else "not run"
         if rec.get("exit"):
             status = f"failed (exit {rec['exit']})"
-        lines.append(f"| {step} | {rec.get('wall_s', '-')} | {wall} | {status} |")
-    lines.append("")
+        shown = "-" if compute is None else f"{compute:.0f}"
+        lines.append(f"| {step} | {shown} | {rec.get('wall_s', '-')} | {status} |")
+    total += sum(seen.values())
+    lines += ["", f"Total compute so far: {total:.0f} s ({total / 3600:.1f} h).", ""]
     for title, step, finding in SECTIONS:
         lines += [f"## {title}", "", f"**The paper:** {finding}.", ""]
         if step is None:

@@ -245,7 +245,19 @@ def main(cfg: DictConfig) -> None:
     # 3. tables, figure, the paper's numbers and its claims
     suites = [s for s in SUITES if s in {r["suite"] for r in rows}]
     fss = sorted({r["fs"] for r in rows})
-    run.write_results(result_rows(rows, experiment="tabletop_schedules"))
+    policies = [ev_dir.parent.parent for ev_dir in ev_dirs]  # runs/<key>/closed_loop/<cell>
+    training_s = sum(
+        float(json.loads((p / "results.json").read_text()).get("wall_seconds") or 0.0)
+        for p in policies
+    )
+    episodes_s = sum(float(r.get("wall_s", 0.0)) for r in rows) / int(cfg.closed_loop.workers)
+    run.write_results(
+        result_rows(rows, experiment="tabletop_schedules"),
+        policies=[str(p) for p in policies],
+        training_s=round(training_s, 1),
+        episodes_s=round(episodes_s, 1),
+        compute_s=round(training_s + episodes_s, 1),
+    )
     plot_suite_trends(
         rows,
         out_dir / "figure_schedules.png",

@@ -172,10 +172,32 @@ def train(cfg: DictConfig, spec: PolicySpec) -> Path:
     return Path(spec.train_dir) / "runs" / key
 
 
+#: what this process's study used: its policies' run folders and its episodes' seconds
+LEDGER: dict = {"policies": [], "episode_s": 0.0}
+
+
 def train_all(cfg: DictConfig, specs: Sequence[PolicySpec]) -> list[Path]:
     """Every spec's run folder, ``cfg.parallel_runs`` trainings at once (each a process)."""
     with ThreadPoolExecutor(max_workers=int(cfg.parallel_runs)) as pool:
-        return list(pool.map(lambda s: train(cfg, s), specs))
+        dirs = list(pool.map(lambda s: train(cfg, s), specs))
+    LEDGER["policies"] += [str(d) for d in dirs if str(d) not in LEDGER["policies"]]
+    return dirs
+
+
+def ledger() -> dict:
+    """The study's compute, cached work included: the training wall time of every policy it
+    used (each run's results.json) and its episodes' wall time over the worker count."""
+    train_s = 0.0
+    for d in LEDGER["policies"]:
+        path = Path(d) / "results.json"
+        if path.exists():
+            train_s += float(json.loads(path.read_text()).get("wall_seconds") or 0.0)
+    return {
+        "policies": list(LEDGER["policies"]),
+        "training_s": round(train_s, 1),
+        "episodes_s": round(LEDGER["episode_s"], 1),
+        "compute_s": round(train_s + LEDGER["episode_s"], 1),
+    }
 
 
 def load(cfg: DictConfig, spec: PolicySpec, run_dir: Path) -> FlowVLAPolicy:
@@ -207,7 +229,9 @@ def evaluate(
     config = EvalConfig(**{**base, "fs": list(cfg.fs), **fields})
     ev_dir = run_dir / "closed_loop" / cell_key(config, label)
     print(f"[tabletop_studies] cell {label} -> {ev_dir}", flush=True)
-    return Evaluator(policy, config, ev_dir, label=label, threads=1).run()
+    rows = Evaluator(policy, config, ev_dir, label=label, threads=1).run()
+    LEDGER["episode_s"] += sum(float(r.get("wall_s", 0.0)) for r in rows) / config.workers
+    return rows
 
 
 def check_eval(cfg: DictConfig, H: int, **fields) -> EvalConfig:
@@ -300,17 +324,6 @@ def check_horizons(cfg: DictConfig, horizons: Sequence[int]) -> None:
             f"{cfg.long.suite} tasks {list(cfg.long.tasks)} in {cfg.data_path}: the dataset "
             "cannot supply it"
         )
-
-
-def compute_seconds(run_dirs: Sequence[Path], rows: Sequence[dict], workers: int) -> float:
-    """The study's compute: every policy's training wall time (its results.json) plus the
-    episodes' wall time over the worker count."""
-    train_s = 0.0
-    for d in dict.fromkeys(run_dirs):
-        path = Path(d) / "results.json"
-        if path.exists():
-            train_s += float(json.loads(path.read_text()).get("wall_seconds") or 0.0)
-    return train_s + sum(float(r.get("wall_s", 0.0)) for r in rows) / max(1, workers)
 
 
 def plot_rate_lines(

@@ -9,7 +9,6 @@ from omegaconf import DictConfig
 from tabletop_studies.common import (
     check_eval,
     check_horizons,
-    compute_seconds,
     evaluate,
     load,
     long_cell,
@@ -72,8 +71,7 @@ def run(cfg: DictConfig, run) -> dict:
         "",
         f"One policy per (H, schedule), trained on {cfg.long.suite} tasks "
         f"{list(cfg.long.tasks)}; r = H (the whole chunk executed); every cell runs the same "
-        f"init states and noise seeds. Compute: {compute_seconds(run_dirs, rows, int(cfg.closed_loop.workers)):.0f} s "
-        "(training plus episodes).",
+        "init states and noise seeds.",
         "",
         "## Ours: success (%), Wilson 95% half-width",
         "",

@@ -10,7 +10,6 @@ from omegaconf import DictConfig
 from tabletop_studies.common import (
     check_eval,
     check_horizons,
-    compute_seconds,
     evaluate,
     load,
     long_cell,
@@ -77,8 +76,7 @@ def run(cfg: DictConfig, run) -> dict:
         "",
         f"Policies trained on {cfg.long.suite} tasks {list(cfg.long.tasks)} at H{H}; Mask4 = the "
         "loss on the 4 physical dims (`policy.supervise_padded=false`), Full32 = on all 32 "
-        f"(`true`). r = H; the same init states and noise in every cell. Compute: "
-        f"{compute_seconds(run_dirs, rows, int(cfg.closed_loop.workers)):.0f} s.",
+        f"(`true`). r = H; the same init states and noise in every cell.",
         "",
         "## Ours: success (%), Wilson 95% half-width",
         "",

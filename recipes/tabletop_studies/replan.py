@@ -9,7 +9,6 @@ from pathlib import Path
 from omegaconf import DictConfig
 from tabletop_studies.common import (
     check_eval,
-    compute_seconds,
     evaluate,
     load,
     long_cell,
@@ -103,8 +102,7 @@ def run(cfg: DictConfig, run) -> dict:
         "",
         f"The schedule study's policies (no retraining) on {cfg.long.suite} tasks "
         f"{list(cfg.long.tasks)}, {cfg.closed_loop.init_states} init states each; every cell "
-        "runs the same init states and noise seeds. Compute: "
-        f"{compute_seconds([], rows, int(cfg.closed_loop.workers)):.0f} s of episodes.",
+        "runs the same init states and noise seeds.",
         "",
         "## Ours: success (%), Wilson 95% half-width",
         "",

@@ -42,6 +42,7 @@ from tabletop_studies import (  # noqa: E402
     robustness,
     shift_sweep,
 )
+from tabletop_studies.common import ledger  # noqa: E402
 
 MIN_CELL = 20  # episodes per (recipe, fs, suite) cell below which no claim is judged
 STUDIES = {
@@ -85,9 +86,14 @@ def main(cfg: DictConfig) -> None:
             else line
             for line in report["summary"]
         ]
-    run.write_results(report["rows"], claims=report["claims"])
+    spent = ledger()
+    run.write_results(report["rows"], claims=report["claims"], **spent)
     lines = [
         *report["summary"],
+        "",
+        f"Compute, cached work included: {spent['training_s']:.0f} s of training "
+        f"({len(spent['policies'])} policies) and {spent['episodes_s']:.0f} s of episodes "
+        "(their wall time over the workers).",
         "",
         f"Wall time of this invocation: {run.elapsed:.0f} s (cached policies and cells cost "
         "nothing).",
