@@ -21,6 +21,7 @@ from tabletop_studies.common import (
 
 from torchrl_flowvla.components import make_time_sampler
 from torchrl_flowvla.evaluation.tables import (
+    paired_table,
     plot_suite_trends,
     rate_cell,
     result_rows,
@@ -81,6 +82,10 @@ def run(cfg: DictConfig, run) -> dict:
         "## Ours: success (%), Wilson 95% half-width",
         "",
         *lines,
+        "",
+        f"## Paired fs={fss[0]} against fs={fss[-1]}",
+        "",
+        paired_table(rows, fss[0], fss[-1], recipe_key="recipe") if len(fss) > 1 else "-",
         "",
         "## The paper (LIBERO-Long, its padded-action control; Mask7 there)",
         "",

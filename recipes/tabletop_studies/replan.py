@@ -21,7 +21,7 @@ from tabletop_studies.common import (
 )
 
 from torchrl_flowvla.components import make_time_sampler
-from torchrl_flowvla.evaluation.tables import rate_cell, result_rows, success_rates
+from torchrl_flowvla.evaluation.tables import paired_table, rate_cell, result_rows, success_rates
 
 PAPER_R = (1, 2, 5, 10)
 # The paper's H10 replanning table (LIBERO-Long, success %): (recipe, fs) -> r=1, 2, 5, 10.
@@ -108,6 +108,7 @@ def run(cfg: DictConfig, run) -> dict:
         "",
         *lines,
         "",
+        *paired_sections(rows, rs),
         "## The paper (LIBERO-Long, its H10 replanning table)",
         "",
         paper_rows(
@@ -123,6 +124,23 @@ def run(cfg: DictConfig, run) -> dict:
     for r in rs:
         out_rows += result_rows([x for x in rows if x["r"] == r], experiment="tabletop_replan")
     return {"rows": out_rows, "claims": claims, "summary": summary}
+
+
+def paired_sections(rows: list[dict], rs: list[int]) -> list[str]:
+    """fs=1 against fs=10 at each r, paired (exact McNemar)."""
+    fss = sorted({r["fs"] for r in rows})
+    if len(fss) < 2:
+        return []
+    out = []
+    for r in rs:
+        mine = [x for x in rows if x["r"] == r]
+        out += [
+            f"## Paired fs={fss[0]} against fs={fss[-1]} at r={r}",
+            "",
+            paired_table(mine, fss[0], fss[-1]),
+            "",
+        ]
+    return out
 
 
 def check_claims(rows: list[dict], rs: list[int]) -> list[str]:
