@@ -11,3 +11,4 @@ closed_loop:
   workers: 1
   max_steps: 40
 schedules: [uniform, "shift(4)", pure_noise]   # what the studies' ci presets reuse
+parallel_runs: 2
