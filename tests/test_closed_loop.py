@@ -168,6 +168,7 @@ def test_results_do_not_depend_on_the_worker_count(evaluated, tmp_path, backend)
     ]
     for a, b in zip(two, rows, strict=True):
         assert a["final_state"] == pytest.approx(b["final_state"], abs=1e-3)
+    assert not list(tmp_path.glob("videos/*.mp4"))  # videos=0: none recorded
 
 
 def _crashing_env(queue, **kwargs):

@@ -691,7 +691,8 @@ class Evaluator:
                     if j in state.video_jobs:
                         frames.setdefault(j, []).append(_frame(row[t]))
                     if is_done and j >= 0:
-                        state.frames[j] = frames.pop(j, [])
+                        if j in state.video_jobs:  # only recorded jobs get a video
+                            state.frames[j] = frames.pop(j, [])
                         nxt = row[t].get("next")
                         self._record(state, j, nxt, per_step * int(nxt.get(STEP_COUNT).item()))
             last = batch.get(EVAL_JOB)[:, -1].reshape(-1).tolist()  # each worker's job now
