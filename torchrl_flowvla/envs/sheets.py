@@ -3,7 +3,8 @@
 ``python -m torchrl_flowvla.envs.sheets --out sheets --image-size 64`` writes
 ``tasks.png`` (4 suites x 10 tasks, agentview above wrist) and ``probe_<name>.png`` for
 each perturbation (task 1 of each suite: unperturbed beside perturbed, both cameras,
-with the instruction when the probe changes it). Frames are shown at their rendered
+with the instruction when the probe changes it), and ``probe_varied.png`` (the
+distribution-shift set: six episodes of task 1 per suite, each with its factors). Frames are shown at their rendered
 size, upscaled without smoothing, so what you see is what a 64x64 policy sees.
 """
 
@@ -110,6 +111,29 @@ def probe_sheet(out: Path, perturbation: str, image_size: int = 64, task: int = 
     return save_figure(fig, out / f"probe_{perturbation}.png")
 
 
+def varied_sheet(out: Path, image_size: int = 64, task: int = 1, episodes: int = 6) -> Path:
+    """The varied set: agentview at the first ``episodes`` init states of task ``task`` of
+    each suite, each titled with its factors and strengths."""
+    from torchrl_flowvla.envs.perturbations import varied_factors
+    from torchrl_flowvla.envs.tasks import get_task
+
+    fig, axes = plt.subplots(len(SUITES), episodes, figsize=(1.6 * episodes, 7.5))
+    for s, suite in enumerate(SUITES):
+        for i in range(episodes):
+            img = first_frames(suite, task, image_size, "varied", init_state_index=i)[0]
+            ax = axes[s, i]
+            ax.imshow(img, interpolation="nearest")
+            _blank(ax)
+            factors = varied_factors(get_task(suite, task), i)
+            ax.set_title(
+                "\n".join(f"{k.replace('_', ' ')} {a:.2f}" for k, a in factors.items()), fontsize=5
+            )
+        axes[s, 0].set_ylabel(f"{suite}/{task}", fontsize=7)
+    fig.suptitle("varied: a seeded mild combination per episode (init states 0..5)", fontsize=9)
+    fig.tight_layout()
+    return save_figure(fig, out / "probe_varied.png")
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="sheets")
@@ -119,6 +143,7 @@ def main(argv=None) -> None:
     print(task_sheet(out, args.image_size))
     for name in PERTURBATIONS:
         print(probe_sheet(out, name, args.image_size))
+    print(varied_sheet(out, args.image_size))
 
 
 if __name__ == "__main__":
