@@ -9,8 +9,8 @@ one-step readiness table (ours, not the paper's).
   Beside it, each recipe's one-step gap (fs=1 against its many-step decoder, in its own
   metric), and whether ``R`` predicts the tabletop success gap (Spearman's rank correlation).
 
-Reads cached results only: the schedule and horizon studies' policies (cache hits once those
-studies ran) and the toy, MNIST and class-to-image recipes' ``results.json`` under
+Reads cached results only, training nothing: the schedule and horizon studies' policies
+(a policy not trained yet is listed as such) and the toy, MNIST and class-to-image recipes' ``results.json`` under
 ``<root>/<name>/<preset>`` (a recipe not run yet is listed as such).
 """
 
@@ -20,7 +20,13 @@ import json
 from pathlib import Path
 
 from omegaconf import DictConfig
-from tabletop_studies.common import long_policy, schedule_study_policy, train_all, trained_H
+from tabletop_studies.common import (
+    LEDGER,
+    cached_run,
+    long_policy,
+    schedule_study_policy,
+    trained_H,
+)
 
 from torchrl_flowvla.components import make_time_sampler
 from torchrl_flowvla.io import result_row, save_figure
@@ -57,11 +63,15 @@ def tabletop_profiles(cfg: DictConfig) -> list[dict]:
         for H in cfg.horizon.H
         for s in cfg.horizon.schedules
     ]
-    dirs = train_all(cfg, [s for _, s in specs])
+    dirs = [cached_run(cfg, s) for _, s in specs]  # read-only: trains nothing
+    LEDGER["policies"] += [str(d) for d in dirs if d is not None]
     H = trained_H(specs[0][1]) if specs else 10
     gaps = {**success_gaps(Path(cfg.schedules_dir) / "results.json", f"H{H} "), **horizon_gaps(cfg)}
     out = []
     for (name, _), d in zip(specs, dirs, strict=True):
+        if d is None:
+            out.append({"recipe": f"tabletop {name}", "family": "tabletop", "missing": True})
+            continue
         rows = [
             r
             for r in json.loads((d / "results.json").read_text())["rows"]
@@ -163,55 +173,77 @@ def other_profiles(cfg: DictConfig) -> tuple[list[dict], list[str]]:
 
 
 def spearman(xs: list[float], ys: list[float]) -> float | None:
+    """Spearman's rank correlation with average ranks for ties; None for fewer than 3
+    points or a constant variable."""
     if len(xs) < 3:
         return None
 
     def ranks(a):
         order = sorted(range(len(a)), key=a.__getitem__)
         r = [0.0] * len(a)
-        for k, i in enumerate(order):
-            r[i] = float(k)
+        k = 0
+        while k < len(order):
+            j = k
+            while j + 1 < len(order) and a[order[j + 1]] == a[order[k]]:
+                j += 1
+            for m in range(k, j + 1):
+                r[order[m]] = (k + j) / 2
+            k = j + 1
         return r
 
     rx, ry = ranks(xs), ranks(ys)
     mx, my = sum(rx) / len(rx), sum(ry) / len(ry)
     num = sum((a - mx) * (b - my) for a, b in zip(rx, ry, strict=True))
     den = (sum((a - mx) ** 2 for a in rx) * sum((b - my) ** 2 for b in ry)) ** 0.5
-    return num / den if den else None
+    return num / den if den > 1e-12 else None
+
+
+def predicts(table: list[dict], key: str, name: str) -> str:
+    """Whether ``key`` of the profiles orders the tabletop recipes' one-step gaps."""
+    rho = spearman([p[key] for p in table], [p["gap"] for p in table])
+    if rho is None:
+        values = sorted({round(p[key], 2) for p in table})
+        return (
+            f"not testable: {len(table)} tabletop recipes with a gap, and {name} takes "
+            f"{'one value' if len(values) == 1 else 'too few values'} ({values})"
+        )
+    trend = (
+        "goes with a larger one-step advantage"
+        if rho > 0.3
+        else "goes with a smaller one-step advantage"
+        if rho < -0.3
+        else "does not clearly order the gap"
+    )
+    return (
+        f"Spearman rho({name}, fs=1 - fs=10 success) over {len(table)} tabletop recipes = "
+        f"{rho:+.2f}: a larger {name} {trend}"
+    )
 
 
 def run(cfg: DictConfig, run) -> dict:
     profiles = tabletop_profiles(cfg)
-    others, missing = other_profiles(cfg)
+    missing = [f"{p['recipe']} (not trained yet)" for p in profiles if p.get("missing")]
+    profiles = [p for p in profiles if not p.get("missing")]
+    others, not_run = other_profiles(cfg)
     profiles += others
+    missing += not_run
     for p in profiles:
         p["R"], p["t_min"] = readiness(p["t"], p["v"])
+        p["rise"] = float(p["v"][0] / p["v"][-1])
     plot(profiles, Path(cfg.out_dir) / "figure_profiles.png")
     lines = [
-        "| recipe | R = v(0) / min v | argmin t | one-step gap | gap metric |",
-        "|---|---|---|---|---|",
+        "| recipe | R = v(0) / min v | argmin t | v(0) / v(1) | one-step gap | gap metric |",
+        "|---|---|---|---|---|---|",
     ]
     for p in profiles:
         gap = "-" if p["gap"] is None else f"{100 * p['gap']:+.1f}"
         lines.append(
-            f"| {p['recipe']} | {p['R']:.2f} | {p['t_min']:.2f} | {gap} | {p['gap_metric']} |"
+            f"| {p['recipe']} | {p['R']:.2f} | {p['t_min']:.2f} | {p['rise']:.3f} | {gap} | "
+            f"{p['gap_metric']} |"
         )
     table = [p for p in profiles if p["family"] == "tabletop" and p["gap"] is not None]
-    rho = spearman([p["R"] for p in table], [p["gap"] for p in table])
-    if rho is None:
-        verdict = f"not testable: {len(table)} tabletop recipes with both numbers (needs 3)"
-    else:
-        verdict = (
-            f"Spearman rho(R, fs=1 - fs=10 success) over {len(table)} tabletop recipes = "
-            f"{rho:+.2f}: a lower R (the minimum nearer the noise end) "
-            + (
-                "goes with a larger one-step advantage"
-                if rho < -0.3
-                else "does not clearly predict the gap"
-                if abs(rho) <= 0.3
-                else "goes with a smaller one-step advantage"
-            )
-        )
+    verdict = predicts(table, "R", "R")
+    contrast_verdict = predicts(table, "rise", "v(0)/v(1)")
     families = {}
     for p in profiles:
         families.setdefault(p["family"], []).append(p)
@@ -224,7 +256,8 @@ def run(cfg: DictConfig, run) -> dict:
         "the tabletop (VLA) profiles rise toward data with their minimum at the noise end, "
         "the class-to-image one is lowest mid-path (the paper's figure): "
         + profile_claim(families),
-        f"ours: one-step readiness predicts the one-step gap: {verdict}",
+        f"ours: one-step readiness predicts the one-step gap: {verdict}; the profile's rise "
+        f"v(0)/v(1) (secondary): {contrast_verdict}",
     ]
     summary = [
         f"# tabletop_profiles: velocity profiles and one-step readiness, preset `{run.preset}`",
