@@ -203,3 +203,14 @@ def test_the_varied_set_is_seeded_fixed_and_mild():
     assert len({tuple(sorted(d)) for d in draws}) > 3  # combinations vary across episodes
     k = next(i for i, d in enumerate(draws) if "distractor" in d)
     assert len(make_varied_variant(spec, k).spec.objects) == len(spec.objects) + 1
+
+
+def test_readiness_and_its_rank_correlation():
+    study_module()
+    from tabletop_studies.profiles import readiness, spearman
+
+    assert readiness([0.0, 0.5, 1.0], [1.0, 2.0, 3.0]) == (1.0, 0.0)  # minimum at the noise end
+    assert readiness([0.0, 0.5, 1.0], [3.0, 1.0, 2.0]) == (3.0, 0.5)  # lowest mid-path
+    assert spearman([1.0, 2.0, 3.0], [3.0, 2.0, 1.0]) == pytest.approx(-1.0)
+    assert spearman([1.0, 1.0, 2.0], [1.0, 2.0, 3.0]) == pytest.approx(0.866, abs=1e-3)  # ties
+    assert spearman([1.0, 1.0, 1.0], [1.0, 2.0, 3.0]) is None  # a constant predictor
