@@ -271,8 +271,9 @@ def main(cfg: DictConfig) -> None:
         f"{n_jobs} episodes per cell ({', '.join(suites)}; init states "
         f"0..{cfg.closed_loop.init_states - 1} per task, never a demo's), r={rows[0]['r']}, "
         f"H={rows[0]['H']}, paired: every cell runs the same init states and noise seeds. "
-        f"Policies from tabletop_vla preset `{cfg.train_preset}`. Wall time {run.elapsed:.0f} s "
-        "(cached cells cost nothing).",
+        f"Policies from tabletop_vla preset `{cfg.train_preset}`. Compute, cached work "
+        f"included: {training_s:.0f} s of training ({len(policies)} policies) and "
+        f"{episodes_s:.0f} s of episodes; this invocation {run.elapsed:.0f} s.",
         "",
         first_bar(rows),
         "",
