@@ -55,7 +55,14 @@ def schedule_study_policy(cfg: DictConfig, schedule: str) -> PolicySpec:
     study trains it with (its preset's ``train_preset`` and ``train_overrides``), so it is a
     cache hit when that study has run."""
     base = OmegaConf.load(SCHEDULES_CONF / "config.yaml")
-    preset = OmegaConf.load(SCHEDULES_CONF / "preset" / f"{cfg.preset_name}.yaml")
+    path = SCHEDULES_CONF / "preset" / f"{cfg.preset_name}.yaml"
+    if not path.exists():
+        known = sorted(p.stem for p in path.parent.glob("*.yaml"))
+        raise ValueError(
+            f"the schedule study has no preset {cfg.preset_name!r} (its presets: {known}); "
+            "the studies reuse its policies at the same preset"
+        )
+    preset = OmegaConf.load(path)
     train_preset = preset.get("train_preset", base.train_preset)
     overrides = list(preset.get("train_overrides", base.train_overrides))
     return PolicySpec(
