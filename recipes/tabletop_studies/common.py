@@ -183,11 +183,29 @@ def train(cfg: DictConfig, spec: PolicySpec) -> Path:
 LEDGER: dict = {"policies": [], "episode_s": 0.0}
 
 
-def train_all(cfg: DictConfig, specs: Sequence[PolicySpec]) -> list[Path]:
-    """Every spec's run folder, ``cfg.parallel_runs`` trainings at once (each a process)."""
-    with ThreadPoolExecutor(max_workers=int(cfg.parallel_runs)) as pool:
-        dirs = list(pool.map(lambda s: train(cfg, s), specs))
-    LEDGER["policies"] += [str(d) for d in dirs if str(d) not in LEDGER["policies"]]
+def train_all(
+    cfg: DictConfig, specs: Sequence[PolicySpec], *, optional: bool = False
+) -> list[Path | None]:
+    """Every spec's run folder, ``cfg.parallel_runs`` trainings at once (each a process).
+    With ``cfg.train_missing=false`` nothing is trained: a policy not cached yet is None
+    where the study can go without it (``optional``), else refused by name."""
+    if cfg.get("train_missing", True):
+        with ThreadPoolExecutor(max_workers=int(cfg.parallel_runs)) as pool:
+            dirs = list(pool.map(lambda s: train(cfg, s), specs))
+    else:
+        dirs = [cached_run(cfg, s) for s in specs]
+        missing = [
+            f"{s.schedule} {list(s.overrides)}"
+            for s, d in zip(specs, dirs, strict=True)
+            if d is None
+        ]
+        if missing and not optional:
+            raise ValueError(
+                f"train_missing=false, and these policies are not trained yet: {missing}"
+            )
+    LEDGER["policies"] += [
+        str(d) for d in dirs if d is not None and str(d) not in LEDGER["policies"]
+    ]
     return dirs
 
 

@@ -69,8 +69,13 @@ def run(cfg: DictConfig, run) -> dict:
         )
         for comp in c.components
     }
-    specs: list[PolicySpec] = [full, *(drops.values() if "drop" in c.ways else [])]
-    run_dirs = dict(zip(specs, train_all(cfg, specs), strict=True))
+    (full_dir,) = train_all(cfg, [full])
+    drop_specs: list[PolicySpec] = list(drops.values()) if "drop" in c.ways else []
+    run_dirs = {
+        full: full_dir,
+        **dict(zip(drop_specs, train_all(cfg, drop_specs, optional=True), strict=True)),
+    }
+    pending = [comp for comp in c.components if "drop" in c.ways and run_dirs[drops[comp]] is None]
 
     fs = list(c.fs)
     rows = []
@@ -80,7 +85,7 @@ def run(cfg: DictConfig, run) -> dict:
         if "mask" in c.ways:
             label = {"recipe": f"{NAMES[comp]} (mask)"}
             rows += evaluate(cfg, full_policy, run_dirs[full], label, fs=fs, mask=[comp])
-        if "drop" in c.ways:
+        if "drop" in c.ways and comp not in pending:
             spec = drops[comp]
             label = {"recipe": f"{NAMES[comp]} (drop)"}
             rows += evaluate(cfg, load(cfg, spec, run_dirs[spec]), run_dirs[spec], label, fs=fs)
@@ -109,6 +114,14 @@ def run(cfg: DictConfig, run) -> dict:
         "## Ours: success (%), Wilson 95% half-width",
         "",
         schedule_table(rows, recipe_key="recipe"),
+        *(
+            [
+                "",
+                f"Pending (train_missing=false; not trained yet): {', '.join(f'{NAMES[p]} (drop)' for p in pending)}.",
+            ]
+            if pending
+            else []
+        ),
         "",
         "## The paper (standard LIBERO, its condition-ablations table, fs=1)",
         "",

@@ -18,6 +18,8 @@ device: cpu
 logger: none
 threads: 1                         # per process (the trainings and the evaluator)
 parallel_runs: 1                   # trainings at once, each its own process
+train_missing: true                # false: train nothing, report what is cached (a study
+                                   # spanning sessions; conditions lists the rest as pending)
 
 fs: [1, 10]
 closed_loop:                       # the H10 cells (policies of the schedule study)
