@@ -31,9 +31,9 @@ FIGURES = {
 }
 
 
-def run_study(study: str, root: Path) -> subprocess.CompletedProcess:
+def run_study(study: str, root: Path, *overrides: str) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, str(STUDY), f"study={study}", "preset=ci", f"root={root}"],
+        [sys.executable, str(STUDY), f"study={study}", "preset=ci", f"root={root}", *overrides],
         cwd=ROOT,
         capture_output=True,
         text=True,
@@ -143,6 +143,26 @@ def test_a_corrupt_cached_policy_is_refused_and_recomputed(paper):
     assert done.returncode == 0, done.stderr[-3000:]
     assert "cached policy refused" in done.stdout
     assert policy.stat().st_size > 1000 and (policy.parent / "policy.pt.corrupt").exists()
+
+
+def test_train_missing_false_reports_the_cached_and_trains_nothing(paper, tmp_path):
+    out = tmp_path / "conditions"
+    runs = lambda: sorted(paper.glob("tabletop_conditions/ci/train/runs/*"))  # noqa: E731
+    before = runs()
+    done = run_study(
+        "conditions",
+        paper,
+        "train_missing=false",
+        "conditions.components=[state,image]",
+        f"out_dir={out}",
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    summary = (out / "summary.md").read_text()
+    assert "Pending (train_missing=false; not trained yet): no image (drop)." in summary
+    assert "| no image (mask) |" in summary and "| no state (drop) |" in summary
+    assert runs() == before  # nothing trained
+    done = run_study("horizon", paper, "train_missing=false", "horizon.H=[3]", f"out_dir={out}")
+    assert done.returncode != 0 and "not trained yet" in done.stderr
 
 
 # -- bad input, refused before any work ----------------------------------------------------------
