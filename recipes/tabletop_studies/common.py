@@ -30,7 +30,7 @@ from torchrl_flowvla.cli import load_policy
 from torchrl_flowvla.components import make_time_sampler
 from torchrl_flowvla.envs import SUITES
 from torchrl_flowvla.evaluation.closed_loop import EvalConfig, Evaluator
-from torchrl_flowvla.evaluation.tables import paired_comparison, success_rates
+from torchrl_flowvla.evaluation.tables import EPISODE, paired_comparison, success_rates
 from torchrl_flowvla.policies import FlowVLAPolicy
 from torchrl_flowvla.policies.flow_vla import SchemaError
 
@@ -287,9 +287,11 @@ def mean_over_suites(rows: Sequence[dict]) -> float | None:
     return sum(v["rate"] for v in rates.values()) / len(rates) if rates else None
 
 
-def paired_text(rows_a: Sequence[dict], rows_b: Sequence[dict]) -> tuple[dict, str]:
+def paired_text(
+    rows_a: Sequence[dict], rows_b: Sequence[dict], keys: Sequence[str] = EPISODE
+) -> tuple[dict, str]:
     """b against a on their shared episodes (exact McNemar), and a one-line account."""
-    c = paired_comparison(rows_a, rows_b)
+    c = paired_comparison(rows_a, rows_b, keys=keys)
     return c, (
         f"{100 * c['rate_b']:.1f}% vs {100 * c['rate_a']:.1f}% (diff {100 * c['diff']:+.1f} "
         f"[{100 * c['diff_low']:+.1f}, {100 * c['diff_high']:+.1f}], McNemar "

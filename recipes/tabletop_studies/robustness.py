@@ -20,7 +20,7 @@ from tabletop_studies.common import (
 
 from torchrl_flowvla.envs import PERTURBATIONS, get_task
 from torchrl_flowvla.envs.perturbations import check_perturbation
-from torchrl_flowvla.evaluation.tables import result_rows, success_rates
+from torchrl_flowvla.evaluation.tables import EPISODE, result_rows, success_rates
 from torchrl_flowvla.io import save_figure
 
 # The paper's LIBERO-Pro cells (full-encoder policy, one-step success %): base suite ->
@@ -144,12 +144,12 @@ def check_claims(rows: list[dict], suites: list[str]) -> tuple[list[str], list[s
         diff.append(f"| {p} | " + " | ".join(cells_diff) + " |")
     claims = []
     if n:
-        c, text = paired_text(rows_hi, rows_lo)
+        c, text = paired_text(rows_hi, rows_lo, keys=("probe", *EPISODE))  # pooled cells
         claims.append(
-            f"one-step is not more brittle (the paper: 15 of 16 cells within 5 points): {within} "
-            f"of {n} cells within 5 points; over all cells fs={lo} {text}: "
-            f"{'holds' if c['diff'] >= 0 or c['p_value'] >= 0.05 else 'does not hold'} "
-            "(not significantly below)"
+            "one-step is not more brittle (criterion: fs=1 not significantly below fs=10 over "
+            "all cells, paired; the paper: 15 of 16 cells within 5 points): "
+            f"{'holds' if c['diff'] >= 0 or c['p_value'] >= 0.05 else 'does not hold'}: "
+            f"{within} of {n} cells within 5 points; over all cells fs={lo} {text}"
         )
     return claims, [*one, "", *diff]
 

@@ -48,12 +48,17 @@ def rate_cell(stats: dict | None) -> str:
     return f"{100 * stats['rate']:.1f} ± {100 * half:.1f}"
 
 
-def paired_comparison(rows_a: Sequence[dict], rows_b: Sequence[dict], *, seed: int = 0) -> dict:
+def paired_comparison(
+    rows_a: Sequence[dict], rows_b: Sequence[dict], *, seed: int = 0, keys: Sequence[str] = EPISODE
+) -> dict:
     """Decoder b against decoder a on the episodes both ran: ``n``, the rates, the discordant
     counts ``b01`` (a failed, b succeeded) and ``b10``, the exact McNemar p-value, and the mean
-    difference ``b - a`` with a paired bootstrap 95% interval."""
-    a = {tuple(r[k] for k in EPISODE): bool(r["success"]) for r in rows_a}
-    b = {tuple(r[k] for k in EPISODE): bool(r["success"]) for r in rows_b}
+    difference ``b - a`` with a paired bootstrap 95% interval. Episodes pair on ``keys``
+    (add a label field, e.g. the probe, when the rows pool several conditions)."""
+    a = {tuple(r[k] for k in keys): bool(r["success"]) for r in rows_a}
+    b = {tuple(r[k] for k in keys): bool(r["success"]) for r in rows_b}
+    if len(a) != len(rows_a) or len(b) != len(rows_b):
+        raise ValueError(f"two rows share an episode key {tuple(keys)}: pair on more fields")
     keys = sorted(set(a) & set(b))
     if not keys:
         raise ValueError("the two decoders share no episode to pair")
