@@ -234,3 +234,24 @@ def test_readiness_and_its_rank_correlation():
     assert spearman([1.0, 2.0, 3.0], [3.0, 2.0, 1.0]) == pytest.approx(-1.0)
     assert spearman([1.0, 1.0, 2.0], [1.0, 2.0, 3.0]) == pytest.approx(0.866, abs=1e-3)  # ties
     assert spearman([1.0, 1.0, 1.0], [1.0, 2.0, 3.0]) is None  # a constant predictor
+
+
+def test_pooled_cells_pair_on_the_condition_too():
+    from torchrl_flowvla.evaluation.tables import EPISODE, paired_comparison
+
+    def row(probe, success):
+        return {
+            "suite": "goal",
+            "task": 6,
+            "init_index": 0,
+            "seed": 0,
+            "probe": probe,
+            "success": success,
+        }
+
+    a = [row("lighting", False), row("paraphrase", True)]
+    b = [row("lighting", True), row("paraphrase", True)]
+    with pytest.raises(ValueError, match="share an episode key"):
+        paired_comparison(a, b)  # two probes' episodes would collapse into one
+    c = paired_comparison(a, b, keys=("probe", *EPISODE))
+    assert c["n"] == 2 and c["b01"] == 1 and c["b10"] == 0
