@@ -1,0 +1,5 @@
+- study=conditions
+- preset=cpu
+- root=results
+- data_path=/tmp/demos_v2
+- train_missing=false

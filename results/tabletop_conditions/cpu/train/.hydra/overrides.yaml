@@ -1,0 +1,11 @@
+- preset=cpu
+- schedule='shift(4.0, uniform)'
+- out_dir=results/tabletop_conditions/cpu/train
+- data.path=/tmp/demos_v2
+- device=cpu
+- threads=1
+- logger=none
+- data.tasks=[0,1]
+- train.steps=16000
+- train.lr=1e-3
+- policy.drop=[state]
