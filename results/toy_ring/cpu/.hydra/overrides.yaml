@@ -1,0 +1,3 @@
+- preset=cpu
+- out_dir=results/toy_ring/cpu
+- +threads=1
