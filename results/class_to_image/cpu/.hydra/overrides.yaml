@@ -1,0 +1,3 @@
+- preset=cpu
+- out_dir=results/class_to_image/cpu
+- +threads=1
