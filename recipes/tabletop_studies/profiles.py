@@ -258,6 +258,7 @@ def run(cfg: DictConfig, run) -> dict:
         + profile_claim(families),
         f"ours: one-step readiness predicts the one-step gap: {verdict}; the profile's rise "
         f"v(0)/v(1) (secondary): {contrast_verdict}",
+        "ours, across every recipe with a gap (each in its own metric): " + across(profiles),
     ]
     summary = [
         f"# tabletop_profiles: velocity profiles and one-step readiness, preset `{run.preset}`",
@@ -295,13 +296,32 @@ def run(cfg: DictConfig, run) -> dict:
     return {"rows": rows, "claims": claims, "summary": summary}
 
 
+def across(profiles: list[dict], threshold: float = 1.05) -> str:
+    """Whether R above ``threshold`` (the minimum away from the noise end) goes with a
+    one-step deficit (fs=1 below the many-step decoder) across all recipes."""
+    with_gap = [p for p in profiles if p["gap"] is not None]
+    high = [p for p in with_gap if p["R"] > threshold]
+    low = [p for p in with_gap if p["R"] <= threshold]
+    if not high or not low:
+        return f"not testable: every recipe has R {'>' if high else '<='} {threshold}"
+    deficit_high = sum(p["gap"] < 0 for p in high)
+    deficit_low = sum(p["gap"] < 0 for p in low)
+    holds = deficit_high == len(high) and deficit_low < len(low)
+    return (
+        f"{'holds' if holds else 'does not hold'}: R > {threshold} goes with a one-step deficit in "
+        f"{deficit_high} of {len(high)} recipes ("
+        + ", ".join(f"{p['recipe']} {100 * p['gap']:+.1f}" for p in high)
+        + f"); R <= {threshold} in {deficit_low} of {len(low)}"
+    )
+
+
 def profile_claim(families: dict) -> str:
     tab = families.get("tabletop", [])
-    c2i = families.get("class_to_image", [])
+    c2i = [p for p in families.get("class_to_image", []) if "schedule=uniform" in p["recipe"]]
     if not tab or not c2i:
         return "not testable: " + ("no class-to-image profile" if tab else "no tabletop profile")
     tab_ok = sum(p["t_min"] <= 0.1 for p in tab)
-    c2i_mid = sum(0.1 < p["t_min"] < 0.9 for p in c2i)
+    c2i_mid = sum(0.1 < p["t_min"] < 0.9 for p in c2i)  # under uniform (pure noise sees t=0 only)
     holds = tab_ok == len(tab) and c2i_mid == len(c2i)
     return (
         f"{'holds' if holds else 'partly'}: {tab_ok} of {len(tab)} tabletop minima at t <= 0.1; "

@@ -1,0 +1,3 @@
+- preset=cpu
+- out_dir=results/mnist_image_to_text/cpu
+- +threads=1

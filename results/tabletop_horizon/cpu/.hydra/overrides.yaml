@@ -1,0 +1,6 @@
+- study=horizon
+- preset=cpu
+- root=results
+- data_path=/tmp/demos_v2
+- train_missing=false
+- horizon.H=[10,20]

@@ -1,0 +1,12 @@
+- preset=cpu
+- schedule='shift(4.0, uniform)'
+- out_dir=results/tabletop_horizon/cpu/train
+- data.path=/tmp/demos_v2
+- device=cpu
+- threads=1
+- logger=none
+- data.suites=[long]
+- data.tasks=[0,1]
+- train.steps=6000
+- train.lr=1e-3
+- policy.H=10

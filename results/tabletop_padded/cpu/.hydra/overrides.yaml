@@ -1,0 +1,6 @@
+- study=padded
+- preset=cpu
+- root=results
+- data_path=/tmp/demos_v2
+- train_missing=false
+- padded.schedules=[uniform]
