@@ -238,6 +238,29 @@ CHECKERS = {
 }
 
 
+#: overrides that only say where and how to run, not what
+_NEUTRAL = (
+    "preset=",
+    "root=",
+    "data_path=",
+    "out_dir=",
+    "device=",
+    "threads=",
+    "study=",
+    "parallel_runs=",
+)
+
+
+def _narrowing_overrides(folder: Path) -> list[str]:
+    """The overrides of the step's last run that change what it covers (its Hydra record),
+    e.g. ``horizon.H=[10,20]`` or ``train_missing=false``: the step is then partial."""
+    path = folder / ".hydra" / "overrides.yaml"
+    if not path.exists():
+        return []
+    items = [line[2:].strip() for line in path.read_text().splitlines() if line.startswith("- ")]
+    return [o for o in items if not o.lstrip("+~").startswith(_NEUTRAL)]
+
+
 def _training_s(run_dir: Path) -> float:
     try:
         return float(json.loads((run_dir / "results.json").read_text()).get("wall_seconds") or 0.0)
@@ -286,6 +309,9 @@ def write_paper(root: str | Path, preset: str) -> Path:
                 compute = float(data["wall_time_s"])
                 total += compute
         status = "done" if (folder / "summary.md").exists() else "not run"
+        narrowed = _narrowing_overrides(folder)
+        if narrowed and status == "done":
+            status = f"partial ({', '.join(narrowed)})"
         if rec.get("exit"):
             status = f"failed (exit {rec['exit']})"
         shown = "-" if compute is None else f"{compute:.0f}"
