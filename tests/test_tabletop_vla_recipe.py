@@ -114,15 +114,20 @@ def test_corrupt_checkpoint_is_refused_on_resume(ci_run, tmp_path):
     assert proc.returncode != 0 and "not a readable checkpoint" in proc.stderr
 
 
-def test_corrupt_cached_policy_is_refused(ci_run, tmp_path):
+def test_corrupt_cached_policy_is_refused_and_recomputed(ci_run, tmp_path):
     import shutil
+
+    from torchrl_flowvla.policies import FlowVLAPolicy
 
     out = tmp_path / "corrupt_policy"
     shutil.copytree(ci_run, out)
     (run_dir,) = (out / "runs").iterdir()
     (run_dir / "policy.pt").write_bytes(b"garbage")
     proc = run("preset=ci", f"out_dir={out}")
-    assert proc.returncode != 0 and "cannot load the policy checkpoint" in proc.stderr
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "cached policy refused (cannot load the policy checkpoint" in proc.stdout
+    assert (run_dir / "policy.pt.corrupt").read_bytes() == b"garbage"
+    FlowVLAPolicy.from_checkpoint(run_dir / "policy.pt")  # recomputed, loads
 
 
 @pytest.mark.parametrize(

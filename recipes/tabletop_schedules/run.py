@@ -235,8 +235,13 @@ def main(cfg: DictConfig) -> None:
 
     # 1-2. one policy per schedule and its closed-loop cells (each cached and resumable)
     specs = [make_time_sampler(s).spec for s in cfg.schedules]
+    first = []
+    if not (Path(cfg.data_path) / "manifest.json").exists():  # the first run writes the demos,
+        first = [train_and_evaluate(cfg, specs[0], out_dir)]  # alone (no two writers)
     with ThreadPoolExecutor(max_workers=int(cfg.parallel_runs)) as pool:  # runs are processes
-        ev_dirs = list(pool.map(lambda spec: train_and_evaluate(cfg, spec, out_dir), specs))
+        ev_dirs = first + list(
+            pool.map(lambda spec: train_and_evaluate(cfg, spec, out_dir), specs[len(first) :])
+        )
     rows = []
     for schedule, ev_dir in zip(specs, ev_dirs, strict=True):
         rows += read_episodes(ev_dir)

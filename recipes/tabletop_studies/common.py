@@ -190,8 +190,11 @@ def train_all(
     With ``cfg.train_missing=false`` nothing is trained: a policy not cached yet is None
     where the study can go without it (``optional``), else refused by name."""
     if cfg.get("train_missing", True):
+        dirs = []
+        if specs and not (Path(cfg.data_path) / "manifest.json").exists():
+            dirs = [train(cfg, specs[0])]  # it writes the demos, alone (no two writers)
         with ThreadPoolExecutor(max_workers=int(cfg.parallel_runs)) as pool:
-            dirs = list(pool.map(lambda s: train(cfg, s), specs))
+            dirs += list(pool.map(lambda s: train(cfg, s), specs[len(dirs) :]))
     else:
         dirs = [cached_run(cfg, s) for s in specs]
         missing = [

@@ -64,7 +64,7 @@ def run(cfg: DictConfig, run) -> dict:
     drops = {
         comp: dataclasses.replace(
             full,
-            train_dir=str(Path(cfg.out_dir) / "train"),
+            train_dir=str(cfg.conditions_train_dir),
             overrides=(*full.overrides, f"policy.drop=[{comp}]"),
         )
         for comp in c.components

@@ -13,6 +13,8 @@ preset_name: ${hydra:runtime.choices.preset}
 out_dir: ${root}/tabletop_${study}/${preset_name}
 schedules_dir: ${root}/tabletop_schedules/${preset_name}   # the schedule study's policies
 long_train_dir: ${root}/tabletop_horizon/${preset_name}/train   # long-suite policies
+conditions_train_dir: ${root}/tabletop_conditions/${preset_name}/train   # drop policies
+                                   # (policy folders do not follow out_dir, where reports go)
 data_path: data/tabletop
 device: cpu
 logger: none
