@@ -255,3 +255,30 @@ def test_pooled_cells_pair_on_the_condition_too():
         paired_comparison(a, b)  # two probes' episodes would collapse into one
     c = paired_comparison(a, b, keys=("probe", *EPISODE))
     assert c["n"] == 2 and c["b01"] == 1 and c["b10"] == 0
+
+
+def test_condition_claims_come_out_badly_when_the_rows_say_so():
+    study_module()
+    from tabletop_studies.conditions import check_claims
+
+    def rows(recipe, successes):
+        return [
+            {
+                "recipe": recipe,
+                "suite": s,
+                "task": 0,
+                "init_index": i,
+                "seed": 0,
+                "fs": 1,
+                "success": ok,
+            }
+            for s in ("spatial", "goal")
+            for i, ok in enumerate(successes)
+        ]
+
+    full = rows("full", [True] * 20)
+    dead = check_claims(full + rows("no state (drop)", [False] * 20), ["spatial", "goal"], 1)
+    assert any(c.startswith("no state is catastrophic") and ": holds:" in c for c in dead)
+    alive = check_claims(full + rows("no state (drop)", [True] * 20), ["spatial", "goal"], 1)
+    assert any(c.startswith("no state is catastrophic") and "does not hold" in c for c in alive)
+    assert any("0 of 1 degrade" in c for c in alive)  # removing it did not hurt
