@@ -1,3 +1,4 @@
 - preset=cpu
 - out_dir=results/mnist_image_to_text/cpu
-- +threads=1
+- device=cpu
+- threads=1
