@@ -282,3 +282,31 @@ def test_condition_claims_come_out_badly_when_the_rows_say_so():
     alive = check_claims(full + rows("no state (drop)", [True] * 20), ["spatial", "goal"], 1)
     assert any(c.startswith("no state is catastrophic") and "does not hold" in c for c in alive)
     assert any("0 of 1 degrade" in c for c in alive)  # removing it did not hurt
+
+
+def test_padded_claims_follow_the_papers_sign_per_cell():
+    study_module()
+    from tabletop_studies.padded import check_claims
+
+    def rows(schedule, fs, supervision, n_success):
+        return [
+            {
+                "schedule": schedule,
+                "supervision": supervision,
+                "suite": "long",
+                "task": 0,
+                "init_index": i,
+                "seed": 0,
+                "fs": fs,
+                "success": i < n_success,
+            }
+            for i in range(20)
+        ]
+
+    s3 = "shift(3.0, uniform)"
+    # Mask4 ahead at fs=1 (the paper's sign) and at fs=10 (where the paper has Full32 ahead).
+    cells = rows(s3, 1, "Mask4", 18) + rows(s3, 1, "Full32", 2)
+    cells += rows(s3, 10, "Mask4", 12) + rows(s3, 10, "Full32", 8)
+    fs1, fs10 = check_claims(cells)
+    assert fs1.startswith(f"{s3}, fs=1: Mask beats Full32") and "holds (significant)" in fs1
+    assert fs10.startswith(f"{s3}, fs=10: Full32 beats Mask") and "does not hold" in fs10

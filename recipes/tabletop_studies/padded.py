@@ -106,7 +106,12 @@ def run(cfg: DictConfig, run) -> dict:
 
 
 def check_claims(rows: list[dict]) -> list[str]:
-    """The paper: Mask beats Full32 at fs=1 for both recipes (its reason to mask)."""
+    """Mask4 against Full32 per schedule and fs, beside the paper's sign for that cell.
+
+    The paper masks because Mask7 beats Full32 at fs=1 for both recipes; at fs=10 it does
+    for uniform and not for shift(3). A claim holds when our difference has the paper's sign;
+    the line says whether it is significant (exact McNemar, 0.05).
+    """
     out = []
     for s in dict.fromkeys(r["schedule"] for r in rows):
         for fs in sorted({r["fs"] for r in rows}):
@@ -120,11 +125,22 @@ def check_claims(rows: list[dict]) -> list[str]:
                 for r in rows
                 if r["schedule"] == s and r["fs"] == fs and r["supervision"] == "Full32"
             ]
-            if mask and full:
-                c, text = paired_text(full, mask)
-                verdict = "holds" if c["diff"] > 0 else "does not hold"
-                claim = (
-                    "(the paper's finding)" if fs == 1 else "(the paper: uniform yes, shift(3) no)"
+            if not (mask and full):
+                continue
+            c, text = paired_text(full, mask)
+            paper = PAPER.get(s)
+            if paper is None or fs not in (1, 10):
+                out.append(
+                    f"{s}, fs={fs}: Mask4 against Full32: not testable (no paper cell): "
+                    f"Mask4 {text}"
                 )
-                out.append(f"{s}, fs={fs}: Mask4 beats Full32 {claim}: {verdict}: Mask4 {text}")
+                continue
+            m, f = paper[0:2] if fs == 1 else paper[2:4]
+            paper_says = "Mask beats Full32" if m > f else "Full32 beats Mask"
+            ours = c["diff"] > 0 if m > f else c["diff"] < 0
+            sig = "significant" if c["p_value"] < 0.05 else "not significant"
+            verdict = f"holds ({sig})" if ours else "does not hold"
+            out.append(
+                f"{s}, fs={fs}: {paper_says} (the paper: {m} vs {f}): {verdict}: Mask4 {text}"
+            )
     return out

@@ -114,14 +114,13 @@ hydra:
     task:
     - study=padded
     - preset=cpu
-    - root=results
     - data_path=/tmp/demos_v2
-    - train_missing=false
-    - padded.schedules=[uniform]
+    - root=results
+    - parallel_runs=2
   job:
     name: run
     chdir: false
-    override_dirname: data_path=/tmp/demos_v2,padded.schedules=[uniform],preset=cpu,root=results,study=padded,train_missing=false
+    override_dirname: data_path=/tmp/demos_v2,parallel_runs=2,preset=cpu,root=results,study=padded
     id: ???
     num: ???
     config_name: config

@@ -1,6 +1,5 @@
 - study=padded
 - preset=cpu
-- root=results
 - data_path=/tmp/demos_v2
-- train_missing=false
-- padded.schedules=[uniform]
+- root=results
+- parallel_runs=2
