@@ -6,6 +6,7 @@ one-step-against-ten-step scatter with the diagonal."""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 from omegaconf import DictConfig
@@ -138,24 +139,30 @@ def plot(points: list[dict], path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(4.2, 4.0))
-    ax.plot([0, 100], [0, 100], color="grey", ls="--", lw=1, label="fs=1 = fs=10")
-    for p in points:
-        ax.scatter(100 * p["x"], 100 * p["y"], s=30)
-        ax.annotate(
-            p["recipe"],
-            (100 * p["x"], 100 * p["y"]),
-            fontsize=6,
-            xytext=(3, 3),
-            textcoords="offset points",
+    # One marker per recipe, named in the legend (labels beside the points overlap when the
+    # rates cluster); the axes stop a little past the largest rate, the diagonal drawn.
+    top = max([100 * max(p["x"], p["y"]) for p in points] + [10.0])
+    lim = min(100.0, 10.0 * math.ceil((top + 5.0) / 10.0))
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    ax.plot([0, lim], [0, lim], color="grey", ls="--", lw=1, label="fs=1 = fs=10")
+    markers = "osD^vP*Xh<>p"
+    for i, p in enumerate(points):
+        ax.scatter(
+            100 * p["x"],
+            100 * p["y"],
+            s=36,
+            marker=markers[i % len(markers)],
+            label=p["recipe"],
+            zorder=3,
         )
-    ax.set_xlim(0, 100)
-    ax.set_ylim(0, 100)
+    ax.set_xlim(0, lim)
+    ax.set_ylim(0, lim)
+    ax.set_aspect("equal")
     ax.set_xlabel("ten-step success (%)")
     ax.set_ylabel("one-step success (%)")
     ax.set_title("varied evaluation set: fs=1 against fs=10", fontsize=9)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="lower right")
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5), frameon=False)
     fig.tight_layout()
     out = save_figure(fig, path, dpi=120)
     plt.close(fig)

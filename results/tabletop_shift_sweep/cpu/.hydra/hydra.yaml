@@ -114,13 +114,13 @@ hydra:
     task:
     - study=shift_sweep
     - preset=cpu
-    - root=results
     - data_path=/tmp/demos_v2
-    - parallel_runs=1
+    - root=results
+    - parallel_runs=2
   job:
     name: run
     chdir: false
-    override_dirname: data_path=/tmp/demos_v2,parallel_runs=1,preset=cpu,root=results,study=shift_sweep
+    override_dirname: data_path=/tmp/demos_v2,parallel_runs=2,preset=cpu,root=results,study=shift_sweep
     id: ???
     num: ???
     config_name: config

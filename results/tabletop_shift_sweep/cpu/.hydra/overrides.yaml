@@ -1,5 +1,5 @@
 - study=shift_sweep
 - preset=cpu
-- root=results
 - data_path=/tmp/demos_v2
-- parallel_runs=1
+- root=results
+- parallel_runs=2
