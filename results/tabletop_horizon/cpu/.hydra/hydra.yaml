@@ -114,14 +114,13 @@ hydra:
     task:
     - study=horizon
     - preset=cpu
-    - root=results
     - data_path=/tmp/demos_v2
-    - train_missing=false
-    - horizon.H=[10,20]
+    - root=results
+    - parallel_runs=2
   job:
     name: run
     chdir: false
-    override_dirname: data_path=/tmp/demos_v2,horizon.H=[10,20],preset=cpu,root=results,study=horizon,train_missing=false
+    override_dirname: data_path=/tmp/demos_v2,parallel_runs=2,preset=cpu,root=results,study=horizon
     id: ???
     num: ???
     config_name: config

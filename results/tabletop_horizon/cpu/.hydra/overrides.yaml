@@ -1,6 +1,5 @@
 - study=horizon
 - preset=cpu
-- root=results
 - data_path=/tmp/demos_v2
-- train_missing=false
-- horizon.H=[10,20]
+- root=results
+- parallel_runs=2
