@@ -161,6 +161,8 @@ def test_train_missing_false_reports_the_cached_and_trains_nothing(paper, tmp_pa
     assert "Pending (train_missing=false; not trained yet): no image (drop)." in summary
     assert "| no image (mask) |" in summary and "| no state (drop) |" in summary
     assert runs() == before  # nothing trained
+    record = json.loads((out / "results.json").read_text())
+    assert record["pending"] == ["image (drop)"] and "train_missing=false" in record["overrides"]
     done = run_study("horizon", paper, "train_missing=false", "horizon.H=[3]", f"out_dir={out}")
     assert done.returncode != 0 and "not trained yet" in done.stderr
 
@@ -310,3 +312,22 @@ def test_padded_claims_follow_the_papers_sign_per_cell():
     fs1, fs10 = check_claims(cells)
     assert fs1.startswith(f"{s3}, fs=1: Mask beats Full32") and "holds (significant)" in fs1
     assert fs10.startswith(f"{s3}, fs=10: Full32 beats Mask") and "does not hold" in fs10
+
+
+def test_paper_md_marks_a_step_partial_from_its_results_not_a_later_killed_run(tmp_path):
+    from torchrl_flowvla.paper_report import write_paper
+
+    def step(name, **record):
+        folder = tmp_path / name / "ci"
+        (folder / ".hydra").mkdir(parents=True)
+        (folder / ".hydra" / "overrides.yaml").write_text("- preset=ci\n")  # a later full run
+        (folder / "summary.md").write_text("# s\n")
+        (folder / "results.json").write_text(json.dumps({"policies": [], **record}))
+
+    step("tabletop_conditions", pending=["image (drop)"], overrides=["preset=ci"])
+    step("tabletop_horizon", pending=[], overrides=["preset=ci", "horizon.H=[10,20]"])
+    step("tabletop_padded", pending=[], overrides=["preset=ci"])
+    table = write_paper(tmp_path, "ci").read_text()
+    assert "| tabletop_conditions | 0 | - | partial (pending: image (drop)) |" in table
+    assert "| tabletop_horizon | 0 | - | partial (horizon.H=[10,20]) |" in table
+    assert "| tabletop_padded | 0 | - | done |" in table

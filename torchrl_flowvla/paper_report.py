@@ -251,13 +251,19 @@ _NEUTRAL = (
 )
 
 
-def _narrowing_overrides(folder: Path) -> list[str]:
-    """The overrides of the step's last run that change what it covers (its Hydra record),
-    e.g. ``horizon.H=[10,20]`` or ``train_missing=false``: the step is then partial."""
-    path = folder / ".hydra" / "overrides.yaml"
-    if not path.exists():
-        return []
-    items = [line[2:].strip() for line in path.read_text().splitlines() if line.startswith("- ")]
+def _narrowing_overrides(folder: Path, data: dict | None = None) -> list[str]:
+    """The overrides that change what the step's results cover, e.g. ``horizon.H=[10,20]``
+    or ``train_missing=false``: the step is then partial. Read from results.json (the run
+    that wrote the results) when it records them, else from the Hydra record of the last
+    run (which a later, killed run may have rewritten)."""
+    if isinstance(data, dict) and isinstance(data.get("overrides"), list):
+        items = [str(o) for o in data["overrides"]]
+    else:
+        path = folder / ".hydra" / "overrides.yaml"
+        if not path.exists():
+            return []
+        lines = path.read_text().splitlines()
+        items = [line[2:].strip() for line in lines if line.startswith("- ")]
     return [o for o in items if not o.lstrip("+~").startswith(_NEUTRAL)]
 
 
@@ -298,6 +304,7 @@ def write_paper(root: str | Path, preset: str) -> Path:
         folder = root / step / preset
         rec = record.get(step, {})
         compute = None
+        data = None
         if (folder / "results.json").exists():
             data = json.loads((folder / "results.json").read_text())
             if isinstance(data, dict) and "policies" in data:
@@ -309,7 +316,10 @@ def write_paper(root: str | Path, preset: str) -> Path:
                 compute = float(data["wall_time_s"])
                 total += compute
         status = "done" if (folder / "summary.md").exists() else "not run"
-        narrowed = _narrowing_overrides(folder)
+        narrowed = _narrowing_overrides(folder, data)
+        pending = data.get("pending") if isinstance(data, dict) else None
+        if pending and status == "done":
+            narrowed = [*narrowed, f"pending: {', '.join(map(str, pending))}"]
         if narrowed and status == "done":
             status = f"partial ({', '.join(narrowed)})"
         if rec.get("exit"):

@@ -135,6 +135,7 @@ def run(cfg: DictConfig, run) -> dict:
         "rows": result_rows(rows, experiment="tabletop_conditions", recipe_key="recipe"),
         "claims": claims,
         "summary": summary,
+        "pending": [f"{p} (drop)" for p in pending],
     }
 
 

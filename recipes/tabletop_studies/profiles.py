@@ -158,7 +158,7 @@ def other_profiles(cfg: DictConfig) -> tuple[list[dict], list[str]]:
             if 1 in q and len(q) > 1:
                 hi = max(q)
                 gap = sum(q[1]) / len(q[1]) - sum(q[hi]) / len(q[hi])
-            label = ", ".join(f"{k}={v_}" for k, v_ in key)
+            label = ", ".join(f"{k}={v_}" for k, v_ in key if k != "roles")  # roles: bookkeeping
             out.append(
                 {
                     "recipe": f"{name} {label}",
@@ -329,6 +329,26 @@ def profile_claim(families: dict) -> str:
     )
 
 
+_SHORT = (
+    ("tabletop ", ""),
+    ("mnist_image_to_text ", "MNIST "),
+    ("class_to_image ", "class-to-image "),
+    ("toy_ring ", "toy "),
+    ("schedule=", ""),
+    ("condition=", "condition "),
+    ("encoder_width=", "encoder "),
+    ("decoder_depth=", "decoder depth "),
+    (", dataset=mnist", ""),
+)
+
+
+def _short(recipe: str) -> str:
+    """A legend label: the recipe name without the table's key=value spelling."""
+    for old, new in _SHORT:
+        recipe = recipe.replace(old, new)
+    return recipe
+
+
 def plot(profiles: list[dict], path: Path) -> Path:
     import matplotlib
 
@@ -339,12 +359,23 @@ def plot(profiles: list[dict], path: Path) -> Path:
         ("tabletop VLA policies", [p for p in profiles if p["family"] == "tabletop"]),
         ("toy, MNIST, class-to-image", [p for p in profiles if p["family"] != "tabletop"]),
     ]
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), sharey=True)
-    for ax, (title, ps) in zip(axes, groups, strict=True):
-        for p in ps:
+    # Colour by curve within a panel, line style by family (tab10 repeats after ten curves);
+    # each panel's legend sits below it so that it hides no curve.
+    styles = {"toy_ring": ":", "mnist_image_to_text": "--", "class_to_image": "-."}
+    ncols = (2, 1)
+    rows = max(-(-len(ps) // n) for (_, ps), n in zip(groups, ncols, strict=True))
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8 + 0.12 * rows), sharey=True)
+    for ax, (title, ps), ncol in zip(axes, groups, ncols, strict=True):
+        colours = plt.get_cmap("tab20")
+        for i, p in enumerate(ps):
             m = min(p["v"])
             ax.plot(
-                p["t"], [v / m for v in p["v"]], lw=1.2, label=p["recipe"].replace("tabletop ", "")
+                p["t"],
+                [v / m for v in p["v"]],
+                lw=1.3,
+                color=colours(i % 20),
+                ls=styles.get(p["family"], "-"),
+                label=_short(p["recipe"]),
             )
         ax.axvspan(0, 0.05, color="orange", alpha=0.15)
         ax.set_yscale("log")
@@ -353,7 +384,9 @@ def plot(profiles: list[dict], path: Path) -> Path:
         ax.grid(alpha=0.3)
         top = ax.secondary_xaxis("top", functions=(lambda t: 1 - t, lambda tau: 1 - tau))
         top.set_xlabel("OpenPI tau = 1 - t", fontsize=8)
-        ax.legend(fontsize=5)
+        ax.legend(
+            fontsize=6, loc="upper center", bbox_to_anchor=(0.5, -0.24), ncol=ncol, frameon=False
+        )
     axes[0].set_ylabel("held-out v-MSE / its minimum")
     fig.tight_layout()
     out = save_figure(fig, path, dpi=120)

@@ -26,6 +26,7 @@ import sys
 from pathlib import Path
 
 import hydra
+from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 import torchrl_flowvla  # noqa: F401  (sets MUJOCO_GL)
@@ -87,7 +88,13 @@ def main(cfg: DictConfig) -> None:
             for line in report["summary"]
         ]
     spent = ledger()
-    run.write_results(report["rows"], claims=report["claims"], **spent)
+    run.write_results(
+        report["rows"],
+        claims=report["claims"],
+        pending=report.get("pending", []),
+        overrides=list(HydraConfig.get().overrides.task),  # what this result covers
+        **spent,
+    )
     lines = [
         *report["summary"],
         "",

@@ -114,8 +114,8 @@ hydra:
     task:
     - study=conditions
     - preset=cpu
-    - root=results
     - data_path=/tmp/demos_v2
+    - root=results
     - train_missing=false
   job:
     name: run

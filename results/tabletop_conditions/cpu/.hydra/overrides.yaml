@@ -1,5 +1,5 @@
 - study=conditions
 - preset=cpu
-- root=results
 - data_path=/tmp/demos_v2
+- root=results
 - train_missing=false
