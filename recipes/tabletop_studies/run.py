@@ -88,6 +88,7 @@ def main(cfg: DictConfig) -> None:
             for line in report["summary"]
         ]
     spent = ledger()
+    n = len(spent["policies"])
     run.write_results(
         report["rows"],
         claims=report["claims"],
@@ -99,7 +100,7 @@ def main(cfg: DictConfig) -> None:
         *report["summary"],
         "",
         f"Compute, cached work included: {spent['training_s']:.0f} s of training "
-        f"({len(spent['policies'])} policies) and {spent['episodes_s']:.0f} s of episodes "
+        f"({n} {'policy' if n == 1 else 'policies'}) and {spent['episodes_s']:.0f} s of episodes "
         "(their wall time over the workers).",
         "",
         f"Wall time of this invocation: {run.elapsed:.0f} s (cached policies and cells cost "

@@ -4,11 +4,13 @@ preset_name: ${hydra:runtime.choices.preset}
 out_dir: ${root}/tabletop_${study}/${preset_name}
 schedules_dir: ${root}/tabletop_schedules/${preset_name}
 long_train_dir: ${root}/tabletop_horizon/${preset_name}/train
+conditions_train_dir: ${root}/tabletop_conditions/${preset_name}/train
 data_path: /tmp/demos_v2
 device: cpu
 logger: none
 threads: 1
 parallel_runs: 2
+train_missing: true
 fs:
 - 1
 - 10

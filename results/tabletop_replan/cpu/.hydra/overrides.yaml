@@ -1,4 +1,4 @@
 - study=replan
 - preset=cpu
-- root=results
 - data_path=/tmp/demos_v2
+- root=results

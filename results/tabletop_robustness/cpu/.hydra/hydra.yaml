@@ -114,8 +114,8 @@ hydra:
     task:
     - study=robustness
     - preset=cpu
-    - root=results
     - data_path=/tmp/demos_v2
+    - root=results
   job:
     name: run
     chdir: false

@@ -116,11 +116,10 @@ hydra:
     - preset=cpu
     - data_path=/tmp/demos_v2
     - root=results
-    - parallel_runs=2
   job:
     name: run
     chdir: false
-    override_dirname: data_path=/tmp/demos_v2,parallel_runs=2,preset=cpu,root=results,study=shift_sweep
+    override_dirname: data_path=/tmp/demos_v2,preset=cpu,root=results,study=shift_sweep
     id: ???
     num: ???
     config_name: config

@@ -2,4 +2,3 @@
 - preset=cpu
 - data_path=/tmp/demos_v2
 - root=results
-- parallel_runs=2
