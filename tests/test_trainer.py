@@ -121,7 +121,10 @@ def test_checkpoints_are_kept_and_resume_is_bit_identical(tmp_path):
     part.fit(stop_after=12)  # "killed" after 12 steps: the last checkpoint is step 10
     resumed, resumed_head = make(tmp_path / "part")
     assert resumed.resume() == 10
+    ckpt10 = torch.load(tmp_path / "part" / "checkpoints" / "ckpt-00000010.pt", weights_only=True)
+    assert ckpt10["train_seconds"] > 0 and resumed.train_seconds == ckpt10["train_seconds"]
     resumed.fit()
+    assert resumed.train_seconds > ckpt10["train_seconds"]  # the resumed leg adds to the first
     assert torch.equal(flat(resumed_head), flat(full_head))
     assert torch.equal(flat(resumed.inference_model()), flat(full.inference_model()))
 

@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 from torchrl_flowvla.io import atomic_write_text
+from torchrl_flowvla.training.recipe import training_seconds
 
 __all__ = ["write_paper", "SECTIONS"]
 
@@ -269,7 +270,7 @@ def _narrowing_overrides(folder: Path, data: dict | None = None) -> list[str]:
 
 def _training_s(run_dir: Path) -> float:
     try:
-        return float(json.loads((run_dir / "results.json").read_text()).get("wall_seconds") or 0.0)
+        return training_seconds(json.loads((run_dir / "results.json").read_text()))
     except (OSError, json.JSONDecodeError):
         return 0.0
 

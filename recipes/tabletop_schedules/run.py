@@ -40,7 +40,7 @@ from torchrl_flowvla.evaluation.tables import (
     success_rates,
 )
 from torchrl_flowvla.io import atomic_write_text
-from torchrl_flowvla.training.recipe import start_run
+from torchrl_flowvla.training.recipe import start_run, training_seconds
 
 TRAIN = Path(__file__).resolve().parents[1] / "tabletop_vla" / "train.py"
 
@@ -252,8 +252,7 @@ def main(cfg: DictConfig) -> None:
     fss = sorted({r["fs"] for r in rows})
     policies = [ev_dir.parent.parent for ev_dir in ev_dirs]  # runs/<key>/closed_loop/<cell>
     training_s = sum(
-        float(json.loads((p / "results.json").read_text()).get("wall_seconds") or 0.0)
-        for p in policies
+        training_seconds(json.loads((p / "results.json").read_text())) for p in policies
     )
     episodes_s = sum(float(r.get("wall_s", 0.0)) for r in rows) / int(cfg.closed_loop.workers)
     run.write_results(

@@ -33,6 +33,7 @@ from torchrl_flowvla.evaluation.closed_loop import EvalConfig, Evaluator
 from torchrl_flowvla.evaluation.tables import EPISODE, paired_comparison, success_rates
 from torchrl_flowvla.policies import FlowVLAPolicy
 from torchrl_flowvla.policies.flow_vla import SchemaError
+from torchrl_flowvla.training.recipe import training_seconds
 
 RECIPES = Path(__file__).resolve().parents[1]
 TRAIN = RECIPES / "tabletop_vla" / "train.py"
@@ -219,7 +220,7 @@ def ledger() -> dict:
     for d in LEDGER["policies"]:
         path = Path(d) / "results.json"
         if path.exists():
-            train_s += float(json.loads(path.read_text()).get("wall_seconds") or 0.0)
+            train_s += training_seconds(json.loads(path.read_text()))
     return {
         "policies": list(LEDGER["policies"]),
         "training_s": round(train_s, 1),

@@ -335,6 +335,7 @@ def train_and_profile(cfg, run, demos, policy, policy_cfg, key, run_dir, train_e
         "train_episodes": len(train_eps),
         "heldout_episodes": len(held_eps),
         "wall_seconds": round(time.time() - start, 1),
+        "train_seconds": round(trainer.train_seconds, 1),  # over every resume of the run
         "history": history,
         "rows": rows,
     }

@@ -84,3 +84,12 @@ def start_run(cfg: DictConfig, name: str, validate: Callable[[DictConfig], None]
         logger=make_logger(cfg.logger, name, out_dir / "logs"),
         start=time.time(),
     )
+
+
+def training_seconds(results: dict) -> float:
+    """A run's training time from its results.json: ``train_seconds`` (summed over every
+    resume) when recorded, else the last invocation's ``wall_seconds`` (older runs)."""
+    value = results.get("train_seconds")
+    if value is None:
+        value = results.get("wall_seconds")
+    return float(value or 0.0)

@@ -330,6 +330,7 @@ class Trainer:
         self.progress = progress
         self.on_step = on_step
         self.step = 0
+        self.train_seconds = 0.0  # fit() wall time over every resume of this run
         self.history: list[dict] = []
         groups = self._groups(param_groups)
         self.optimizer = torch.optim.AdamW(
@@ -406,6 +407,7 @@ class Trainer:
             "source": source_state if source_state is not None else self._source_state(),
             "config": self._identity(),
             "history": self.history,
+            "train_seconds": self.train_seconds,
         }
         path = directory / f"ckpt-{self.step:08d}.pt"
         tmp = path.with_name(f".{path.name}.tmp")
@@ -463,6 +465,7 @@ class Trainer:
             self.source.load_state_dict(ckpt["source"])
         self.step = int(ckpt["step"])
         self.history = list(ckpt.get("history", []))
+        self.train_seconds = float(ckpt.get("train_seconds", 0.0))  # older checkpoints: 0
         return self.step
 
     # -- training ---------------------------------------------------------------------------
@@ -481,6 +484,7 @@ class Trainer:
         )
         source_state = self._source_state()
         start, start_step, budget = time.perf_counter(), self.step, stop_after
+        spent_before = self.train_seconds
         autocast = (
             torch.autocast(self.device.type, dtype=torch.bfloat16) if cfg.amp == "bf16" else _null()
         )
@@ -525,6 +529,7 @@ class Trainer:
                 if self.on_step is not None:
                     self.on_step(self.step, metrics)
                 bar.update(1)
+                self.train_seconds = spent_before + time.perf_counter() - start
                 if (
                     self.out_dir is not None
                     and self._is_main
