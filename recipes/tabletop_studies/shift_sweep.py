@@ -126,10 +126,13 @@ def scatter_points(rows: list[dict]) -> tuple[list[dict], list[str]]:
         return points, ["not testable: no recipe with both fs"]
     above = sum(p["y"] >= p["x"] for p in points)
     margin = sum(p["y"] - p["x"] for p in points) / len(points)
+    below = [p["recipe"] for p in points if p["y"] < p["x"] and p["p"] < 0.05]
     return points, [
         f"every recipe on or above the diagonal (fs={lo} >= fs={hi}; the paper: 18 of 18): "
-        f"{'holds' if above == len(points) else f'{above} of {len(points)}'}; mean margin "
-        f"{100 * margin:+.1f} points (the paper: +5.4)"
+        f"{'holds' if above == len(points) else 'does not hold'}: {above} of {len(points)}; "
+        f"significantly below it (McNemar p < 0.05): {', '.join(below) if below else 'none'}",
+        f"the mean one-step margin is positive (the paper: +5.4 points): "
+        f"{'holds' if margin > 0 else 'does not hold'}: {100 * margin:+.1f} points",
     ]
 
 
