@@ -1,0 +1,5 @@
+- preset=cpu
+- out_dir=results/tabletop_vla/cpu
+- device=cpu
+- data.path=/tmp/demos_v2
+- threads=1
