@@ -244,6 +244,7 @@ _NEUTRAL = (
     "preset=",
     "root=",
     "data_path=",
+    "data.path=",
     "out_dir=",
     "device=",
     "threads=",

@@ -129,10 +129,13 @@ def train_and_evaluate(cfg: DictConfig, schedule: str, out_dir: Path) -> Path:
         line.split()[2].rstrip(":") for line in lines if line.startswith("[tabletop_vla] run ")
     )
     evals = sorted((out_dir / "train" / "runs" / key / "closed_loop").iterdir())
-    want = EvalConfig(**fields)
+    want = EvalConfig(**fields).identity()
+    # the whole identity: other studies add cells to the same policy (the varied set, a
+    # probe, a mask, another r) whose fs and jobs can equal this study's
+    keys = set(want) | {"perturbation", "mask"}
     for ev_dir in evals:
         identity = json.loads((ev_dir / "eval_config.json").read_text())
-        if identity["fs"] == want.fs and identity["jobs"] == want.identity()["jobs"]:
+        if all(identity.get(k) == want.get(k) for k in keys):
             return ev_dir
     raise RuntimeError(f"no closed-loop results for {schedule} under run {key}")
 
