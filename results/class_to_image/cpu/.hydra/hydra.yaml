@@ -114,11 +114,12 @@ hydra:
     task:
     - preset=cpu
     - out_dir=results/class_to_image/cpu
-    - +threads=1
+    - device=cpu
+    - threads=1
   job:
     name: train
     chdir: false
-    override_dirname: +threads=1,out_dir=results/class_to_image/cpu,preset=cpu
+    override_dirname: device=cpu,out_dir=results/class_to_image/cpu,preset=cpu,threads=1
     id: ???
     num: ???
     config_name: config

@@ -1,3 +1,4 @@
 - preset=cpu
 - out_dir=results/class_to_image/cpu
-- +threads=1
+- device=cpu
+- threads=1

@@ -10,7 +10,7 @@ device: cpu
 logger: none
 threads: 1
 parallel_runs: 2
-train_missing: false
+train_missing: true
 fs:
 - 1
 - 10

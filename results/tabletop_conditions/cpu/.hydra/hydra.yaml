@@ -114,13 +114,14 @@ hydra:
     task:
     - study=conditions
     - preset=cpu
-    - data_path=/tmp/demos_v2
     - root=results
-    - train_missing=false
+    - device=cpu
+    - data_path=/tmp/demos_v2
+    - threads=1
   job:
     name: run
     chdir: false
-    override_dirname: data_path=/tmp/demos_v2,preset=cpu,root=results,study=conditions,train_missing=false
+    override_dirname: data_path=/tmp/demos_v2,device=cpu,preset=cpu,root=results,study=conditions,threads=1
     id: ???
     num: ???
     config_name: config

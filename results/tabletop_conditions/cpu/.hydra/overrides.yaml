@@ -1,5 +1,6 @@
 - study=conditions
 - preset=cpu
-- data_path=/tmp/demos_v2
 - root=results
-- train_missing=false
+- device=cpu
+- data_path=/tmp/demos_v2
+- threads=1

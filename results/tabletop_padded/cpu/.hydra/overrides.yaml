@@ -1,4 +1,6 @@
 - study=padded
 - preset=cpu
-- data_path=/tmp/demos_v2
 - root=results
+- device=cpu
+- data_path=/tmp/demos_v2
+- threads=1

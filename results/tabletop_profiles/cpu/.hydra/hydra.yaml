@@ -114,12 +114,14 @@ hydra:
     task:
     - study=profiles
     - preset=cpu
-    - data_path=/tmp/demos_v2
     - root=results
+    - device=cpu
+    - data_path=/tmp/demos_v2
+    - threads=1
   job:
     name: run
     chdir: false
-    override_dirname: data_path=/tmp/demos_v2,preset=cpu,root=results,study=profiles
+    override_dirname: data_path=/tmp/demos_v2,device=cpu,preset=cpu,root=results,study=profiles,threads=1
     id: ???
     num: ???
     config_name: config

@@ -113,12 +113,14 @@ hydra:
     - hydra.mode=RUN
     task:
     - preset=cpu
-    - data_path=/tmp/demos_v2
     - out_dir=results/tabletop_schedules/cpu
+    - device=cpu
+    - data_path=/tmp/demos_v2
+    - threads=1
   job:
     name: run
     chdir: false
-    override_dirname: data_path=/tmp/demos_v2,out_dir=results/tabletop_schedules/cpu,preset=cpu
+    override_dirname: data_path=/tmp/demos_v2,device=cpu,out_dir=results/tabletop_schedules/cpu,preset=cpu,threads=1
     id: ???
     num: ???
     config_name: config

@@ -1,3 +1,5 @@
 - preset=cpu
-- data_path=/tmp/demos_v2
 - out_dir=results/tabletop_schedules/cpu
+- device=cpu
+- data_path=/tmp/demos_v2
+- threads=1

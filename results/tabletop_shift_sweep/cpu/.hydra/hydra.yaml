@@ -114,12 +114,14 @@ hydra:
     task:
     - study=shift_sweep
     - preset=cpu
-    - data_path=/tmp/demos_v2
     - root=results
+    - device=cpu
+    - data_path=/tmp/demos_v2
+    - threads=1
   job:
     name: run
     chdir: false
-    override_dirname: data_path=/tmp/demos_v2,preset=cpu,root=results,study=shift_sweep
+    override_dirname: data_path=/tmp/demos_v2,device=cpu,preset=cpu,root=results,study=shift_sweep,threads=1
     id: ???
     num: ???
     config_name: config

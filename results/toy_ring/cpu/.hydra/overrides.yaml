@@ -1,3 +1,4 @@
 - preset=cpu
 - out_dir=results/toy_ring/cpu
-- +threads=1
+- device=cpu
+- threads=1
