@@ -64,6 +64,30 @@ def test_a_rerun_reads_every_cell_from_the_cache(study):
     assert [p.read_text() for p in episodes] == before  # ran no episode
 
 
+def test_another_studys_cell_on_the_same_policy_is_not_read_as_this_table(study):
+    import shutil
+
+    out, _ = study
+    summary = (out / "summary.md").read_text()
+    cell = sorted(out.glob("train/runs/*/closed_loop/*"))[0]
+    # a varied-set cell (shift_sweep) with the same fs and jobs, sorted first, every episode
+    # flipped: a table read from it would change
+    fake = cell.parent / "000000000000"
+    shutil.copytree(cell, fake)
+    identity = json.loads((fake / "eval_config.json").read_text())
+    (fake / "eval_config.json").write_text(json.dumps({**identity, "perturbation": "varied"}))
+    rows = [json.loads(line) for line in (fake / "episodes.jsonl").read_text().splitlines()]
+    flipped = [{**r, "success": not r["success"]} for r in rows]
+    (fake / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in flipped))
+    try:
+        again = run("preset=ci", f"out_dir={out}", "schedules=[uniform,pure_noise]")
+        assert again.returncode == 0, again.stdout[-2000:]
+        table = lambda text: [ln for ln in text.splitlines() if ln.startswith("| ")]  # noqa: E731
+        assert table((out / "summary.md").read_text()) == table(summary)
+    finally:
+        shutil.rmtree(fake)
+
+
 @pytest.mark.parametrize(
     "overrides, match",
     [

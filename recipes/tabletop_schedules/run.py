@@ -125,19 +125,15 @@ def train_and_evaluate(cfg: DictConfig, schedule: str, out_dir: Path) -> Path:
             f"training/evaluating {schedule} failed (exit {child.returncode}); rerun to "
             f"resume. Last output:\n{''.join(lines[-40:])}"
         )
-    key = next(
-        line.split()[2].rstrip(":") for line in lines if line.startswith("[tabletop_vla] run ")
-    )
-    evals = sorted((out_dir / "train" / "runs" / key / "closed_loop").iterdir())
-    want = EvalConfig(**fields).identity()
-    # the whole identity: other studies add cells to the same policy (the varied set, a
-    # probe, a mask, another r) whose fs and jobs can equal this study's
-    keys = set(want) | {"perturbation", "mask"}
-    for ev_dir in evals:
-        identity = json.loads((ev_dir / "eval_config.json").read_text())
-        if all(identity.get(k) == want.get(k) for k in keys):
-            return ev_dir
-    raise RuntimeError(f"no closed-loop results for {schedule} under run {key}")
+    # the run names the folder of the cell it evaluated (its own key of the EvalConfig): no
+    # guessing among the other cells that other studies add to the same policy
+    marker = "[tabletop_vla] closed-loop evaluation -> "
+    found = [line[len(marker) :].strip() for line in lines if line.startswith(marker)]
+    if not found:
+        raise RuntimeError(
+            f"no closed-loop results for {schedule}; its output:\n{''.join(lines[-40:])}"
+        )
+    return Path(found[-1])
 
 
 def read_episodes(ev_dir: Path) -> list[dict]:
