@@ -98,3 +98,41 @@ def test_bad_lerobot_datasets_are_refused(datasets_pair, tmp_path):
         LeRobotDemos(broken)
     with pytest.raises(FileExistsError, match="exists"):
         export_lerobot(TabletopDemos(datasets_pair[0].path), root)
+
+
+def _edit_jsonl(path: Path, edit) -> None:
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    edit(rows)
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+
+def test_edited_lerobot_metadata_is_refused(datasets_pair, tmp_path):
+    """meta/ is checked against the parquet columns: an instruction edited in tasks.jsonl,
+    an episode relabelled to another task, a wrong length (each loads silently without the
+    check)."""
+    _, root = datasets_pair
+
+    def copy(name):
+        dst = tmp_path / name
+        shutil.copytree(root, dst)
+        return dst
+
+    letter = copy("letter")  # "lift the blue block" -> "lift the blbe block"
+    _edit_jsonl(
+        letter / "meta" / "tasks.jsonl",
+        lambda rows: rows[-1].update(task=rows[-1]["task"].replace("blue", "blbe")),
+    )
+    with pytest.raises(DatasetError, match="frames have tasks"):
+        LeRobotDemos(letter)
+    relabel = copy("relabel")  # episode 0 (goal/6) given goal/8's task_id
+
+    def other_task(rows):
+        rows[0]["task_id"] = rows[-1]["task_id"]
+
+    _edit_jsonl(relabel / "meta" / "episodes.jsonl", other_task)
+    with pytest.raises(DatasetError, match="names two instructions"):
+        LeRobotDemos(relabel)
+    length = copy("length")
+    _edit_jsonl(length / "meta" / "episodes.jsonl", lambda rows: rows[1].update(length=3))
+    with pytest.raises(DatasetError, match="episode 1 has .* frames but length 3"):
+        LeRobotDemos(length)

@@ -12,7 +12,12 @@ from torchrl.data.vla import validate_vla_tensordict
 from torchrl.envs import ParallelEnv, SerialEnv
 from torchrl.envs.utils import check_env_specs
 
-from torchrl_flowvla.envs import PERTURBATIONS, SUITES, TabletopEnv, make_env, suite_tasks
+from torchrl_flowvla.data.tabletop_demos import (
+    MANIFEST_CHECKSUM,
+    manifest_checksum,
+    seal_manifest,
+)
+from torchrl_flowvla.envs import PERTURBATIONS, SUITES, TabletopEnv, make_env, suite_tasks, task_id
 from torchrl_flowvla.envs.experts import ScriptedExpert
 from torchrl_flowvla.envs.perturbations import make_variant
 from torchrl_flowvla.envs.tabletop import expert_episode_seed
@@ -436,16 +441,45 @@ def test_corrupt_datasets_fail_clearly(small_dataset, tmp_path):
     bad = _copy(small_dataset, tmp_path / "episodes")
     manifest = json.loads((bad / "manifest.json").read_text())
     manifest["episodes"][1]["start"] += 1
+    manifest[MANIFEST_CHECKSUM] = manifest_checksum(manifest)  # resealed: the range check
     (bad / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(DatasetError, match="episode 1"):
         TabletopDemos(bad)
 
-    def edited(name, edit):
+    def edited(name, edit, reseal=True):
+        """A copy whose manifest is edited; resealed, so a structural check is what fires."""
         bad = _copy(small_dataset, tmp_path / name)
         manifest = json.loads((bad / "manifest.json").read_text())
         edit(manifest)
+        if reseal:
+            manifest[MANIFEST_CHECKSUM] = manifest_checksum(manifest)
         (bad / "manifest.json").write_text(json.dumps(manifest))
         return bad
+
+    # a manifest edited after writing is refused at open time, without verify=True
+    def one_letter(m):  # "lift the blue block" -> "lift the blbe block"
+        tid = next(iter(m["instructions"]))
+        m["instructions"][tid] = m["instructions"][tid].replace("blue", "blbe")
+
+    def other_task(m):  # goal/8's episode relabelled as goal/9's
+        m["episodes"][0]["task_id"] = task_id("goal", 9)
+
+    with pytest.raises(DatasetError, match="does not match its checksum"):
+        TabletopDemos(edited("letter", one_letter, reseal=False))
+    with pytest.raises(DatasetError, match="does not match its checksum"):
+        TabletopDemos(edited("task_edit", other_task, reseal=False))
+    # a resealed task_id edit still disagrees with the stored task_id column
+    with pytest.raises(DatasetError, match="episode 0 has task_id"):
+        TabletopDemos(edited("task_resealed", other_task))
+    # a manifest from before checksums is refused with the fix, and --seal fixes it
+    unsealed = edited("unsealed", lambda m: m.pop(MANIFEST_CHECKSUM), reseal=False)
+    with pytest.raises(DatasetError, match="--seal"):
+        TabletopDemos(unsealed)
+    seal_manifest(unsealed)
+    assert (
+        TabletopDemos(unsealed).manifest["episodes"]
+        == TabletopDemos(small_dataset).manifest["episodes"]
+    )
 
     bad = _copy(small_dataset, tmp_path / "utf8")
     (bad / "manifest.json").write_bytes(b'{"config": "\xff\xfe"}')

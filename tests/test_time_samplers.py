@@ -234,3 +234,18 @@ def test_density_of_shift_is_jacobian_correct():
     assert s.density(t).item() == pytest.approx(numeric.item(), rel=1e-5)
     # at t = 0 the Jacobian is alpha and the uniform base density is 1
     assert s.density(torch.tensor([0.0], dtype=torch.float64)).item() == pytest.approx(3.0)
+
+
+@pytest.mark.parametrize(
+    "spec, needle",
+    [
+        ("shift(True)", "shift: alpha must be a number, not a boolean, got alpha=True"),
+        ("beta(1, False)", "beta: b must be a number, not a boolean, got b=False"),
+        ("logit_normal(m=True)", "logit_normal: m must be a number, not a boolean, got m=True"),
+    ],
+)
+def test_a_boolean_argument_is_named(spec, needle):
+    """A boolean in a spec string is refused by the sampler's own check, which names the
+    argument (the parser used to refuse it without saying which one)."""
+    with pytest.raises(TypeError, match=re.escape(needle)):
+        make_time_sampler(spec)

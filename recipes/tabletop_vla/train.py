@@ -32,7 +32,7 @@ from omegaconf import DictConfig, OmegaConf
 
 import torchrl_flowvla  # noqa: F401  (sets MUJOCO_GL before torchrl imports mujoco)
 from torchrl_flowvla.components import make_time_sampler, velocity_profile
-from torchrl_flowvla.components.encoders import WordTokenizer
+from torchrl_flowvla.components.encoders import TaskTokenizer, WordTokenizer
 from torchrl_flowvla.data.lerobot_format import LeRobotDemos, is_lerobot_dataset
 from torchrl_flowvla.data.tabletop_demos import (
     DatasetError,
@@ -63,9 +63,13 @@ from torchrl_flowvla.io import (
     write_json,
 )
 from torchrl_flowvla.policies import FlowVLAConfig, FlowVLAPolicy
+from torchrl_flowvla.policies.config import LEVER_DEFAULTS
 from torchrl_flowvla.policies.flow_vla import SchemaError
-from torchrl_flowvla.training.recipe import start_run
+from torchrl_flowvla.training.recipe import environment_record, start_run
 from torchrl_flowvla.training.trainer import Trainer, TrainerConfig
+
+#: the loader's augmentation fields (``data.*``) and their off values
+LOADER_DEFAULTS = {"random_shift": 0, "color_jitter": 0.0}
 
 TRAINER_FIELDS = (
     "steps",
@@ -133,6 +137,7 @@ def eval_config(cfg: DictConfig) -> EvalConfig:
         suites=list(c.suites if c.suites is not None else cfg.data.suites),
         tasks=[int(t) for t in (c.tasks if c.tasks is not None else cfg.data.tasks)],
         init_states=int(c.init_states),
+        init_indices=None if c.get("init_indices") is None else [int(i) for i in c.init_indices],
         fs=[int(f) for f in c.fs],
         replan=int(c.replan),
         seed=int(c.seed),
@@ -208,6 +213,11 @@ def run_key(cfg: DictConfig, dataset: dict) -> str:
     keep["data"].pop("image_size")
     keep["data"].pop("action_dim")
     keep["train"].pop("stop_after")
+    # levers added later hash only when on, so every earlier run keeps its key
+    for section, defaults in (("policy", LEVER_DEFAULTS), ("data", LOADER_DEFAULTS)):
+        for name, off in defaults.items():
+            if keep[section].get(name, off) == off:
+                keep[section].pop(name, None)
     keep["dataset"] = dataset
     return hashlib.sha256(json.dumps(keep, sort_keys=True).encode()).hexdigest()[:12]
 
@@ -275,7 +285,12 @@ def train_and_profile(cfg, run, demos, policy, policy_cfg, key, run_dir, train_e
     # 3. training (cached and resumable by config hash)
     loss = policy.loss_module()
     source = demos.chunk_loader(
-        policy_cfg.H, int(cfg.train.batch_size), seed=int(cfg.train.seed), episodes=train_eps
+        policy_cfg.H,
+        int(cfg.train.batch_size),
+        seed=int(cfg.train.seed),
+        episodes=train_eps,
+        random_shift=int(cfg.data.get("random_shift", 0)),
+        color_jitter=float(cfg.data.get("color_jitter", 0.0)),
     )
     trainer = Trainer(
         loss,
@@ -336,6 +351,7 @@ def train_and_profile(cfg, run, demos, policy, policy_cfg, key, run_dir, train_e
         "heldout_episodes": len(held_eps),
         "wall_seconds": round(time.time() - start, 1),
         "train_seconds": round(trainer.train_seconds, 1),  # over every resume of the run
+        **environment_record(),  # threads and versions: the weights depend on them
         "history": history,
         "rows": rows,
     }
@@ -396,7 +412,9 @@ def main(cfg: DictConfig) -> None:
         image_size=data_cfg["image_size"],
         action_dim=data_cfg["action_dim"],
         state_dim=data_cfg["state_dim"],
-        vocab=WordTokenizer.build_vocab(instructions),
+        vocab=(TaskTokenizer if cfg.policy.language_mode == "task" else WordTokenizer).build_vocab(
+            instructions
+        ),
     )
     key = run_key(cfg, {"committed_steps": len(demos), **data_cfg})
     run_dir = out_dir / "runs" / key
@@ -455,9 +473,14 @@ def main(cfg: DictConfig) -> None:
         write_json(run_dir / "results.json", results)
         write_json(out_dir / "results.json", results)
         video = copy_success_video(ev_dir, out_dir)
+        inits = (
+            f"0..{ev_cfg.init_states - 1}"
+            if ev_cfg.init_indices is None
+            else ", ".join(str(i) for i in ev_cfg.init_indices)
+        )
         lines += [
             f"## Closed loop: {len(ev_cfg.jobs())} episodes per fs (init states "
-            f"0..{ev_cfg.init_states - 1} of the evaluation set, never a demo's), r="
+            f"{inits} of the evaluation set, never a demo's), r="
             f"{ev_cfg.replan}, H={policy_cfg.H}",
             "",
             "Success (%), Wilson 95% half-width:",

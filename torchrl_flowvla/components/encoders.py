@@ -9,7 +9,20 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-__all__ = ["ConvImageEncoder", "CameraEncoder", "WordTokenizer", "LanguageEncoder", "StateEncoder"]
+__all__ = [
+    "ConvImageEncoder",
+    "CameraEncoder",
+    "SpatialSoftmax",
+    "FiLM",
+    "WordTokenizer",
+    "TaskTokenizer",
+    "LanguageEncoder",
+    "StateEncoder",
+    "POOLINGS",
+]
+
+#: how a camera's feature map becomes tokens: average pooling to a grid, or keypoints
+POOLINGS = ("avg", "spatial_softmax")
 
 
 class ConvImageEncoder(nn.Module):
@@ -54,6 +67,48 @@ def _groups(channels: int) -> int:
     return next(g for g in (8, 4, 2, 1) if channels % g == 0)
 
 
+class FiLM(nn.Module):
+    """Feature-wise linear modulation of a feature map by a condition vector:
+    ``h = (1 + gamma(c)) h + beta(c)`` per channel (LIBERO's ResnetEncoder language FiLM).
+    The projection starts at zero, so a new FiLM layer is the identity."""
+
+    def __init__(self, cond_dim: int, channels: int) -> None:
+        super().__init__()
+        self.proj = nn.Linear(cond_dim, 2 * channels)
+        nn.init.zeros_(self.proj.weight)
+        nn.init.zeros_(self.proj.bias)
+
+    def forward(self, h: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        gamma, beta = self.proj(cond).unsqueeze(-1).unsqueeze(-1).chunk(2, dim=1)
+        return (1.0 + gamma) * h + beta
+
+
+class SpatialSoftmax(nn.Module):
+    """Keypoint tokens from a feature map ``[B, C, h, w]`` (robomimic's spatial softmax):
+    a 1x1 convolution gives ``keypoints`` attention maps, each softmaxed over the positions;
+    keypoint ``k`` is its expected ``(x, y)`` in ``[-1, 1]`` and the features it attends to,
+    ``[B, keypoints, C + 2]``."""
+
+    def __init__(self, channels: int, keypoints: int) -> None:
+        super().__init__()
+        if keypoints < 1:
+            raise ValueError(f"keypoints must be >= 1, got {keypoints}")
+        self.logits = nn.Conv2d(channels, keypoints, 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, c, h, w = x.shape
+        attn = self.logits(x).flatten(2).softmax(-1)  # [B, K, hw]
+        ys, xs = torch.meshgrid(
+            torch.linspace(-1, 1, h, device=x.device, dtype=attn.dtype),
+            torch.linspace(-1, 1, w, device=x.device, dtype=attn.dtype),
+            indexing="ij",
+        )
+        grid = torch.stack([xs.flatten(), ys.flatten()], -1)  # [hw, 2]
+        coords = attn @ grid  # [B, K, 2]
+        feats = attn @ x.flatten(2).transpose(1, 2).to(attn.dtype)  # [B, K, C]
+        return torch.cat([feats, coords], -1)
+
+
 class CameraEncoder(nn.Module):
     """One camera: uint8 image ``[B, 3, S, S]`` -> ``tokens`` condition tokens ``[B, N, D]``.
 
@@ -61,9 +116,25 @@ class CameraEncoder(nn.Module):
     until the feature map is ``sqrt(tokens)`` on a side (then adaptive average pooling to
     exactly that grid), a linear projection to ``d_model`` and a learned position
     embedding. No torchvision.
+
+    Keyword Args:
+        pooling: ``"avg"`` (the grid above) or ``"spatial_softmax"``: the convolutions stop
+            at an 8x8 map (or the token grid, if larger) and :class:`SpatialSoftmax` gives
+            ``tokens`` keypoint tokens.
+        film_dim: when set, a :class:`FiLM` layer after each stage modulates the feature
+            map by the condition vector passed to :meth:`forward` (``film=``), ``[B, film_dim]``.
     """
 
-    def __init__(self, image_size: int, d_model: int, *, width: int = 16, tokens: int = 16):
+    def __init__(
+        self,
+        image_size: int,
+        d_model: int,
+        *,
+        width: int = 16,
+        tokens: int = 16,
+        pooling: str = "avg",
+        film_dim: int | None = None,
+    ):
         super().__init__()
         side = math.isqrt(tokens)
         if tokens < 1 or side * side != tokens:
@@ -72,21 +143,43 @@ class CameraEncoder(nn.Module):
             raise ValueError(f"width and d_model must be >= 1, got {width}, {d_model}")
         if image_size < side:
             raise ValueError(f"image_size {image_size} is smaller than the token grid {side}")
-        layers, c, size = [], 3, image_size
-        while size // 2 >= side and len(layers) < 5 * 3:
+        if pooling not in POOLINGS:
+            raise ValueError(f"pooling must be one of {POOLINGS}, got {pooling!r}")
+        stop = side if pooling == "avg" else max(side, min(8, image_size))
+        layers, c, size, widths = [], 3, image_size, []
+        while size // 2 >= stop and len(layers) < 5 * 3:
             out = width * (1 if not layers else 2)
             layers += [nn.Conv2d(c, out, 3, stride=2, padding=1), nn.GroupNorm(_groups(out), out)]
             layers.append(nn.SiLU())
             c, size = out, (size + 1) // 2
+            widths.append(out)
         self.features = nn.Sequential(*layers) if layers else nn.Identity()
-        self.pool = nn.AdaptiveAvgPool2d(side)
-        self.proj = nn.Linear(c, d_model)
+        self.pooling = pooling
+        if pooling == "avg":
+            self.pool = nn.AdaptiveAvgPool2d(side)
+            self.proj = nn.Linear(c, d_model)
+        else:
+            self.pool = SpatialSoftmax(c, tokens)
+            self.proj = nn.Linear(c + 2, d_model)
         self.pos = nn.Parameter(torch.randn(tokens, d_model) * 0.02)
+        self.film = None if film_dim is None else nn.ModuleList(FiLM(film_dim, w) for w in widths)
 
-    def forward(self, image: torch.Tensor) -> torch.Tensor:
+    def forward(self, image: torch.Tensor, film: torch.Tensor | None = None) -> torch.Tensor:
         x = image.float() / 255.0 if image.dtype == torch.uint8 else image.float()
-        x = self.pool(self.features(x * 2.0 - 1.0))  # [B, C, side, side]
-        return self.proj(x.flatten(2).transpose(1, 2)) + self.pos
+        x = x * 2.0 - 1.0
+        if self.film is None:
+            x = self.features(x)
+        else:
+            if film is None:
+                raise ValueError("this CameraEncoder has FiLM layers: pass film=[B, film_dim]")
+            for stage, modulate in enumerate(self.film):
+                x = self.features[3 * stage : 3 * stage + 3](x)
+                x = modulate(x, film)
+        if self.pooling == "avg":
+            x = self.pool(x).flatten(2).transpose(1, 2)  # [B, side * side, C]
+        else:
+            x = self.pool(x)  # [B, tokens, C + 2]
+        return self.proj(x) + self.pos
 
 
 class WordTokenizer:
@@ -124,6 +217,25 @@ class WordTokenizer:
         for row, text in enumerate(texts):
             words = [self.index.get(w, self.UNK) for w in self.split(text)][:max_len]
             ids[row, : len(words)] = torch.tensor(words, dtype=torch.long)
+        return ids, ids != self.PAD
+
+
+class TaskTokenizer(WordTokenizer):
+    """One token per whole instruction: each distinct instruction of the vocabulary is its
+    own id, so the language encoder holds a task embedding (the grounding diagnostic). The
+    same interface as :class:`WordTokenizer`; an instruction it does not know is UNK."""
+
+    def __init__(self, vocab: Sequence[str]):
+        super().__init__(vocab)
+
+    @classmethod
+    def build_vocab(cls, instructions: Sequence[str]) -> tuple[str, ...]:
+        """The sorted set of whole instructions."""
+        return tuple(sorted({str(t) for t in instructions}))
+
+    def encode(self, texts: Sequence[str], max_len: int) -> tuple[torch.Tensor, torch.Tensor]:
+        ids = torch.tensor([[self.index.get(str(t), self.UNK)] for t in texts], dtype=torch.long)
+        ids = ids.reshape(len(texts), 1)
         return ids, ids != self.PAD
 
 

@@ -427,9 +427,8 @@ def _parse_spec(text: str) -> dict:
                     )
                 cfg[kw.arg] = convert(kw.value)
             return cfg
-        if isinstance(n, ast.Constant) and isinstance(n.value, bool):
-            raise ValueError(f"booleans are not numbers: {n.value!r} in time schedule {text!r}")
         if isinstance(n, ast.Constant) and isinstance(n.value, int | float):
+            # a boolean passes through: the sampler's own check names the argument
             return n.value
         if isinstance(n, ast.UnaryOp) and isinstance(n.op, ast.USub | ast.UAdd):
             v = convert(n.operand)

@@ -247,7 +247,13 @@ class LeRobotDemos:
             columns["episode_index"] * 10**9 + columns["frame_index"], stable=True
         )
         columns = {k: v[order] for k, v in columns.items()}
+        unknown = sorted(set(columns["task_index"].unique().tolist()) - set(tasks))
+        if unknown:
+            raise DatasetError(
+                f"{self.path}: the frames' task_index {unknown[:5]} are not in meta/tasks.jsonl"
+            )
         columns["task"] = [tasks[int(i)] for i in columns["task_index"].tolist()]
+        self._check_episodes(episodes, columns)
         data = lerobot_columns_to_tensordict(columns, key_map=dict(self.key_map))
         for cam in ("image", "wrist_image"):  # CHW, as the envs emit them
             image = data.get(("observation", cam))
@@ -265,6 +271,48 @@ class LeRobotDemos:
             "action": _stats(data.get("action")),
             "state": _stats(data.get(("observation", "state"))),
         }
+
+    def _check_episodes(self, episodes: list[dict], columns: dict) -> None:
+        """meta/episodes.jsonl against the frames: every episode listed once, with the
+        frames' length, its ``tasks`` naming the instruction of its frames' ``task_index``,
+        and (an exported tabletop set's) ``task_id`` naming one instruction throughout."""
+        meta = {}
+        for e in episodes:
+            k = e.get("episode_index")
+            if isinstance(k, bool) or not isinstance(k, int) or k in meta:
+                raise DatasetError(
+                    f"{self.path}: meta/episodes.jsonl lists episode_index {k!r} "
+                    "(not an integer, or twice)"
+                )
+            meta[k] = e
+        episode = columns["episode_index"]
+        ids, counts = torch.unique_consecutive(episode, return_counts=True)
+        starts = torch.cumsum(counts, 0) - counts
+        by_task_id: dict[int, str] = {}
+        for k, start, count in zip(ids.tolist(), starts.tolist(), counts.tolist(), strict=True):
+            e = meta.get(k)
+            if e is None:
+                raise DatasetError(f"{self.path}: episode {k} has frames but no meta/episodes row")
+            if "length" in e and int(e["length"]) != count:
+                raise DatasetError(
+                    f"{self.path}: episode {k} has {count} frames but length {e['length']} in "
+                    "meta/episodes.jsonl"
+                )
+            texts = set(columns["task"][start : start + count])
+            listed = e.get("tasks")
+            if listed is not None and not texts <= set(listed):
+                raise DatasetError(
+                    f"{self.path}: episode {k}'s frames have tasks {sorted(texts)} but "
+                    f"meta/episodes.jsonl lists {listed}; the dataset is corrupt"
+                )
+            if "task_id" in e:
+                tid, text = int(e["task_id"]), columns["task"][start]
+                if by_task_id.setdefault(tid, text) != text:
+                    raise DatasetError(
+                        f"{self.path}: task_id {tid} names two instructions ({by_task_id[tid]!r}"
+                        f" and episode {k}'s {text!r}) in meta/episodes.jsonl; the dataset is "
+                        "corrupt"
+                    )
 
     def _tabletop_layout(self, data: TensorDict, episodes: list[dict], texts: list[str]):
         """The storage and manifest of :class:`TabletopDemos` from the mapped frames."""

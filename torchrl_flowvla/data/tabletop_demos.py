@@ -30,6 +30,7 @@ import argparse
 import hashlib
 import json
 import math
+import numbers
 import shutil
 import time
 from collections.abc import Iterable, Sequence
@@ -130,7 +131,7 @@ def write_demos(
     config = _config(suites, tasks, n_per_task, image_size, expert_seed)
     manifest_path = out / "manifest.json"
     if manifest_path.exists():
-        manifest = _read_manifest(out)
+        manifest = _read_manifest(out, sealed=False)
         if manifest["config"] != config:
             raise DatasetError(
                 f"{out} holds a dataset with another config {manifest['config']}; "
@@ -147,8 +148,10 @@ def write_demos(
     done = {(e["suite"], e["task"], e["init_index"]) for e in manifest["episodes"]}
     done |= {(e["suite"], e["task"], e["init_index"]) for e in manifest["failed"]}
     todo = [j for j in _jobs(suites, tasks, n_per_task) if j not in done]
-    if manifest.get("finalized"):
-        return manifest  # complete, stats written and memmaps trimmed
+    if manifest.get("finalized"):  # complete, stats written and memmaps trimmed
+        if MANIFEST_CHECKSUM not in manifest:  # written before manifests were checksummed
+            manifest = seal_manifest(out)
+        return manifest
     max_size = sum(get_task(s, t).step_limit for s, t, _ in _jobs(suites, tasks, n_per_task))
     storage = _open_storage(out / "storage", max_size, manifest["committed_steps"])
     if not todo:
@@ -294,7 +297,7 @@ def _commit(out: Path, manifest: dict, storage, cursor: int) -> None:
             {"start": previous, "stop": cursor, "blake2b": content_checksum(chunk)}
         )
     manifest["committed_steps"] = cursor
-    write_json(out / "manifest.json", manifest)
+    _write_manifest(out, manifest)
 
 
 def _finalize(out: Path, manifest: dict, storage) -> None:
@@ -312,7 +315,7 @@ def _finalize(out: Path, manifest: dict, storage) -> None:
     atomic_write_text(out / "expert_success.md", expert_success_markdown(table))
     _trim_storage(out / "storage", storage, n)
     manifest["finalized"] = True
-    write_json(out / "manifest.json", manifest)
+    _write_manifest(out, manifest)
 
 
 def _trim_storage(path: Path, storage, n: int) -> None:
@@ -443,7 +446,35 @@ def _check_manifest(file: Path, manifest) -> dict:
     return manifest
 
 
-def _read_manifest(path: Path) -> dict:
+#: the manifest's own field holding the blake2b of the rest of it
+MANIFEST_CHECKSUM = "manifest_blake2b"
+
+
+def manifest_checksum(manifest: dict) -> str:
+    """blake2b of the manifest's content (canonical JSON, every field but its checksum)."""
+    body = {k: v for k, v in manifest.items() if k != MANIFEST_CHECKSUM}
+    text = json.dumps(body, sort_keys=True, ensure_ascii=False, separators=(",", ":"))
+    return hashlib.blake2b(text.encode("utf-8"), digest_size=16).hexdigest()
+
+
+def _write_manifest(out: Path, manifest: dict) -> None:
+    manifest[MANIFEST_CHECKSUM] = manifest_checksum(manifest)
+    write_json(Path(out) / "manifest.json", manifest)
+
+
+def seal_manifest(path: str | Path) -> dict:
+    """Adds the manifest checksum to a finished dataset written before manifests had one,
+    after checking the whole dataset as ``TabletopDemos(path, verify=True)`` does (the stored
+    chunks' checksums, every episode's range and ``task_id``). Returns the sealed manifest."""
+    demos = TabletopDemos(path, verify=True, _sealed=False)
+    _write_manifest(Path(path), demos.manifest)
+    return demos.manifest
+
+
+def _read_manifest(path: Path, *, sealed: bool = True) -> dict:
+    """The checked manifest. ``sealed``: its checksum must be there and match its content
+    (the writer reads an unfinished one with ``sealed=False``; a mismatch is refused even
+    then)."""
     file = Path(path) / "manifest.json"
     if not file.exists():
         raise DatasetError(
@@ -456,7 +487,20 @@ def _read_manifest(path: Path) -> dict:
         raise DatasetError(f"{file} is not valid UTF-8 ({err}); the dataset is corrupt") from err
     except json.JSONDecodeError as err:
         raise DatasetError(f"{file} is not valid JSON ({err}); the dataset is corrupt") from err
-    return _check_manifest(file, manifest)
+    manifest = _check_manifest(file, manifest)
+    stored = manifest.get(MANIFEST_CHECKSUM)
+    if stored is None and sealed:
+        raise DatasetError(
+            f"{file} has no manifest checksum (written before manifests were checksummed): "
+            f"seal it once with python -m torchrl_flowvla.data.tabletop_demos --seal {path} "
+            "(it verifies the stored data first)"
+        )
+    if stored is not None and stored != manifest_checksum(manifest):
+        raise DatasetError(
+            f"{file} does not match its checksum: its content (instructions, episodes, "
+            "task ids) was edited after it was written; the dataset is corrupt"
+        )
+    return manifest
 
 
 def content_checksum(data: TensorDict) -> str:
@@ -499,9 +543,9 @@ class TabletopDemos:
     a :class:`DatasetError` saying what is wrong.
     """
 
-    def __init__(self, path: str | Path, *, verify: bool = False):
+    def __init__(self, path: str | Path, *, verify: bool = False, _sealed: bool = True):
         self.path = Path(path)
-        self.manifest = _read_manifest(self.path)
+        self.manifest = _read_manifest(self.path, sealed=_sealed)
         config = self.manifest["config"]
         if config.get("format_version") != FORMAT_VERSION:
             raise DatasetError(
@@ -600,6 +644,7 @@ class TabletopDemos:
                     f"{self.path}: non-finite values in {key} at step {int(bad.nonzero()[0])}"
                 )
         episode = data["episode"]
+        task_ids = data["task_id"]
         done = data["next", "done"].squeeze(-1)
         for row in self.manifest["episodes"]:
             a, b = row["start"], row["start"] + row["length"]
@@ -607,6 +652,12 @@ class TabletopDemos:
                 raise DatasetError(
                     f"{self.path}: episode {row['episode']} does not occupy "
                     f"steps [{a}, {b}) as the manifest says"
+                )
+            if not bool((task_ids[a:b] == row["task_id"]).all()):
+                raise DatasetError(
+                    f"{self.path}: episode {row['episode']} has task_id {row['task_id']} in the "
+                    f"manifest but {sorted(set(task_ids[a:b].tolist()))} in its stored steps; "
+                    "the dataset is corrupt"
                 )
             if not bool(done[b - 1]) or bool(done[a : b - 1].any()):
                 raise DatasetError(
@@ -650,13 +701,48 @@ class TabletopDemos:
         seed: int | None = None,
         sampling: str = "steps",
         episodes: Sequence[int] | None = None,
+        random_shift: int = 0,
+        color_jitter: float = 0.0,
     ) -> ChunkLoader:
         return ChunkLoader(
-            self, horizon, batch_size, seed=seed, sampling=sampling, episodes=episodes
+            self,
+            horizon,
+            batch_size,
+            seed=seed,
+            sampling=sampling,
+            episodes=episodes,
+            random_shift=random_shift,
+            color_jitter=color_jitter,
         )
 
 
 SAMPLING_MODES = ("steps", "episodes")
+#: the stored camera keys that training-time augmentation touches
+CAMERA_STORAGE_KEYS = (("observation", "image"), ("observation", "wrist_image"))
+
+
+def augment_images(
+    images: torch.Tensor, shift: int, jitter: float, generator: torch.Generator
+) -> torch.Tensor:
+    """uint8 ``[B, C, S, S]`` -> the same, each image randomly shifted by up to ``shift``
+    pixels (edge-padded, then cropped back; DrQ) and its brightness and contrast scaled by
+    factors from ``U(1 - jitter, 1 + jitter)``; every draw from ``generator``."""
+    b, _, h, w = images.shape
+    out = images
+    if shift:
+        padded = torch.nn.functional.pad(out.float(), (shift,) * 4, mode="replicate")
+        dy, dx = torch.randint(0, 2 * shift + 1, (2, b), generator=generator)
+        rows = (dy[:, None] + torch.arange(h))[:, None, :, None]  # [B, 1, h, 1]
+        cols = (dx[:, None] + torch.arange(w))[:, None, None, :]  # [B, 1, 1, w]
+        index = torch.arange(b)[:, None, None, None]
+        chans = torch.arange(images.shape[1])[None, :, None, None]
+        out = padded[index, chans, rows, cols]
+    if jitter:
+        factors = 1.0 + (torch.rand(2, b, 1, 1, 1, generator=generator) * 2 - 1) * jitter
+        x = out.float() * factors[0]  # brightness
+        mean = x.mean(dim=(1, 2, 3), keepdim=True)
+        out = (x - mean) * factors[1] + mean  # contrast
+    return out.round().clamp(0, 255).to(torch.uint8)
 
 
 class ChunkLoader:
@@ -677,6 +763,17 @@ class ChunkLoader:
     "chunk")`` ``[B, H, A]``, ``action_is_pad`` ``[B, H]``, ``language_instruction``,
     ``task_id``, ``episode`` and ``step``. The loader owns a ``torch.Generator``
     (:attr:`generator`; its state can be checkpointed) and never touches the global RNG.
+
+    Training-time image augmentation (off by default; a loader with both off draws exactly
+    what it drew before they existed), per sample and per camera, from the same generator,
+    so a resumed run stays bit-identical:
+
+    - ``random_shift=p``: DrQ's random shift, the image padded by ``p`` pixels (edge
+      replication), then cropped back to its size at a random offset;
+    - ``color_jitter=j``: brightness and contrast, each scaled by a factor drawn from
+      ``U(1 - j, 1 + j)``.
+
+    The held-out and evaluation paths build their own loaders without them.
     """
 
     def __init__(
@@ -688,11 +785,22 @@ class ChunkLoader:
         seed: int | None = None,
         sampling: str = "steps",
         episodes: Sequence[int] | None = None,
+        random_shift: int = 0,
+        color_jitter: float = 0.0,
     ):
         if not _is_int(horizon) or not _is_int(batch_size) or horizon < 1 or batch_size < 1:
             raise ValueError(
                 f"horizon and batch_size must be integers >= 1, got {horizon!r}, {batch_size!r}"
             )
+        if not _is_int(random_shift) or random_shift < 0:
+            raise ValueError(f"random_shift must be an integer >= 0, got {random_shift!r}")
+        if (
+            isinstance(color_jitter, bool)
+            or not isinstance(color_jitter, numbers.Real)
+            or not 0.0 <= color_jitter < 1.0
+        ):
+            raise ValueError(f"color_jitter must be a number in [0, 1), got {color_jitter!r}")
+        self.random_shift, self.color_jitter = int(random_shift), float(color_jitter)
         if sampling not in SAMPLING_MODES:
             raise ValueError(f"sampling must be one of {SAMPLING_MODES}, got {sampling!r}")
         self.horizon, self.batch_size, self.sampling = int(horizon), int(batch_size), sampling
@@ -751,6 +859,12 @@ class ChunkLoader:
         batch["language_instruction"] = NonTensorStack(
             *(self.instructions[int(t)] for t in batch["task_id"])
         )
+        if self.random_shift or self.color_jitter:
+            for key in CAMERA_STORAGE_KEYS:
+                if key in batch.keys(True, True):
+                    batch[key] = augment_images(
+                        batch[key], self.random_shift, self.color_jitter, self.generator
+                    )
         return batch
 
     def _sample_steps(self) -> TensorDict:
@@ -828,7 +942,13 @@ def split_episodes(
 
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", required=True, help="dataset directory (resumed if present)")
+    parser.add_argument("--out", help="dataset directory (resumed if present)")
+    parser.add_argument(
+        "--seal",
+        metavar="PATH",
+        help="verify a finished dataset written before manifests were checksummed, then add "
+        "its manifest checksum (nothing is written otherwise)",
+    )
     parser.add_argument("--suites", default=",".join(SUITES), help="comma-separated suites")
     parser.add_argument("--tasks", default="0-9", help="task indices, e.g. 0-9 or 0,3,5")
     parser.add_argument("--n", type=int, default=50, help="demos per task")
@@ -836,6 +956,12 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--expert-seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args(argv)
+    if args.seal is not None:
+        manifest = seal_manifest(args.seal)
+        print(f"verified and sealed {args.seal}: {manifest[MANIFEST_CHECKSUM]}")
+        return
+    if args.out is None:
+        parser.error("--out is required (or --seal PATH)")
     if "-" in args.tasks:
         lo, hi = (int(v) for v in args.tasks.split("-"))
         tasks = list(range(lo, hi + 1))

@@ -12,9 +12,10 @@ import numbers
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+from torchrl_flowvla.components.encoders import POOLINGS
 from torchrl_flowvla.components.time_samplers import make_time_sampler
 
-__all__ = ["FlowVLAConfig", "CAMERA_KEYS", "COMPONENTS", "NORMALIZATIONS"]
+__all__ = ["FlowVLAConfig", "CAMERA_KEYS", "COMPONENTS", "NORMALIZATIONS", "LANGUAGE_MODES"]
 
 #: camera name -> canonical observation key (LiberoEnv's schema)
 CAMERA_KEYS = {"image": ("observation", "image"), "wrist_image": ("observation", "wrist_image")}
@@ -23,6 +24,11 @@ COMPONENTS = ("image", "wrist", "language", "state")
 #: component of each camera, for ``drop``
 CAMERA_COMPONENT = {"image": "image", "wrist_image": "wrist"}
 NORMALIZATIONS = ("quantile", "zscore")
+#: how an instruction is tokenized: its words, or one token per whole instruction (a task id)
+LANGUAGE_MODES = ("words", "task")
+#: the fields added after the first checkpoints, with their off values: a run key leaves a
+#: field out while it is off, so every earlier run keeps its key
+LEVER_DEFAULTS = {"pooling": "avg", "film": False, "language_mode": "words"}
 
 
 def _int(name: str, value: Any, low: int) -> int:
@@ -57,6 +63,13 @@ class FlowVLAConfig:
         vocab: the word vocabulary (built from the training instructions).
         action_low, action_high: the env's action bounds; outputs are clipped to them.
         prefix_cache: decode with the cached prefix (True) or rerun it every step.
+        pooling: how a camera's feature map becomes its tokens: ``"avg"`` (a grid of
+            average-pooled cells) or ``"spatial_softmax"`` (robomimic's keypoints).
+        film: the pooled instruction modulates every CNN stage's feature map
+            (``h = (1 + gamma) h + beta``, identity at init; LIBERO's ResnetEncoder style).
+        language_mode: ``"words"`` (the instruction's words) or ``"task"``: one token per
+            whole instruction, so the language encoder holds a task embedding (the grounding
+            diagnostic: a control failure stays, a grounding failure goes away).
     """
 
     H: int = 10
@@ -83,6 +96,9 @@ class FlowVLAConfig:
     action_low: float = -1.0
     action_high: float = 1.0
     prefix_cache: bool = True
+    pooling: str = "avg"
+    film: bool = False
+    language_mode: str = "words"
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -159,7 +175,16 @@ class FlowVLAConfig:
             )
         set_(self, "action_low", float(self.action_low))
         set_(self, "action_high", float(self.action_high))
-        for name in ("supervise_padded", "prefix_cache"):
+        for name, choices in (("pooling", POOLINGS), ("language_mode", LANGUAGE_MODES)):
+            if getattr(self, name) not in choices:
+                raise ValueError(
+                    f"FlowVLAConfig.{name} must be one of {choices}, got {getattr(self, name)!r}"
+                )
+        if self.film is True and "language" not in self.components:
+            raise ValueError(
+                f"FlowVLAConfig.film=True needs the language component, but drop={list(self.drop)}"
+            )
+        for name in ("supervise_padded", "prefix_cache", "film"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"FlowVLAConfig.{name} must be a bool, got {getattr(self, name)!r}")
 

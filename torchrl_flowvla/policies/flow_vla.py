@@ -28,6 +28,7 @@ from torchrl_flowvla.components.encoders import (
     CameraEncoder,
     LanguageEncoder,
     StateEncoder,
+    TaskTokenizer,
     WordTokenizer,
 )
 from torchrl_flowvla.components.heads import SimVLAHead
@@ -118,11 +119,14 @@ class FlowVLAEncoder(TensorDictModuleBase):
                     d,
                     width=config.encoder_width,
                     tokens=config.tokens_per_camera,
+                    pooling=config.pooling,
+                    film_dim=d if config.film else None,
                 )
                 for cam in config.model_cameras
             }
         )
-        self.tokenizer = WordTokenizer(config.vocab)
+        tokenizer = TaskTokenizer if config.language_mode == "task" else WordTokenizer
+        self.tokenizer = tokenizer(config.vocab)
         self.language = (
             LanguageEncoder(
                 len(self.tokenizer),
@@ -146,18 +150,30 @@ class FlowVLAEncoder(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tokens, masks = [], []
         batch = tensordict.batch_size
-        for cam, encoder in self.cameras.items():
-            t = encoder(tensordict.get(CAMERA_KEYS[cam]))
-            component = "wrist" if cam == "wrist_image" else "image"
-            tokens.append(t)
-            masks.append(torch.full(t.shape[:2], component not in self.masked, device=t.device))
+        language = None
         if self.language is not None:
             texts = _instructions(tensordict.get(INSTRUCTION_KEY), batch.numel())
             ids, valid = self.tokenizer.encode(texts, self.config.max_instruction_len)
-            device = tokens[0].device if tokens else self.state_norm.center.device
+            device = self.state_norm.center.device
             ids, valid = ids.to(device), valid.to(device)
-            tokens.append(self.language(ids, valid))
-            masks.append(valid & ("language" not in self.masked))
+            language = (self.language(ids, valid), valid & ("language" not in self.masked))
+        film = None
+        if self.config.film:  # the pooled instruction (zero, the identity, when masked)
+            h, valid = language
+            w = valid.unsqueeze(-1).to(h.dtype)
+            film = (h * w).sum(1) / w.sum(1).clamp_min(1.0)
+        for cam, encoder in self.cameras.items():
+            t = (
+                encoder(tensordict.get(CAMERA_KEYS[cam]))
+                if film is None
+                else encoder(tensordict.get(CAMERA_KEYS[cam]), film)
+            )
+            component = "wrist" if cam == "wrist_image" else "image"
+            tokens.append(t)
+            masks.append(torch.full(t.shape[:2], component not in self.masked, device=t.device))
+        if language is not None:
+            tokens.append(language[0])
+            masks.append(language[1])
         if self.state is not None:
             state = self.state_norm.normalize(tensordict.get(STATE_KEY).float())
             t = self.state(state)

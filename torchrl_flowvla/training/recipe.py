@@ -18,7 +18,27 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl_flowvla.io import write_json
 from torchrl_flowvla.training.logging import make_logger
 
-__all__ = ["Run", "start_run"]
+__all__ = ["Run", "start_run", "environment_record"]
+
+
+def environment_record() -> dict:
+    """What a result depends on besides its config: the torch thread count and the
+    versions of Python and the numeric stack (recorded in every ``results.json``; CPU
+    training is not bit-identical across thread counts and instruction sets)."""
+    import platform
+    from importlib.metadata import PackageNotFoundError, version
+
+    versions = {"python": platform.python_version()}
+    for name in ("torch", "torchrl", "tensordict", "mujoco", "dm-control", "numpy"):
+        try:
+            versions[name] = version(name)
+        except PackageNotFoundError:
+            versions[name] = None
+    return {
+        "threads": torch.get_num_threads(),
+        "machine": platform.machine(),
+        "versions": versions,
+    }
 
 
 @dataclasses.dataclass
@@ -45,6 +65,7 @@ class Run:
             {
                 "experiment": self.name,
                 "preset": self.preset,
+                **environment_record(),
                 **extra,
                 "config": OmegaConf.to_container(self.cfg, resolve=True),
                 "wall_time_s": self.elapsed,

@@ -23,6 +23,8 @@ data:
   action_dim: 4
   holdout: 0.1         # fraction of each task's episodes held out (whole episodes)
   split_seed: 0
+  random_shift: 0      # training-time DrQ random shift, pixels (0: off); never at evaluation
+  color_jitter: 0.0    # training-time brightness/contrast jitter, U(1-j, 1+j) (0: off)
 
 schedule: "shift(4)"   # any time schedule: uniform, "shift(3)", "shift(8)", pure_noise, ...
 
@@ -42,6 +44,9 @@ policy:                # FlowVLAConfig fields (action_dim, state_dim, image_size
   fs: 1
   normalization: quantile
   drop: []
+  pooling: avg         # avg | spatial_softmax (robomimic keypoint tokens)
+  film: false          # the instruction FiLM-modulates every CNN stage (LIBERO's encoder)
+  language_mode: words # words | task (one token per instruction: the grounding diagnostic)
 
 train:                 # TrainerConfig fields, plus the batch
   steps: 6000

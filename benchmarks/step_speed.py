@@ -1,0 +1,153 @@
+"""Training-step speed of FlowVLAPolicy configurations on this CPU, side by side in one run.
+
+For each model configuration (the cpu preset, the competence levers, wider models) and each
+numeric mode (fp32; bf16 autocast over the whole step; bf16 over the camera encoders only;
+``channels_last`` images), times ``steps`` AdamW steps of ``loss(batch).backward()`` on the
+same pre-drawn batches at a fixed thread count, and reports steps/s, the ratio to fp32 of the
+same configuration, and the mean loss over the timed steps beside fp32's (an unchanged
+loss curve is what makes a faster mode admissible). Each mode is timed in ``rounds``
+interleaved rounds and the median is kept, because this machine is noisy.
+
+    python benchmarks/step_speed.py --data /tmp/demos_v2 --steps 40 --threads 1
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import platform
+import statistics
+import time
+
+import torch
+
+from torchrl_flowvla.components.encoders import WordTokenizer
+from torchrl_flowvla.data.tabletop_demos import TabletopDemos
+from torchrl_flowvla.policies import FlowVLAConfig, FlowVLAPolicy
+
+CONFIGS = {
+    "cpu (0.28M)": {},
+    "cpu + film + spatial softmax": {"film": True, "pooling": "spatial_softmax"},
+    "width 32, d 128": {"encoder_width": 32, "d_model": 128, "mlp_dim": 512},
+    "width 32, d 128, depth 4, 36 tok": {
+        "encoder_width": 32,
+        "d_model": 128,
+        "mlp_dim": 512,
+        "depth": 4,
+        "tokens_per_camera": 36,
+    },
+}
+MODES = ("fp32", "bf16", "bf16 encoders", "channels_last")
+
+
+def build(demos, overrides, seed=0):
+    vocab = WordTokenizer.build_vocab(list(demos.manifest["instructions"].values()))
+    torch.manual_seed(seed)
+    cfg = FlowVLAConfig(vocab=vocab, **overrides)
+    policy = FlowVLAPolicy(cfg, norm_stats=demos.norm_stats)
+    return policy, policy.loss_module()
+
+
+def run_mode(demos, overrides, mode, batches, steps):
+    policy, loss = build(demos, overrides)
+    opt = torch.optim.AdamW(policy.parameters(), lr=3e-4, betas=(0.9, 0.95), weight_decay=1e-10)
+    if mode == "channels_last":
+        policy.encoder.cameras.to(memory_format=torch.channels_last)
+        batches = [
+            b.apply(lambda x: x.contiguous(memory_format=torch.channels_last) if x.ndim == 4 else x)
+            for b in batches
+        ]
+    whole = mode == "bf16"
+    cams = [m for m in policy.encoder.cameras.values()]
+    handles = []
+    if mode == "bf16 encoders":  # autocast around each camera encoder's forward only
+        for cam in cams:
+            fwd = cam.forward
+
+            def wrapped(*a, _fwd=fwd, **k):
+                with torch.autocast("cpu", dtype=torch.bfloat16):
+                    return _fwd(*a, **k).float()
+
+            cam.forward = wrapped
+            handles.append(cam)
+    ctx = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if whole else contextlib.nullcontext
+    losses = []
+
+    def step(batch):
+        opt.zero_grad(set_to_none=True)
+        with ctx():
+            out = loss(batch)["loss_flow"]
+        out.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+        opt.step()
+        return float(out)
+
+    for batch in batches[:3]:
+        step(batch)
+    start = time.perf_counter()
+    for i in range(steps):
+        losses.append(step(batches[(3 + i) % len(batches)]))
+    rate = steps / (time.perf_counter() - start)
+    return rate, sum(losses) / len(losses), sum(p.numel() for p in policy.parameters())
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--steps", type=int, default=40)
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--batch-size", type=int, default=64)
+    ap.add_argument("--out", default=None, help="write the table as JSON here")
+    args = ap.parse_args()
+    if args.steps < 1 or args.rounds < 1 or args.threads < 1:
+        raise SystemExit("--steps, --rounds and --threads must be >= 1")
+    torch.set_num_threads(args.threads)
+    demos = TabletopDemos(args.data)
+    loader = demos.chunk_loader(10, args.batch_size, seed=0)
+    batches = [loader.sample() for _ in range(args.steps + 3)]
+    rates = {(c, m): [] for c in CONFIGS for m in MODES}
+    info = {}
+    for _ in range(args.rounds):  # interleaved rounds: drift hits every mode alike
+        for cname, overrides in CONFIGS.items():
+            for mode in MODES:
+                rate, mean_loss, n = run_mode(demos, overrides, mode, batches, args.steps)
+                rates[cname, mode].append(rate)
+                info[cname, mode] = (mean_loss, n)
+    rows = []
+    print(
+        f"torch {torch.__version__}, {args.threads} thread(s), batch {args.batch_size}, "
+        f"{args.steps} steps x {args.rounds} rounds, {platform.processor() or platform.machine()}"
+    )
+    print("| config | params | mode | steps/s | vs fp32 | mean loss (fp32's) |")
+    print("|---|---|---|---|---|---|")
+    for cname in CONFIGS:
+        base = statistics.median(rates[cname, "fp32"])
+        for mode in MODES:
+            r = statistics.median(rates[cname, mode])
+            mean_loss, n = info[cname, mode]
+            rows.append(
+                {
+                    "config": cname,
+                    "mode": mode,
+                    "params": n,
+                    "steps_per_s": r,
+                    "ratio": r / base,
+                    "mean_loss": mean_loss,
+                    "fp32_mean_loss": info[cname, "fp32"][0],
+                }
+            )
+            print(
+                f"| {cname} | {n / 1e6:.2f}M | {mode} | {r:.2f} | {r / base:.2f}x | "
+                f"{mean_loss:.4f} ({info[cname, 'fp32'][0]:.4f}) |"
+            )
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(
+                {"threads": args.threads, "torch": torch.__version__, "rows": rows}, f, indent=1
+            )
+
+
+if __name__ == "__main__":
+    main()

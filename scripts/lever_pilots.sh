@@ -1,0 +1,43 @@
+#!/usr/bin/env bash
+# The competence-lever pilots of issue 24, on a development split: the spatial and object
+# suites (20 tasks, 50 demos each), a fixed budget of STEPS training steps at peak lr 1e-3
+# under shift(4), evaluated closed-loop at fs=1 (r=10) on init states 40-49 of every task
+# (200 episodes; the gate table uses init states 0-9). Each row is a tabletop_vla run,
+# cached by its config hash under results/tabletop_levers/dev/<row>/, and each evaluation a
+# resumable cell; rerun to resume. Two rows run at once, one torch thread each.
+#
+#     bash scripts/lever_pilots.sh DATA ROW [ROW ...]      # e.g. /tmp/demos_v2 base film
+#     python -m torchrl_flowvla.evaluation.levers results/tabletop_levers/dev   # the table
+set -euo pipefail
+cd "$(dirname "$0")/.."
+DATA="$1"; shift
+STEPS="${STEPS:-6000}"
+ROOT="${ROOT:-results/tabletop_levers/dev}"
+CL="closed_loop={suites:null,tasks:null,init_states:10,init_indices:[40,41,42,43,44,45,46,47,48,49],fs:[1],replan:10,seed:0,workers:1,videos:2,max_steps:null}"
+row_overrides() {
+    case "$1" in
+        base) echo "" ;;
+        aug) echo "data.random_shift=4 data.color_jitter=0.1" ;;
+        film) echo "policy.film=true" ;;
+        ssm) echo "policy.pooling=spatial_softmax" ;;
+        task) echo "policy.language_mode=task" ;;
+        combo) echo "data.random_shift=4 data.color_jitter=0.1 policy.film=true policy.pooling=spatial_softmax" ;;
+        film_ssm) echo "policy.film=true policy.pooling=spatial_softmax" ;;
+        wide) echo "policy.encoder_width=32 policy.d_model=128 policy.mlp_dim=512" ;;
+        wide_combo) echo "policy.encoder_width=32 policy.d_model=128 policy.mlp_dim=512 data.random_shift=4 data.color_jitter=0.1 policy.film=true policy.pooling=spatial_softmax" ;;
+        *) echo "unknown row $1" >&2; return 2 ;;
+    esac
+}
+for row in "$@"; do row_overrides "$row" >/dev/null; done  # every row named before any work
+pids=()
+for row in "$@"; do
+    # shellcheck disable=SC2046
+    python3 recipes/tabletop_vla/train.py preset=cpu "data.path=$DATA" "out_dir=$ROOT/$row" \
+        threads=1 logger=csv "data.suites=[spatial,object]" "train.steps=$STEPS" train.lr=1e-3 \
+        "$CL" $(row_overrides "$row") > "$ROOT.$row.log" 2>&1 &
+    pids+=($!)
+    echo "[lever_pilots] $row: pid $!, log $ROOT.$row.log"
+done
+status=0
+for pid in "${pids[@]}"; do wait "$pid" || status=1; done
+exit $status

@@ -1,0 +1,202 @@
+"""The competence levers (issue 24), each off by default: image augmentation in the loader,
+FiLM language conditioning, spatial-softmax keypoint tokens and the task-token grounding
+diagnostic. Each: shapes, determinism under a seed, a checkpoint round trip, and the
+bit-identical path when it is off."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import NonTensorStack, TensorDict
+
+from torchrl_flowvla.components.encoders import (
+    CameraEncoder,
+    FiLM,
+    SpatialSoftmax,
+    TaskTokenizer,
+    WordTokenizer,
+)
+from torchrl_flowvla.data.tabletop_demos import augment_images
+from torchrl_flowvla.envs import suite_tasks
+from torchrl_flowvla.policies import FlowVLAConfig, FlowVLAPolicy
+
+INSTRUCTIONS = [s.instruction for s in suite_tasks("goal")]
+SMALL = dict(d_model=32, depth=1, heads=2, mlp_dim=32, encoder_width=4, H=4)
+
+
+def make(seed=0, **kwargs) -> FlowVLAPolicy:
+    tok = TaskTokenizer if kwargs.get("language_mode") == "task" else WordTokenizer
+    torch.manual_seed(seed)
+    return FlowVLAPolicy(FlowVLAConfig(**SMALL, vocab=tok.build_vocab(INSTRUCTIONS), **kwargs))
+
+
+def obs(B=3, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    img = lambda: torch.randint(0, 256, (B, 3, 64, 64), dtype=torch.uint8, generator=g)  # noqa: E731
+    return TensorDict(
+        {
+            "observation": {"image": img(), "wrist_image": img(), "state": torch.randn(B, 8, generator=g)},
+            "language_instruction": NonTensorStack(*INSTRUCTIONS[:B]),
+        },
+        [B],
+    )
+
+
+def chunk(policy, td, seed=1):
+    return policy(td.clone(), generator=torch.Generator().manual_seed(seed))["vla_action", "chunk"]
+
+
+# ----------------------------------------------------------------------- off is unchanged
+def test_levers_off_build_the_same_parameters_and_outputs_as_before():
+    """Off, the config has the same parameters in the same init order: a default policy and
+    one with every lever at its off value are the same network, bit for bit."""
+    a = make()
+    b = make(pooling="avg", film=False, language_mode="words")
+    sa, sb = a.state_dict(), b.state_dict()
+    assert sa.keys() == sb.keys()
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    assert not any("film" in k or "logits" in k for k in sa)
+    assert torch.equal(chunk(a, obs()), chunk(b, obs()))
+
+
+def test_loader_without_augmentation_draws_what_it_drew_before(tmp_path):
+    pytest.importorskip("dm_control")
+    from torchrl_flowvla.data.tabletop_demos import TabletopDemos, write_demos
+
+    write_demos(
+        tmp_path / "d", suites=["goal"], tasks=[0], n_per_task=2, num_workers=1, progress=False
+    )
+    demos = TabletopDemos(tmp_path / "d")
+    plain = demos.chunk_loader(4, 6, seed=3)
+    off = demos.chunk_loader(4, 6, seed=3, random_shift=0, color_jitter=0.0)
+    on = demos.chunk_loader(4, 6, seed=3, random_shift=4, color_jitter=0.2)
+    a, b, c = plain.sample(), off.sample(), on.sample()
+    for key in [("observation", "image"), ("observation", "wrist_image"), ("vla_action", "chunk")]:
+        assert torch.equal(a[key], b[key])
+    assert torch.equal(a["vla_action", "chunk"], c["vla_action", "chunk"])  # same steps drawn
+    assert not torch.equal(a["observation", "image"], c["observation", "image"])
+    assert c["observation", "image"].dtype == torch.uint8
+    # resumable: the generator state replays the augmented batch exactly
+    state = on.state_dict()
+    nxt = on.sample()
+    on.load_state_dict(state)
+    again = on.sample()
+    assert torch.equal(nxt["observation", "image"], again["observation", "image"])
+    with pytest.raises(ValueError, match="random_shift must be an integer >= 0, got -1"):
+        demos.chunk_loader(4, 6, random_shift=-1)
+    with pytest.raises(ValueError, match="color_jitter must be a number in \\[0, 1\\), got 1.5"):
+        demos.chunk_loader(4, 6, color_jitter=1.5)
+
+
+# ---------------------------------------------------------------------------- augmentation
+def test_random_shift_is_a_crop_of_the_edge_padded_image():
+    g = torch.Generator().manual_seed(0)
+    x = torch.randint(0, 256, (5, 3, 16, 16), dtype=torch.uint8, generator=g)
+    out = augment_images(x, 2, 0.0, torch.Generator().manual_seed(1))
+    assert out.shape == x.shape and out.dtype == torch.uint8
+    padded = torch.nn.functional.pad(x.float(), (2,) * 4, mode="replicate").to(torch.uint8)
+    for i in range(5):  # each sample is one of the 25 crops of its padded image
+        crops = [padded[i, :, dy : dy + 16, dx : dx + 16] for dy in range(5) for dx in range(5)]
+        assert any(torch.equal(out[i], c) for c in crops)
+    same = augment_images(x, 2, 0.0, torch.Generator().manual_seed(1))
+    assert torch.equal(out, same)  # seeded: deterministic
+    assert not torch.equal(out, augment_images(x, 2, 0.0, torch.Generator().manual_seed(2)))
+
+
+def test_color_jitter_stays_in_range_and_is_mild():
+    x = torch.full((64, 3, 8, 8), 128, dtype=torch.uint8)
+    x[:, :, :4] = 64
+    out = augment_images(x, 0, 0.1, torch.Generator().manual_seed(0))
+    assert out.dtype == torch.uint8
+    ratio = out.float().mean(dim=(1, 2, 3)) / x.float().mean(dim=(1, 2, 3))
+    assert 0.89 <= ratio.min() and ratio.max() <= 1.11  # brightness within 1 +- j
+    assert ratio.std() > 0.01  # drawn per sample
+
+
+# ----------------------------------------------------------------------------- FiLM
+def test_film_starts_as_the_identity_and_learns_to_modulate():
+    film = FiLM(8, 4)
+    h, c = torch.randn(2, 4, 5, 5), torch.randn(2, 8)
+    assert torch.equal(film(h, c), h)
+    torch.nn.init.normal_(film.proj.weight)
+    assert not torch.allclose(film(h, c), h)
+
+
+def test_film_policy_decodes_and_its_instruction_changes_the_image_tokens():
+    p = make(film=True)
+    assert any("film" in k for k in p.state_dict())
+    for enc in p.encoder.cameras.values():  # perturb away from the identity init
+        for layer in enc.film:
+            torch.nn.init.normal_(layer.proj.weight, std=0.5)
+    td = obs(B=2)
+    a = p.encoder(td.clone())["vla_prefix", "tokens"][:, :16]
+    td2 = td.clone()
+    td2["language_instruction"] = NonTensorStack(*INSTRUCTIONS[2:4])
+    b = p.encoder(td2)["vla_prefix", "tokens"][:, :16]
+    assert not torch.allclose(a, b)  # the camera tokens read the instruction
+    assert chunk(p, td).shape == (2, 4, 4)
+    # masking the language at evaluation also removes its modulation
+    p.mask_components(["language"])
+    a = p.encoder(td.clone())["vla_prefix", "tokens"][:, :16]
+    b = p.encoder(td2)["vla_prefix", "tokens"][:, :16]
+    assert torch.equal(a, b)
+
+
+def test_film_needs_the_language_component():
+    with pytest.raises(ValueError, match="film=True needs the language component"):
+        FlowVLAConfig(**SMALL, vocab=("a",), film=True, drop=["language"])
+
+
+# ------------------------------------------------------------------------ spatial softmax
+def test_spatial_softmax_gives_the_expected_coordinates():
+    ss = SpatialSoftmax(1, 1)
+    torch.nn.init.ones_(ss.logits.weight)
+    torch.nn.init.zeros_(ss.logits.bias)
+    x = torch.full((1, 1, 5, 5), -30.0)
+    x[0, 0, 0, 4] = 30.0  # top-right corner: x = 1, y = -1
+    out = ss(x)
+    assert out.shape == (1, 1, 3)
+    assert torch.allclose(out[0, 0, 1:], torch.tensor([1.0, -1.0]), atol=1e-4)
+
+
+def test_spatial_softmax_camera_gives_tokens_per_camera_keypoints():
+    enc = CameraEncoder(64, 32, width=4, tokens=16, pooling="spatial_softmax")
+    x = torch.randint(0, 256, (2, 3, 64, 64), dtype=torch.uint8)
+    assert enc(x).shape == (2, 16, 32)
+    p = make(pooling="spatial_softmax")
+    assert chunk(p, obs()).shape == (3, 4, 4)
+    with pytest.raises(ValueError, match="pooling must be one of"):
+        FlowVLAConfig(**SMALL, vocab=("a",), pooling="max")
+
+
+# ------------------------------------------------------------------------- task tokens
+def test_task_tokenizer_gives_one_token_per_instruction():
+    vocab = TaskTokenizer.build_vocab(INSTRUCTIONS + INSTRUCTIONS[:2])
+    assert len(vocab) == len(set(INSTRUCTIONS))
+    tok = TaskTokenizer(vocab)
+    ids, valid = tok.encode([INSTRUCTIONS[0], INSTRUCTIONS[1], "an unknown task"], 24)
+    assert ids.shape == (3, 1) and valid.all()
+    assert ids[0, 0] != ids[1, 0] and ids[2, 0] == TaskTokenizer.UNK
+    p = make(language_mode="task")
+    assert p.encoder(obs())["vla_prefix", "tokens"].shape[1] == 16 * 2 + 1 + 1
+    with pytest.raises(ValueError, match="language_mode must be one of"):
+        FlowVLAConfig(**SMALL, vocab=("a",), language_mode="ids")
+
+
+# --------------------------------------------------------------- determinism, round trip
+@pytest.mark.parametrize(
+    "lever", [{"film": True}, {"pooling": "spatial_softmax"}, {"language_mode": "task"}]
+)
+def test_each_lever_is_seeded_and_round_trips_a_checkpoint(lever, tmp_path):
+    a, b = make(seed=5, **lever), make(seed=5, **lever)
+    assert all(
+        torch.equal(x, y)
+        for x, y in zip(a.state_dict().values(), b.state_dict().values(), strict=True)
+    )
+    for enc in a.encoder.cameras.values():  # make FiLM non-trivial before the round trip
+        for layer in enc.film or []:
+            torch.nn.init.normal_(layer.proj.weight, std=0.5)
+    a.save(tmp_path / "p.pt")
+    c = FlowVLAPolicy.from_checkpoint(tmp_path / "p.pt", expect=a.config)
+    assert c.config == a.config
+    assert torch.equal(chunk(a, obs()), chunk(c, obs()))
