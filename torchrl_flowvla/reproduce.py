@@ -11,7 +11,9 @@ Options (``key=value``): preset (ci | cpu | paper), root (every recipe writes
 the ci preset, whose recipes write their own), device, steps (a subset of :data:`STEPS`, in
 their order), keep_going (go on past a failed step, and report it), report_only, jobs
 (steps of a stage run at once, each at one torch thread; their output goes to
-``<root>/logs/<step>.log``; default 1: the cpu studies already train two policies at once).
+``<root>/logs/<step>.log``; default: 2 at the ci preset on a machine with two or more
+cores, where the steps are small and single-threaded ones overlap well; 1 otherwise, since
+the cpu studies already train two policies at once).
 
 Every step's wall time is recorded in ``<root>/reproduce_<preset>.json`` (atomically, as
 each finishes); cached steps cost seconds. The recipes live in the source checkout
@@ -21,6 +23,7 @@ each finishes); cached steps cost seconds. The recipes live in the source checko
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -52,7 +55,7 @@ OPTIONS = {
     "steps": None,
     "keep_going": False,
     "report_only": False,
-    "jobs": 1,
+    "jobs": None,  # 2 at the ci preset (two or more cores), else 1
 }
 
 
@@ -72,6 +75,8 @@ def parse(argv: list[str]) -> dict:
             )
         opts["steps"] = [s for s in STEPS if s in steps]
     jobs = opts["jobs"]
+    if jobs is None:
+        jobs = opts["jobs"] = 2 if opts["preset"] == "ci" and (os.cpu_count() or 1) >= 2 else 1
     if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
         raise ValueError(f"jobs must be an integer >= 1, got {jobs!r}")
     if not RECIPES.is_dir():

@@ -1,0 +1,122 @@
+"""One recipe over several training seeds: each fs's mean and range over the seeds, and the
+fs comparison pooled over them (paired within each seed's episodes).
+
+CPU training is not bit-identical across thread counts and instruction sets, and one run's
+sign is not a finding: the quickstart is reported over its training seeds with this.
+
+    python -m torchrl_flowvla.evaluation.seeds OUT_DIR [OUT_DIR ...] [--out DIR]
+
+Each ``OUT_DIR`` is a ``tabletop_vla`` output folder whose finished run has one closed-loop
+cell with two or more fs values. Writes ``DIR/summary.md`` and ``DIR/results.json``
+(atomically) when ``--out`` is given, and prints the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Sequence
+from pathlib import Path
+
+from torchrl_flowvla.evaluation.tables import EPISODE, paired_comparison, success_rates
+from torchrl_flowvla.io import atomic_write_text, write_json
+
+__all__ = ["seed_rows", "seed_table"]
+
+
+def _read(out_dir: Path) -> tuple[dict, list[dict]]:
+    results = json.loads((out_dir / "results.json").read_text())
+    run_dir = out_dir / "runs" / str(results["run"])
+    cells = sorted(p.parent for p in run_dir.glob("closed_loop/*/results.json"))
+    if len(cells) != 1:
+        raise ValueError(
+            f"{run_dir} must hold exactly one finished closed-loop cell, has {len(cells)}"
+        )
+    rows = [
+        json.loads(line)
+        for line in (cells[0] / "episodes.jsonl").read_text().splitlines()
+        if line.strip()
+    ]
+    return results, rows
+
+
+def seed_rows(out_dirs: Sequence[str | Path]) -> dict:
+    """Per-seed rates of each fs, their mean and range, and the pooled paired comparison of
+    the smallest fs against the largest (episodes pair within a seed: its run key joins the
+    episode key)."""
+    if len(out_dirs) < 2:
+        raise ValueError(f"give two or more seeds' output folders, got {len(out_dirs)}")
+    per_seed, pooled = [], []
+    for d in out_dirs:
+        results, rows = _read(Path(d))
+        seed = next((r.get("seed") for r in results["rows"] if "seed" in r), None)
+        rates = {fs: v["rate"] for fs, v in success_rates(rows, lambda r: r["fs"]).items()}
+        per_seed.append(
+            {
+                "out_dir": str(d),
+                "run": results["run"],
+                "train_seed": seed,
+                "threads": results.get("threads"),
+                "train_s": results.get("train_seconds"),
+                "n": len(rows) // max(1, len(rates)),
+                "rates": rates,
+            }
+        )
+        pooled += [{**r, "run": results["run"]} for r in rows]
+    fss = sorted({fs for s in per_seed for fs in s["rates"]})
+    if len(fss) < 2:
+        raise ValueError(f"the cells evaluate one fs ({fss}); the comparison needs two")
+    a, b = fss[0], fss[-1]
+    keys = (*EPISODE, "run")
+    test = paired_comparison(
+        [r for r in pooled if r["fs"] == b], [r for r in pooled if r["fs"] == a], keys=keys
+    )  # fs=a against fs=b: b01 = only at fs=a
+    summary = {}
+    for fs in fss:
+        values = [s["rates"][fs] for s in per_seed]
+        summary[fs] = {"mean": sum(values) / len(values), "min": min(values), "max": max(values)}
+    return {"seeds": per_seed, "fs": summary, "paired": {"fs_a": a, "fs_b": b, **test}}
+
+
+def seed_table(report: dict) -> str:
+    fss = sorted(report["fs"])
+    lines = [
+        "| seed | run | " + " | ".join(f"fs={fs}" for fs in fss) + " |",
+        "|---|---|" + "---|" * len(fss),
+    ]
+    for s in report["seeds"]:
+        cells = " | ".join(f"{100 * s['rates'][fs]:.1f}" for fs in fss)
+        lines.append(f"| {s['train_seed']} | `{s['run']}` | {cells} |")
+    mean = " | ".join(f"**{100 * report['fs'][fs]['mean']:.1f}**" for fs in fss)
+    span = " | ".join(
+        f"{100 * report['fs'][fs]['min']:.1f}-{100 * report['fs'][fs]['max']:.1f}" for fs in fss
+    )
+    lines += [f"| mean | | {mean} |", f"| range | | {span} |"]
+    p = report["paired"]
+    lines += [
+        "",
+        f"Pooled over {len(report['seeds'])} seeds ({p['n']} paired episodes): "
+        f"{p['b01']} succeed only at fs={p['fs_a']} and {p['b10']} only at fs={p['fs_b']}; "
+        f"fs={p['fs_a']} - fs={p['fs_b']} = {100 * p['diff']:+.1f} points "
+        f"[{100 * p['diff_low']:+.1f}, {100 * p['diff_high']:+.1f}] (paired bootstrap), "
+        f"exact McNemar p = {p['p_value']:.3g}.",
+    ]
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("out_dirs", nargs="+", help="one tabletop_vla output folder per seed")
+    parser.add_argument("--out", default=None, help="write summary.md and results.json here")
+    args = parser.parse_args(argv)
+    report = seed_rows(args.out_dirs)
+    text = seed_table(report)
+    if args.out:
+        out = Path(args.out)
+        write_json(out / "results.json", report)
+        atomic_write_text(out / "summary.md", text + "\n")
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
