@@ -3,6 +3,8 @@
 # instruction ("put the red block on the plate" / "... in the basket"), trained under
 # shift(4), then evaluated closed-loop at fs=1 and fs=10 on evaluation init states that no
 # demo starts from. Writes its 2 x 50 demos first on a fresh machine.
+threads: 1             # pinned: CPU training is not bit-identical across thread counts, so
+                       # the quickstart's numbers do not depend on how many cores run it
 data:
   path: data/quickstart
   suites: [goal]
