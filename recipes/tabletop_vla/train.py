@@ -32,6 +32,7 @@ from omegaconf import DictConfig, OmegaConf
 
 import torchrl_flowvla  # noqa: F401  (sets MUJOCO_GL before torchrl imports mujoco)
 from torchrl_flowvla.components import make_time_sampler, velocity_profile
+from torchrl_flowvla.components.backbones import check_vlm_paths
 from torchrl_flowvla.components.encoders import TaskTokenizer, WordTokenizer
 from torchrl_flowvla.data.lerobot_format import LeRobotDemos, is_lerobot_dataset
 from torchrl_flowvla.data.tabletop_demos import (
@@ -95,7 +96,7 @@ def trainer_config(cfg: DictConfig) -> TrainerConfig:
 
 
 def policy_config(cfg: DictConfig, *, image_size: int, action_dim: int, state_dim: int, vocab):
-    fields = OmegaConf.to_container(cfg.policy, resolve=True)
+    fields = OmegaConf.to_container(cfg.policy, resolve=True, throw_on_missing=True)
     return FlowVLAConfig(
         **fields,
         schedule=make_time_sampler(cfg.schedule).spec,
@@ -110,7 +111,9 @@ def validate(cfg: DictConfig) -> None:
     """Fails before any work on a bad config value, naming it (importable for tests)."""
     make_time_sampler(cfg.schedule)
     trainer_config(cfg)
-    policy_config(cfg, image_size=64, action_dim=4, state_dim=8, vocab=("put",))
+    policy_cfg = policy_config(cfg, image_size=64, action_dim=4, state_dim=8, vocab=("put",))
+    if policy_cfg.backbone == "siglip_gemma":
+        check_vlm_paths(policy_cfg.vlm)  # the local checkpoint and tokenizer, before any work
     for suite in cfg.data.suites:
         for task in cfg.data.tasks:
             get_task(suite, int(task))
@@ -125,7 +128,8 @@ def validate(cfg: DictConfig) -> None:
     if cfg.closed_loop is not None:
         eval_config(cfg).check_policy(
             FlowVLAPolicy(
-                policy_config(cfg, image_size=64, action_dim=4, state_dim=8, vocab=("put",))
+                policy_config(cfg, image_size=64, action_dim=4, state_dim=8, vocab=("put",)),
+                load_pretrained=False,
             )
         )
 

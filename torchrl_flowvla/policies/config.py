@@ -15,7 +15,15 @@ from typing import Any
 from torchrl_flowvla.components.encoders import POOLINGS
 from torchrl_flowvla.components.time_samplers import make_time_sampler
 
-__all__ = ["FlowVLAConfig", "CAMERA_KEYS", "COMPONENTS", "NORMALIZATIONS", "LANGUAGE_MODES"]
+__all__ = [
+    "FlowVLAConfig",
+    "VLMConfig",
+    "CAMERA_KEYS",
+    "COMPONENTS",
+    "NORMALIZATIONS",
+    "LANGUAGE_MODES",
+    "BACKBONES",
+]
 
 #: camera name -> canonical observation key (LiberoEnv's schema)
 CAMERA_KEYS = {"image": ("observation", "image"), "wrist_image": ("observation", "wrist_image")}
@@ -28,7 +36,77 @@ NORMALIZATIONS = ("quantile", "zscore")
 LANGUAGE_MODES = ("words", "task")
 #: the fields added after the first checkpoints, with their off values: a run key leaves a
 #: field out while it is off, so every earlier run keeps its key
-LEVER_DEFAULTS = {"pooling": "avg", "film": False, "language_mode": "words"}
+LEVER_DEFAULTS = {
+    "pooling": "avg",
+    "film": False,
+    "language_mode": "words",
+    "backbone": "cnn",
+    "vlm": None,
+    "freeze_backbone": False,
+}
+#: the condition encoders: our small CNNs and word embeddings, or SigLIP + Gemma
+BACKBONES = ("cnn", "siglip_gemma")
+
+
+@dataclasses.dataclass(frozen=True)
+class VLMConfig:
+    """The ``siglip_gemma`` backbone's sizes (the paper's tiny model by default: a 4-layer
+    SigLIP-So400m slice and a 4-layer Gemma of width 512, 8 heads, one KV head of width 64).
+
+    Attributes:
+        siglip_layers, siglip_width, siglip_heads, siglip_mlp, patch_size: the vision tower
+            (So400m: width 1152, 16 heads, mlp 4304, patch 14).
+        image_size: the side the vision tower runs at (the cameras are resized to it); None:
+            the cameras' own size.
+        gemma_layers, gemma_width, gemma_mlp, gemma_heads, gemma_kv_heads, gemma_head_dim:
+            the Gemma stack.
+        pretrained_path: a local PaliGemma checkpoint directory (Hugging Face format); its
+            config sets the sizes above (but the layer counts, which slice it) and its first
+            layers' weights are loaded. None: random initialization.
+        tokenizer_path: a local Hugging Face tokenizer directory; None: the project's
+            WordTokenizer over ``FlowVLAConfig.vocab``.
+    """
+
+    siglip_layers: int = 4
+    siglip_width: int = 1152
+    siglip_heads: int = 16
+    siglip_mlp: int = 4304
+    patch_size: int = 14
+    image_size: int | None = None
+    gemma_layers: int = 4
+    gemma_width: int = 512
+    gemma_mlp: int = 2048
+    gemma_heads: int = 8
+    gemma_kv_heads: int = 1
+    gemma_head_dim: int = 64
+    pretrained_path: str | None = None
+    tokenizer_path: str | None = None
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if f.name in ("pretrained_path", "tokenizer_path"):
+                if value is not None and not isinstance(value, str):
+                    raise TypeError(
+                        f"VLMConfig.{f.name} must be a path string or None, got {value!r}"
+                    )
+                continue
+            if f.name == "image_size" and value is None:
+                continue
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+                raise ValueError(
+                    f"VLMConfig.{f.name} must be an integer >= 1, got {f.name}={value!r}"
+                )
+        if self.siglip_width % self.siglip_heads:
+            raise ValueError(
+                f"VLMConfig.siglip_width ({self.siglip_width}) must be divisible by "
+                f"siglip_heads ({self.siglip_heads})"
+            )
+        if self.gemma_heads % self.gemma_kv_heads:
+            raise ValueError(
+                f"VLMConfig.gemma_heads ({self.gemma_heads}) must be a multiple of "
+                f"gemma_kv_heads ({self.gemma_kv_heads})"
+            )
 
 
 def _int(name: str, value: Any, low: int) -> int:
@@ -70,6 +148,11 @@ class FlowVLAConfig:
         language_mode: ``"words"`` (the instruction's words) or ``"task"``: one token per
             whole instruction, so the language encoder holds a task embedding (the grounding
             diagnostic: a control failure stays, a grounding failure goes away).
+        backbone: ``"cnn"`` (our camera CNNs and word embeddings) or ``"siglip_gemma"``
+            (the paper's SigLIP + Gemma stack, sized by ``vlm``).
+        vlm: a :class:`VLMConfig` (or its dict) for ``backbone="siglip_gemma"``; None there
+            means the paper's tiny sizes.
+        freeze_backbone: the SigLIP, projector and Gemma weights are not trained.
     """
 
     H: int = 10
@@ -99,6 +182,9 @@ class FlowVLAConfig:
     pooling: str = "avg"
     film: bool = False
     language_mode: str = "words"
+    backbone: str = "cnn"
+    vlm: VLMConfig | None = None
+    freeze_backbone: bool = False
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -184,7 +270,34 @@ class FlowVLAConfig:
             raise ValueError(
                 f"FlowVLAConfig.film=True needs the language component, but drop={list(self.drop)}"
             )
-        for name in ("supervise_padded", "prefix_cache", "film"):
+        if self.backbone not in BACKBONES:
+            raise ValueError(
+                f"FlowVLAConfig.backbone must be one of {BACKBONES}, got {self.backbone!r}"
+            )
+        if self.backbone == "siglip_gemma":
+            vlm = self.vlm
+            if vlm is None:
+                vlm = VLMConfig()
+            elif isinstance(vlm, Mapping):
+                unknown = sorted(set(vlm) - {f.name for f in dataclasses.fields(VLMConfig)})
+                if unknown:
+                    raise ValueError(f"FlowVLAConfig.vlm got unknown fields {unknown}")
+                vlm = VLMConfig(**vlm)
+            elif not isinstance(vlm, VLMConfig):
+                raise TypeError(f"FlowVLAConfig.vlm must be a VLMConfig or a dict, got {vlm!r}")
+            set_(self, "vlm", vlm)
+            for name, off in (("film", False), ("pooling", "avg"), ("language_mode", "words")):
+                if getattr(self, name) != off:
+                    raise ValueError(
+                        f"FlowVLAConfig.{name}={getattr(self, name)!r} is a lever of the cnn "
+                        "backbone; backbone='siglip_gemma' has its own encoders"
+                    )
+        elif self.vlm is not None or self.freeze_backbone is not False:
+            raise ValueError(
+                "FlowVLAConfig.vlm and freeze_backbone apply to backbone='siglip_gemma', "
+                f"not {self.backbone!r}"
+            )
+        for name in ("supervise_padded", "prefix_cache", "film", "freeze_backbone"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"FlowVLAConfig.{name} must be a bool, got {getattr(self, name)!r}")
 
@@ -202,7 +315,7 @@ class FlowVLAConfig:
 
     # -- dict round trip -------------------------------------------------------------------
     def to_dict(self) -> dict:
-        out = dataclasses.asdict(self)
+        out = dataclasses.asdict(self)  # vlm: a nested dict (or None)
         for name in ("cameras", "drop", "vocab"):
             out[name] = list(out[name])
         return out

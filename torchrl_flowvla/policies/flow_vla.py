@@ -108,10 +108,13 @@ class FlowVLAEncoder(TensorDictModuleBase):
     component (``config.drop``) has no module and no tokens; a component in :attr:`masked`
     keeps its tokens but masks them out of attention (evaluation-time ablation)."""
 
-    def __init__(self, config: FlowVLAConfig) -> None:
+    def __init__(
+        self, config: FlowVLAConfig, *, load_pretrained: bool = True, towers: dict | None = None
+    ) -> None:
         super().__init__()
         self.config = config
         d = config.d_model
+        cnn = config.backbone == "cnn"
         self.cameras = nn.ModuleDict(
             {
                 cam: CameraEncoder(
@@ -122,7 +125,7 @@ class FlowVLAEncoder(TensorDictModuleBase):
                     pooling=config.pooling,
                     film_dim=d if config.film else None,
                 )
-                for cam in config.model_cameras
+                for cam in (config.model_cameras if cnn else ())
             }
         )
         tokenizer = TaskTokenizer if config.language_mode == "task" else WordTokenizer
@@ -135,19 +138,37 @@ class FlowVLAEncoder(TensorDictModuleBase):
                 layers=config.language_layers,
                 heads=config.heads,
             )
-            if "language" in config.components
+            if cnn and "language" in config.components
             else None
         )
+        self.vlm = None
+        if not cnn:  # SigLIP + Gemma over the cameras and the instruction
+            from torchrl_flowvla.components.backbones import SiglipGemmaBackbone
+
+            self.vlm = SiglipGemmaBackbone(
+                len(config.model_cameras),
+                d,
+                len(self.tokenizer),
+                image_size=config.image_size,
+                vlm=config.vlm,
+                load_pretrained=load_pretrained,
+                towers=towers,
+            )
+            if config.freeze_backbone:
+                for param in self.vlm.tower_parameters():
+                    param.requires_grad_(False)
         self.state = StateEncoder(config.state_dim, d) if "state" in config.components else None
         self.state_norm = Normalizer(config.state_dim)
         self.masked: frozenset[str] = frozenset()
         keys = [CAMERA_KEYS[c] for c in config.model_cameras]
         keys += [STATE_KEY] if self.state is not None else []
-        keys += [INSTRUCTION_KEY] if self.language is not None else []
+        keys += [INSTRUCTION_KEY] if "language" in config.components else []
         self.in_keys = keys
         self.out_keys = [PREFIX_TOKENS, PREFIX_MASK]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.vlm is not None:
+            return self._forward_vlm(tensordict)
         tokens, masks = [], []
         batch = tensordict.batch_size
         language = None
@@ -174,6 +195,33 @@ class FlowVLAEncoder(TensorDictModuleBase):
         if language is not None:
             tokens.append(language[0])
             masks.append(language[1])
+        if self.state is not None:
+            state = self.state_norm.normalize(tensordict.get(STATE_KEY).float())
+            t = self.state(state)
+            tokens.append(t)
+            masks.append(torch.full(t.shape[:2], "state" not in self.masked, device=t.device))
+        tensordict.set(PREFIX_TOKENS, torch.cat(tokens, dim=1))
+        tensordict.set(PREFIX_MASK, torch.cat(masks, dim=1))
+        return tensordict
+
+    def _forward_vlm(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """SigLIP + Gemma tokens (cameras, then the instruction), then the state token."""
+        batch = tensordict.batch_size.numel()
+        images, image_valid = [], []
+        for cam in self.config.model_cameras:
+            images.append(tensordict.get(CAMERA_KEYS[cam]))
+            component = "wrist" if cam == "wrist_image" else "image"
+            image_valid.append(component not in self.masked)
+        ids = valid = None
+        if "language" in self.config.components:
+            texts = _instructions(tensordict.get(INSTRUCTION_KEY), batch)
+            ids, valid = self.vlm.encode_text(
+                texts, self.config.max_instruction_len, self.tokenizer
+            )
+            device = self.state_norm.center.device
+            ids, valid = ids.to(device), valid.to(device) & ("language" not in self.masked)
+        tokens, mask = self.vlm(images, image_valid, ids, valid)
+        tokens, masks = [tokens], [mask]
         if self.state is not None:
             state = self.state_norm.normalize(tensordict.get(STATE_KEY).float())
             t = self.state(state)
@@ -267,6 +315,10 @@ class FlowVLAPolicy(VLAWrapperBase):
         norm_stats: the demo writer's ``norm_stats.json`` (its path or content, ``{"action": {...},
             "state": {...}}``); kept as buffers.
         device: where the parameters live.
+        load_pretrained: with ``backbone="siglip_gemma"`` and a ``vlm.pretrained_path``,
+            read the checkpoint's weights (False: :meth:`from_checkpoint`, whose state dict
+            overwrites every weight, so the pretrained checkpoint need not be present).
+        towers: the backbone's tower configs from a checkpoint (:meth:`checkpoint`).
     """
 
     def __init__(
@@ -275,6 +327,8 @@ class FlowVLAPolicy(VLAWrapperBase):
         *,
         norm_stats: Mapping | str | Path | None = None,
         device: torch.device | str | None = None,
+        load_pretrained: bool = True,
+        towers: Mapping | None = None,
     ) -> None:
         config = config if isinstance(config, FlowVLAConfig) else FlowVLAConfig.from_dict(config)
         if "language" in config.components and not config.vocab:
@@ -290,7 +344,7 @@ class FlowVLAPolicy(VLAWrapperBase):
             return_vla_action_container=False,
             wrist_image_key=CAMERA_KEYS["wrist_image"] if "wrist_image" in config.cameras else None,
         )
-        self.encoder = FlowVLAEncoder(config)
+        self.encoder = FlowVLAEncoder(config, load_pretrained=load_pretrained, towers=towers)
         self.head = SimVLAHead(
             config.H,
             config.model_action_dim,
@@ -487,8 +541,12 @@ class FlowVLAPolicy(VLAWrapperBase):
 
     # -- checkpoints ---------------------------------------------------------------------------
     def checkpoint(self) -> dict:
-        """``{"config": dict, "state_dict": ...}``: loadable with ``torch.load(weights_only=True)``."""
-        return {"config": self.config.to_dict(), "state_dict": self.state_dict()}
+        """``{"config": dict, "state_dict": ...}`` (and ``"backbone"``, the SigLIP/Gemma tower
+        configs, with that backbone): loadable with ``torch.load(weights_only=True)``."""
+        out = {"config": self.config.to_dict(), "state_dict": self.state_dict()}
+        if self.encoder.vlm is not None:
+            out["backbone"] = self.encoder.vlm.tower_configs()
+        return out
 
     def save(self, path: str | Path) -> None:
         """Writes :meth:`checkpoint` atomically (temp file + rename)."""
@@ -517,7 +575,7 @@ class FlowVLAPolicy(VLAWrapperBase):
                 f"the checkpoint is of another config; differing fields (checkpoint, expected): "
                 f"{config.diff(expect)}"
             )
-        policy = cls(config, device=device)
+        policy = cls(config, device=device, load_pretrained=False, towers=source.get("backbone"))
         policy.load_state_dict(source["state_dict"])
         return policy
 
