@@ -15,6 +15,7 @@ unnormalization), cached and uncached. It prints two ratios:
   ``(enc + prefix + 10 step) / (enc + prefix + step)`` (target: within 10%).
 
     python benchmarks/policy_latency.py            # cpu and paper sizes, batch 1 and 8
+    python benchmarks/policy_latency.py --sizes paper_tiny   # the SigLIP + Gemma backbone
 """
 
 from __future__ import annotations
@@ -33,9 +34,17 @@ from torchrl_flowvla.policies import FlowVLAConfig, FlowVLAPolicy
 from torchrl_flowvla.policies.flow_vla import PREFIX_MASK, PREFIX_TOKENS
 
 INSTRUCTIONS = [t.instruction for s in SUITES for t in suite_tasks(s)]
+PAPER_HEAD = {"d_model": 768, "depth": 4, "heads": 12, "mlp_dim": 3072}
 SIZES = {
     "cpu": {},
-    "paper": {"d_model": 768, "depth": 4, "heads": 12, "mlp_dim": 3072},
+    "paper": PAPER_HEAD,
+    # the paper's tiny model: a 4-layer SigLIP-So400m slice at 224 px, a 4-layer Gemma of
+    # width 512 (random weights; preset paper_tiny), under the same head
+    "paper_tiny": {
+        **PAPER_HEAD,
+        "backbone": "siglip_gemma",
+        "vlm": {"siglip_layers": 4, "gemma_layers": 4, "image_size": 224},
+    },
 }
 FS = (1, 2, 5, 10)
 
