@@ -109,7 +109,7 @@ def lever_table(rows: Sequence[dict]) -> str:
     suites = sorted({s for r in rows for s in r["suites"]})
     head = "| row | params | steps | train s | threads | success (95% CI) | "
     head += " | ".join(suites) + " | only row / only base | McNemar p |"
-    lines = [head, "|" + "---|" * (8 + len(suites) - 1)]
+    lines = [head, "|" + "---|" * (8 + len(suites))]
     for r in rows:
         paired = (
             f"{r['only_row']} / {r['only_base']} | {r['p']:.3g}" if "p" in r else "baseline | -"
