@@ -136,3 +136,104 @@ def test_edited_lerobot_metadata_is_refused(datasets_pair, tmp_path):
     _edit_jsonl(length / "meta" / "episodes.jsonl", lambda rows: rows[1].update(length=3))
     with pytest.raises(DatasetError, match="episode 1 has .* frames but length 3"):
         LeRobotDemos(length)
+
+
+# ------------------------------------------------------------------------------ v3.0
+@pytest.fixture(scope="module")
+def v3_root(datasets_pair, tmp_path_factory):
+    pytest.importorskip("av")
+    from torchrl_flowvla.data.lerobot_v3 import export_lerobot_v3
+
+    native, _ = datasets_pair
+    root = tmp_path_factory.mktemp("v3") / "ds"
+    export_lerobot_v3(native, root)
+    return root
+
+
+def test_a_v3_export_reads_back_exact_but_for_the_codec(datasets_pair, v3_root):
+    """LeRobot v3.0 (mp4 cameras, AV1): every non-video column round-trips exactly; the
+    images within the codec's measured error (AV1 crf 30, yuv420p at 64x64: mean absolute
+    error about 2.5 of 255, with single pixels at colour edges off by much more)."""
+    native, _ = datasets_pair
+    info = json.loads((v3_root / "meta" / "info.json").read_text())
+    assert info["codebase_version"] == "v3.0" and info["features"]["image"]["dtype"] == "video"
+    assert len(list((v3_root / "data").rglob("*.parquet"))) == 1  # many episodes per file
+    assert sorted(p.name for p in (v3_root / "videos").rglob("*.mp4")) == ["file-000.mp4"] * 2
+    ours = LeRobotDemos(v3_root)
+    assert ours.version == "v3.0"
+    a, b = native.storage[: len(native)], ours.storage[: len(ours)]
+    assert set(a.keys(True, True)) == set(b.keys(True, True))
+    for key in a.keys(True, True):
+        if key in (("observation", "image"), ("observation", "wrist_image")):
+            err = (a.get(key).int() - b.get(key).int()).abs().float()
+            assert a.get(key).shape == b.get(key).shape
+            assert err.mean() < 4.0, (key, err.mean())  # measured 2.5 (see docs/integrations.md)
+        else:
+            assert torch.equal(a.get(key), b.get(key)), key
+    assert ours.manifest["instructions"] == native.manifest["instructions"]
+    x = native.chunk_loader(4, 16, seed=3)
+    y = ours.chunk_loader(4, 16, seed=3)
+    bx, by = x.sample(), y.sample()
+    for key in bx.exclude("language_instruction", "observation").keys(True, True):
+        assert torch.equal(bx.get(key), by.get(key)), key
+    assert torch.equal(bx["observation", "state"], by["observation", "state"])
+
+
+def test_broken_v3_datasets_are_refused(v3_root, tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    def copy(name):
+        dst = tmp_path / name
+        shutil.copytree(v3_root, dst)
+        return dst
+
+    video = Path("videos/image/chunk-000/file-000.mp4")
+    truncated = copy("truncated")
+    data = (truncated / video).read_bytes()
+    (truncated / video).write_bytes(data[: len(data) // 3])
+    with pytest.raises(DatasetError, match="file-000.mp4"):
+        LeRobotDemos(truncated)
+    missing = copy("missing")
+    (missing / video).unlink()
+    with pytest.raises(DatasetError, match="the video .*file-000.mp4 is missing"):
+        LeRobotDemos(missing)
+    outside = copy("outside")
+    episodes = outside / "meta" / "episodes" / "chunk-000" / "file-000.parquet"
+    table = pq.read_table(episodes).to_pydict()
+    table["videos/image/from_timestamp"][-1] += 1000.0
+    pq.write_table(pa.Table.from_pydict(table), episodes)
+    with pytest.raises(DatasetError, match="ends before t=10[0-9][0-9]"):
+        LeRobotDemos(outside)
+    version = copy("version")
+    info = json.loads((version / "meta" / "info.json").read_text())
+    (version / "meta" / "info.json").write_text(json.dumps({**info, "codebase_version": "v4.0"}))
+    with pytest.raises(DatasetError, match="LeRobot v4.0 dataset"):
+        LeRobotDemos(version)
+
+
+def test_a_codec_the_decoder_lacks_is_named(tmp_path, monkeypatch):
+    av = pytest.importorskip("av")
+    from torchrl_flowvla.data import lerobot_video
+
+    frames = torch.randint(0, 256, (4, 16, 16, 3), dtype=torch.uint8).numpy()
+    path = lerobot_video.encode_video(frames, tmp_path / "v.mp4", 10, codec="libx264", crf=18)
+    real = av.codec.Codec
+
+    def no_h264(name, mode="r"):
+        if name == "h264" and mode == "r":
+            raise av.codec.codec.UnknownCodecError(name)
+        return real(name, mode)
+
+    monkeypatch.setattr(av.codec, "Codec", no_h264)
+    with pytest.raises(DatasetError, match="encoded with 'h264', which this PyAV build cannot"):
+        lerobot_video.decode_frames(path, [0.0])
+
+
+def test_named_key_maps(datasets_pair):
+    _, root = datasets_pair
+    assert LeRobotDemos(root, key_map="ours").num_episodes == LeRobotDemos(root).num_episodes
+    with pytest.raises(ValueError, match="unknown key map 'aloha'"):
+        LeRobotDemos(root, key_map="aloha")
+    with pytest.raises(DatasetError, match="no column 'observation.images.image'"):
+        LeRobotDemos(root, key_map="lerobot")

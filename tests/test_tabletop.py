@@ -579,3 +579,22 @@ def test_release_render_context_lets_another_thread_render_the_same_frame():
     worker.join()
     assert np.array_equal(there["frame"], here)
     assert np.array_equal(env.render("agentview"), here)
+
+
+def test_writing_demos_leaves_the_callers_thread_count(tmp_path):
+    """torchrl's MultiSyncCollector resets the process's torch threads at shutdown (to the
+    count at torchrl's import); the writer restores the caller's, so a recipe run with
+    threads=1 that writes its demos first does not train on two OpenMP threads."""
+    import torchrl
+
+    from torchrl_flowvla.data.tabletop_demos import write_demos
+
+    before = torch.get_num_threads()
+    target = 1 if torchrl._THREAD_POOL_INIT != 1 else 2  # differs from what torchrl restores
+    torch.set_num_threads(target)
+    try:
+        write_demos(tmp_path / "d", suites=["goal"], tasks=[8], n_per_task=2, progress=False,
+                    num_workers=2)  # fmt: skip
+        assert torch.get_num_threads() == target
+    finally:
+        torch.set_num_threads(before)

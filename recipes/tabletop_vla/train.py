@@ -161,8 +161,9 @@ def open_demos(cfg: DictConfig) -> TabletopDemos | LeRobotDemos:
     are missing."""
     path = Path(cfg.data.path)
     if is_lerobot_dataset(path):
-        key_map = cfg.data.get("key_map")
-        key_map = None if key_map is None else OmegaConf.to_container(key_map, resolve=True)
+        key_map = cfg.data.get("key_map")  # a name of KEY_MAPS, or column -> canonical key
+        if key_map is not None and not isinstance(key_map, str):
+            key_map = OmegaConf.to_container(key_map, resolve=True)
         return LeRobotDemos(path, key_map=key_map, action_dim=int(cfg.data.action_dim))
     if not (path / "manifest.json").exists():
         if not cfg.data.write_if_missing:

@@ -1,7 +1,8 @@
 """LeRobot-format datasets: export the tabletop demos to it, and train from a local one.
 
-The layout is LeRobot's v2.1 on-disk format, the one ``physical-intelligence/libero``
-(OpenPI's LIBERO training set) uses::
+:class:`LeRobotDemos` reads the v2.0 and v2.1 layouts (images in parquet or in mp4) and
+v3.0 (many episodes per file, mp4 cameras: :mod:`torchrl_flowvla.data.lerobot_v3`). The
+v2.1 layout, the one ``physical-intelligence/libero`` (OpenPI's LIBERO training set) uses::
 
     meta/info.json        codebase_version, fps, features (dtype, shape, names), paths
     meta/tasks.jsonl      {"task_index", "task"} per instruction
@@ -36,10 +37,23 @@ from tensordict.utils import NestedKey
 from torchrl.data import TensorStorage
 from torchrl.data.datasets.lerobot import lerobot_columns_to_tensordict
 
+from torchrl_flowvla.data.lerobot_v3 import (
+    export_lerobot_v3,
+    read_episodes,
+    read_tasks,
+    video_columns,
+)
 from torchrl_flowvla.data.tabletop_demos import TabletopDemos, _stats
 from torchrl_flowvla.io import DatasetError, atomic_write_text, write_json
 
-__all__ = ["LIBERO_KEY_MAP", "LeRobotDemos", "export_lerobot", "is_lerobot_dataset"]
+__all__ = [
+    "LIBERO_KEY_MAP",
+    "KEY_MAPS",
+    "LeRobotDemos",
+    "export_lerobot",
+    "is_lerobot_dataset",
+    "SUPPORTED_VERSIONS",
+]
 
 #: dataset column -> canonical key, as ``physical-intelligence/libero`` names its columns
 LIBERO_KEY_MAP: dict[str, NestedKey] = {
@@ -49,6 +63,24 @@ LIBERO_KEY_MAP: dict[str, NestedKey] = {
     "actions": "action",
     "task": "language_instruction",
 }
+#: LeRobot's own schema (``observation.images.*``, ``observation.state``, ``action``), as
+#: its v3.0 datasets name their columns; the two cameras are ``image`` and ``wrist_image``
+LEROBOT_KEY_MAP: dict[str, NestedKey] = {
+    "observation.images.image": ("observation", "image"),
+    "observation.images.wrist_image": ("observation", "wrist_image"),
+    "observation.state": ("observation", "state"),
+    "action": "action",
+    "task": "language_instruction",
+}
+#: named key maps (``data.key_map=<name>`` in the recipe): ours (what export_lerobot
+#: writes), OpenPI's LIBERO set (``physical-intelligence/libero``: the same names; 256x256
+#: ``image`` and ``wrist_image``, 8-D ``state``, 7-D ``actions``) and LeRobot's own schema
+KEY_MAPS: dict[str, dict[str, NestedKey]] = {
+    "ours": LIBERO_KEY_MAP,
+    "openpi_libero": LIBERO_KEY_MAP,
+    "lerobot": LEROBOT_KEY_MAP,
+}
+SUPPORTED_VERSIONS = ("v2.0", "v2.1", "v3.0")
 CODEBASE_VERSION = "v2.1"
 CHUNKS_SIZE = 1000
 DATA_PATH = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
@@ -208,6 +240,18 @@ class LeRobotDemos:
         if not (meta / "info.json").exists():
             raise DatasetError(f"{self.path} is not a LeRobot dataset (no meta/info.json)")
         self.info = json.loads((meta / "info.json").read_text())
+        self.version = str(self.info.get("codebase_version"))
+        if self.version not in SUPPORTED_VERSIONS:
+            raise DatasetError(
+                f"{self.path} is a LeRobot {self.version} dataset; the readable layouts are "
+                f"{SUPPORTED_VERSIONS}"
+            )
+        if isinstance(key_map, str):
+            if key_map not in KEY_MAPS:
+                raise ValueError(
+                    f"unknown key map {key_map!r}; the named ones are {sorted(KEY_MAPS)}"
+                )
+            key_map = KEY_MAPS[key_map]
         self.key_map = {
             k: tuple(v) if isinstance(v, list) else v
             for k, v in (LIBERO_KEY_MAP if key_map is None else key_map).items()
@@ -235,18 +279,36 @@ class LeRobotDemos:
         if not files:
             raise DatasetError(f"no parquet files under {self.path / 'data'}")
         frames = load_dataset("parquet", data_files=files, split="train").with_format("torch")
-        tasks = {
-            int(t["task_index"]): t["task"] for t in _read_jsonl(self.path / "meta" / "tasks.jsonl")
-        }
-        episodes = _read_jsonl(self.path / "meta" / "episodes.jsonl")
+        if self.version.startswith("v3"):
+            tasks, episodes = read_tasks(self.path), read_episodes(self.path)
+        else:
+            tasks = {
+                int(t["task_index"]): t["task"]
+                for t in _read_jsonl(self.path / "meta" / "tasks.jsonl")
+            }
+            episodes = _read_jsonl(self.path / "meta" / "episodes.jsonl")
+        features = self.info.get("features", {})
+        videos = [k for k, v in features.items() if v.get("dtype") == "video"]
         wanted = [self._column(t) for t in self.REQUIRED if t != "language_instruction"]
+        from_video = [c for c in wanted if c in videos]
+        wanted = [c for c in wanted if c not in videos]
         wanted += ["episode_index", "frame_index", "task_index"]
         wanted += [c for c in EXTRA if c in frames.column_names]
+        missing = [c for c in wanted if c not in frames.column_names]
+        if missing:
+            raise DatasetError(f"{self.path}: the frames lack the columns {missing}")
         columns = {name: frames[name][:] for name in wanted}
         order = torch.argsort(
             columns["episode_index"] * 10**9 + columns["frame_index"], stable=True
         )
         columns = {k: v[order] for k, v in columns.items()}
+        if from_video:  # decoded from the mp4s, at each episode's timestamps
+            decoded = video_columns(
+                self.path, self.info, episodes, from_video,
+                columns["frame_index"].numpy(), columns["episode_index"].numpy(),
+            )  # fmt: skip
+            for key, value in decoded.items():
+                columns[key] = torch.from_numpy(value)
         unknown = sorted(set(columns["task_index"].unique().tolist()) - set(tasks))
         if unknown:
             raise DatasetError(
@@ -402,9 +464,18 @@ class LeRobotDemos:
         import hashlib
 
         h = hashlib.sha256()
-        for name in ("info.json", "tasks.jsonl", "episodes.jsonl"):
-            h.update((self.path / "meta" / name).read_bytes())
-        for f in sorted((self.path / "data").rglob("*.parquet")):
+        if self.version.startswith("v3"):
+            metas = [self.path / "meta" / n for n in ("info.json", "tasks.parquet")]
+            metas += sorted((self.path / "meta" / "episodes").rglob("*.parquet"))
+        else:
+            metas = [self.path / "meta" / n for n in ("info.json", "tasks.jsonl", "episodes.jsonl")]
+        for f in metas:
+            h.update(f.read_bytes())
+        data = sorted((self.path / "data").rglob("*.parquet"))
+        data += (
+            sorted((self.path / "videos").rglob("*.mp4")) if (self.path / "videos").exists() else []
+        )
+        for f in data:
             h.update(f"{f.relative_to(self.path)}:{f.stat().st_size}".encode())
         h.update(json.dumps({str(k): str(v) for k, v in self.key_map.items()}).encode())
         return h.hexdigest()[:16]
@@ -423,8 +494,19 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--demos", required=True, help="a tabletop dataset directory")
     parser.add_argument("--out", required=True, help="the LeRobot dataset to write (new)")
     parser.add_argument("--fps", type=int, default=10)
+    parser.add_argument(
+        "--version",
+        default="v2.1",
+        choices=["v2.1", "v3.0"],
+        help="v2.1: one parquet per episode, images in it; v3.0: many episodes per file, mp4 "
+        "cameras (AV1, LeRobot's settings)",
+    )
     args = parser.parse_args(argv)
-    root = export_lerobot(TabletopDemos(args.demos), args.out, fps=args.fps)
+    demos = TabletopDemos(args.demos)
+    if args.version == "v3.0":
+        root = export_lerobot_v3(demos, args.out, fps=args.fps)
+    else:
+        root = export_lerobot(demos, args.out, fps=args.fps)
     print(f"wrote {root} ({LeRobotDemos(root).num_episodes} episodes)")
 
 

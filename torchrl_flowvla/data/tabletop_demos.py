@@ -160,6 +160,10 @@ def write_demos(
 
     workers = max(1, min(num_workers, len(todo)))
     schedules = [todo[w::workers] for w in range(workers)]
+    # torchrl's multi-process collector sets this process's torch threads when it starts and
+    # again at shutdown (to min(threads at torchrl import, threads + workers)): a recipe run
+    # with threads=1 would then train on two OpenMP threads after writing its demos
+    threads = torch.get_num_threads()
     factories = [
         partial(
             TabletopEnv,
@@ -220,6 +224,7 @@ def write_demos(
     finally:
         bar.close()
         _shutdown(collector)
+        torch.set_num_threads(threads)
     manifest["last_run_seconds"] = round(time.time() - start_time, 1)
     _commit(out, manifest, storage, cursor)
     if not any(remaining.values()):

@@ -13,7 +13,8 @@ resume: true           # continue a cached run of the same config from its last 
 data:
   path: data/tabletop  # the demo dataset (python -m torchrl_flowvla.data.tabletop_demos), or a
                        # LeRobot-format root (meta/info.json; torchrl_flowvla.data.lerobot_format)
-  key_map: null        # LeRobot column -> canonical key; null: physical-intelligence/libero's
+  key_map: null        # LeRobot column -> canonical key, or a name (ours | openpi_libero |
+                       # lerobot); null: physical-intelligence/libero's
                        # names (image, wrist_image, state, actions, task)
   write_if_missing: true
   suites: [spatial, object, goal, long]
