@@ -52,8 +52,10 @@ def read_row(row_dir: Path) -> dict | None:
         threads = next(
             (int(v.split("=")[1]) for v in overrides.split() if v.startswith("threads=")), None
         )
+    seed = next((r.get("seed") for r in results.get("rows", []) if "seed" in r), None)
     return {
         "run": results["run"],
+        "seed": seed,
         "cell": str(cells[0]),
         "params": results.get("params"),
         "steps": results.get("steps"),

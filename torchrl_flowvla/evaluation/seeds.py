@@ -14,30 +14,14 @@ cell with two or more fs values. Writes ``DIR/summary.md`` and ``DIR/results.jso
 from __future__ import annotations
 
 import argparse
-import json
 from collections.abc import Sequence
 from pathlib import Path
 
+from torchrl_flowvla.evaluation.levers import read_row
 from torchrl_flowvla.evaluation.tables import EPISODE, paired_comparison, success_rates
 from torchrl_flowvla.io import atomic_write_text, write_json
 
 __all__ = ["seed_rows", "seed_table"]
-
-
-def _read(out_dir: Path) -> tuple[dict, list[dict]]:
-    results = json.loads((out_dir / "results.json").read_text())
-    run_dir = out_dir / "runs" / str(results["run"])
-    cells = sorted(p.parent for p in run_dir.glob("closed_loop/*/results.json"))
-    if len(cells) != 1:
-        raise ValueError(
-            f"{run_dir} must hold exactly one finished closed-loop cell, has {len(cells)}"
-        )
-    rows = [
-        json.loads(line)
-        for line in (cells[0] / "episodes.jsonl").read_text().splitlines()
-        if line.strip()
-    ]
-    return results, rows
 
 
 def seed_rows(out_dirs: Sequence[str | Path]) -> dict:
@@ -48,21 +32,23 @@ def seed_rows(out_dirs: Sequence[str | Path]) -> dict:
         raise ValueError(f"give two or more seeds' output folders, got {len(out_dirs)}")
     per_seed, pooled = [], []
     for d in out_dirs:
-        results, rows = _read(Path(d))
-        seed = next((r.get("seed") for r in results["rows"] if "seed" in r), None)
+        row = read_row(Path(d))
+        if row is None:
+            raise ValueError(f"{d} holds no finished run with a closed-loop cell")
+        rows = row["episodes"]
         rates = {fs: v["rate"] for fs, v in success_rates(rows, lambda r: r["fs"]).items()}
         per_seed.append(
             {
                 "out_dir": str(d),
-                "run": results["run"],
-                "train_seed": seed,
-                "threads": results.get("threads"),
-                "train_s": results.get("train_seconds"),
+                "run": row["run"],
+                "train_seed": row["seed"],
+                "threads": row["threads"],
+                "train_s": row["train_s"],
                 "n": len(rows) // max(1, len(rates)),
                 "rates": rates,
             }
         )
-        pooled += [{**r, "run": results["run"]} for r in rows]
+        pooled += [{**r, "run": row["run"]} for r in rows]
     fss = sorted({fs for s in per_seed for fs in s["rates"]})
     if len(fss) < 2:
         raise ValueError(f"the cells evaluate one fs ({fss}); the comparison needs two")

@@ -195,6 +195,10 @@ class FlowVLAEncoder(TensorDictModuleBase):
         if language is not None:
             tokens.append(language[0])
             masks.append(language[1])
+        return self._finish(tensordict, tokens, masks)
+
+    def _finish(self, tensordict: TensorDictBase, tokens: list, masks: list) -> TensorDictBase:
+        """Appends the state token (when the model has one) and writes the prefix."""
         if self.state is not None:
             state = self.state_norm.normalize(tensordict.get(STATE_KEY).float())
             t = self.state(state)
@@ -221,15 +225,7 @@ class FlowVLAEncoder(TensorDictModuleBase):
             device = self.state_norm.center.device
             ids, valid = ids.to(device), valid.to(device) & ("language" not in self.masked)
         tokens, mask = self.vlm(images, image_valid, ids, valid)
-        tokens, masks = [tokens], [mask]
-        if self.state is not None:
-            state = self.state_norm.normalize(tensordict.get(STATE_KEY).float())
-            t = self.state(state)
-            tokens.append(t)
-            masks.append(torch.full(t.shape[:2], "state" not in self.masked, device=t.device))
-        tensordict.set(PREFIX_TOKENS, torch.cat(tokens, dim=1))
-        tensordict.set(PREFIX_MASK, torch.cat(masks, dim=1))
-        return tensordict
+        return self._finish(tensordict, [tokens], [mask])
 
 
 def _instructions(value, n: int) -> list[str]:
