@@ -371,8 +371,16 @@ def train_and_profile(cfg, run, demos, policy, policy_cfg, key, run_dir, train_e
         f"batch {cfg.train.batch_size}, {len(train_eps)} training / {len(held_eps)} held-out "
         f"episodes, wall time {results['wall_seconds']:.0f} s.",
         "",
-        "Our own encoders (per-camera CNNs, a word-level instruction encoder): the paper's "
-        "SigLIP/Gemma backbone cannot be downloaded here.",
+        f"The run key names the config, not the weights: CPU training is not bit-identical "
+        f"across thread counts and instruction sets, so these numbers hold for this machine "
+        f"({results['threads']} torch thread(s), torch {results['versions']['torch']}, mujoco "
+        f"{results['versions']['mujoco']}); compare runs by their paired tests, over seeds.",
+        "",
+        (
+            "Our own encoders (per-camera CNNs, a word-level instruction encoder)."
+            if policy_cfg.backbone == "cnn"
+            else "The SigLIP + Gemma backbone (backbone=siglip_gemma)."
+        ),
         "",
         "| t (paper) | tau = 1 - t (OpenPI) | held-out v-MSE | sem |",
         "|---|---|---|---|",
