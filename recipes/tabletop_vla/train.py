@@ -88,11 +88,12 @@ TRAINER_FIELDS = (
     "checkpoint_every",
     "keep_last",
     "seed",
+    "keep_every",
 )
 
 
 def trainer_config(cfg: DictConfig) -> TrainerConfig:
-    return TrainerConfig(**{k: cfg.train[k] for k in TRAINER_FIELDS})
+    return TrainerConfig(**{k: cfg.train[k] for k in TRAINER_FIELDS if k in cfg.train})
 
 
 def policy_config(cfg: DictConfig, *, image_size: int, action_dim: int, state_dim: int, vocab):
@@ -218,6 +219,7 @@ def run_key(cfg: DictConfig, dataset: dict) -> str:
     keep["data"].pop("image_size")
     keep["data"].pop("action_dim")
     keep["train"].pop("stop_after")
+    keep["train"].pop("keep_every", None)  # which checkpoints stay on disk, not the weights
     # levers added later hash only when on, so every earlier run keeps its key
     for section, defaults in (("policy", LEVER_DEFAULTS), ("data", LOADER_DEFAULTS)):
         for name, off in defaults.items():

@@ -100,6 +100,7 @@ class TrainerConfig:
     checkpoint_every: int = 1000
     keep_last: int = 2
     seed: int = 0
+    keep_every: int | None = None  # also keep every checkpoint at a multiple of this step
 
     def __post_init__(self) -> None:
         _positive("steps", self.steps, integer=True)
@@ -127,6 +128,8 @@ class TrainerConfig:
         object.__setattr__(self, "betas", tuple(float(b) for b in self.betas))
         for name in ("grad_accum", "log_every", "checkpoint_every", "keep_last"):
             _positive(name, getattr(self, name), integer=True)
+        if self.keep_every is not None:
+            _positive("keep_every", self.keep_every, integer=True)
         if self.amp not in AMP_MODES:
             raise ValueError(f"TrainerConfig.amp must be one of {AMP_MODES}, got {self.amp!r}")
 
@@ -154,6 +157,8 @@ class TrainerConfig:
     def to_dict(self) -> dict:
         out = dataclasses.asdict(self)
         out["betas"] = list(out["betas"])
+        if out["keep_every"] is None:  # absent while unset: earlier checkpoints still resume
+            out.pop("keep_every")
         return out
 
     @classmethod
@@ -417,7 +422,10 @@ class Trainer:
         tmp_pointer = directory / ".last.tmp"
         tmp_pointer.write_text(path.name)
         os.replace(tmp_pointer, pointer)
+        every = self.config.keep_every
         for old in sorted(directory.glob("ckpt-*.pt"))[: -self.config.keep_last]:
+            if every is not None and int(old.stem.split("-")[1]) % every == 0:
+                continue  # kept for the success-against-training-time curve
             old.unlink()
         return path
 

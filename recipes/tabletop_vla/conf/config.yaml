@@ -65,6 +65,8 @@ train:                 # TrainerConfig fields, plus the batch
   log_every: 50
   checkpoint_every: 500
   keep_last: 2
+  keep_every: null     # also keep the checkpoints at multiples of this step (the success-
+                       # against-training-time curve); not part of the run's hash
   seed: 0
   prefetch: false       # a background draw thread: measured slower on 2 cores (benchmarks/README.md)
   stop_after: null     # stop after this many steps (an interruption, for tests)
