@@ -598,3 +598,33 @@ def test_writing_demos_leaves_the_callers_thread_count(tmp_path):
         assert torch.get_num_threads() == target
     finally:
         torch.set_num_threads(before)
+
+
+def test_dart_demos_store_the_clean_expert_action_and_are_seeded(small_dataset, tmp_path):
+    """DART (expert-corrected demos): the executed action carries seeded noise, the stored
+    label is the expert's clean action for the perturbed state; the config records it, a
+    rerun writes the same data, and plain demos are unchanged (the fixture's)."""
+    from torchrl_flowvla.data.tabletop_demos import TabletopDemos, write_demos
+
+    kw = dict(suites=["goal"], tasks=[8], n_per_task=2, progress=False, num_workers=1)
+    write_demos(tmp_path / "a", dart_noise=0.2, **kw)
+    write_demos(tmp_path / "b", dart_noise=0.2, **kw)
+    a, b, plain = (
+        TabletopDemos(tmp_path / "a"),
+        TabletopDemos(tmp_path / "b"),
+        TabletopDemos(small_dataset),
+    )
+    assert (
+        a.manifest["config"]["dart_noise"] == 0.2 and "dart_noise" not in plain.manifest["config"]
+    )
+    sa, sb, sp = a.storage[: len(a)], b.storage[: len(b)], plain.storage[: len(plain)]
+    for key in sa.keys(True, True):
+        assert torch.equal(sa.get(key), sb.get(key)), key  # seeded: the same data twice
+    # the same init state, then the noise moves the trajectory off the plain one
+    assert torch.equal(sa["observation", "state"][0], sp["observation", "state"][0])
+    n = min(len(a.manifest["episodes"][0:1]) and a.manifest["episodes"][0]["length"],
+            plain.manifest["episodes"][0]["length"])  # fmt: skip
+    assert not torch.allclose(sa["observation", "state"][:n], sp["observation", "state"][:n])
+    assert sa["action"].abs().max() <= 1.0
+    with pytest.raises(ValueError, match="dart_noise must be a number in \\[0, 1\\), got 2"):
+        write_demos(tmp_path / "c", dart_noise=2, **kw)

@@ -69,14 +69,15 @@ STEP_KEYS = (
     ("next", "reward"),
     ("next", "success"),
 )
-STORE_KEYS = (*STEP_KEYS, ("expert", "task_id"), ("expert", "init_index"))
+STORE_KEYS = (*STEP_KEYS, ("expert", "action"), ("expert", "task_id"), ("expert", "init_index"))
 
 
 def _jobs(suites: Sequence[str], tasks: Sequence[int], n: int) -> list[tuple[str, int, int]]:
     return [(s, t, i) for s in suites for t in tasks for i in range(n)]
 
 
-def _config(suites, tasks, n, image_size, expert_seed) -> dict:
+def _config(suites, tasks, n, image_size, expert_seed, dart_noise=0.0) -> dict:
+    extra = {"dart_noise": float(dart_noise)} if dart_noise else {}  # absent: plain demos
     return {
         "format_version": FORMAT_VERSION,
         "suites": list(suites),
@@ -87,6 +88,7 @@ def _config(suites, tasks, n, image_size, expert_seed) -> dict:
         "init_set": "demo",
         "state_dim": STATE_DIM,
         "action_dim": ACTION_DIM,
+        **extra,
     }
 
 
@@ -113,11 +115,17 @@ def write_demos(
     commit_every: int = 20,
     stop_after: int | None = None,
     progress: bool = True,
+    dart_noise: float = 0.0,
 ) -> dict:
     """Writes (or resumes) ``n_per_task`` expert demos per task into ``out_dir``.
 
     ``stop_after`` stops after that many new episodes (as an interruption would). Returns
     the manifest. Failed expert episodes are recorded, not stored.
+
+    ``dart_noise > 0`` writes expert-corrected demos (DART): the env executes the expert's
+    action plus seeded Gaussian noise of that std, and each step stores the expert's clean
+    action for the perturbed state as its label. The dataset's config records
+    ``dart_noise`` (plain demos have no such field), so the two kinds never mix.
     """
     suites, tasks = list(suites), [int(t) for t in tasks]
     for s in suites:
@@ -128,7 +136,13 @@ def write_demos(
     if num_workers < 1:
         raise ValueError(f"num_workers must be >= 1, got {num_workers}")
     out = Path(out_dir)
-    config = _config(suites, tasks, n_per_task, image_size, expert_seed)
+    if (
+        isinstance(dart_noise, bool)
+        or not isinstance(dart_noise, int | float)
+        or not (0.0 <= float(dart_noise) < 1.0)
+    ):
+        raise ValueError(f"dart_noise must be a number in [0, 1), got {dart_noise!r}")
+    config = _config(suites, tasks, n_per_task, image_size, expert_seed, dart_noise)
     manifest_path = out / "manifest.json"
     if manifest_path.exists():
         manifest = _read_manifest(out, sealed=False)
@@ -172,6 +186,7 @@ def write_demos(
             init_set="demo",
             expert=True,
             expert_seed=expert_seed,
+            action_noise=float(dart_noise),
         )
         for sch in schedules
     ]
@@ -210,6 +225,8 @@ def write_demos(
                     episode = torch.cat(pending[w])
                     pending[w] = []
                     remaining[w] -= 1
+                    if dart_noise:  # the label is the expert's clean action, not the executed one
+                        episode.set("action", episode.get(("expert", "action")))
                     cursor = _store_episode(storage, manifest, episode, cursor)
                     new_episodes += 1
                     bar.update(1)
@@ -960,6 +977,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--image-size", type=int, default=64)
     parser.add_argument("--expert-seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument(
+        "--dart-noise",
+        type=float,
+        default=0.0,
+        help="DART: execute the expert's action plus Gaussian noise of this std, store the "
+        "expert's clean action (0: plain demos)",
+    )
     args = parser.parse_args(argv)
     if args.seal is not None:
         manifest = seal_manifest(args.seal)
@@ -981,6 +1005,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         image_size=args.image_size,
         expert_seed=args.expert_seed,
         num_workers=args.workers,
+        dart_noise=args.dart_noise,
     )
     print(
         f"{len(manifest['episodes'])} episodes, {manifest['committed_steps']} steps, "

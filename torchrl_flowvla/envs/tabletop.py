@@ -99,6 +99,10 @@ class TabletopEnv(EnvBase):
             each reset; :func:`~torchrl_flowvla.envs.perturbations.make_varied_variant`).
         expert: emit the scripted expert's action under ``("expert", "action")``.
         expert_seed: seeds the expert's randomness (mixed with task and init index).
+        action_noise: DART's noise injection: the executed action is the given one plus
+            Gaussian noise of this std (clipped to the action bounds), drawn from a
+            generator seeded per episode like the expert, so a rerun injects the same
+            noise; the closed-loop expert then recovers from the perturbed states. 0: off.
         schedule: a list of (suite, task, init_index) jobs run one per episode, in order
             (after the last, episodes repeat it with ``("expert", "init_index") = -1``).
             Overrides suite, task and the init-state mode. Used by the demo writer.
@@ -128,6 +132,7 @@ class TabletopEnv(EnvBase):
         perturbation: str | None = None,
         expert: bool = False,
         expert_seed: int = 0,
+        action_noise: float = 0.0,
         schedule: Sequence[tuple[str, int, int]] | None = None,
         jobs: EpisodeQueue | None = None,
         release_render_context: bool = False,
@@ -174,6 +179,14 @@ class TabletopEnv(EnvBase):
         self.init_set = init_set
         self.perturbation = perturbation
         self.expert_enabled, self.expert_seed = expert, expert_seed
+        if (
+            not isinstance(action_noise, int | float)
+            or isinstance(action_noise, bool)
+            or not (0.0 <= float(action_noise) < 1.0)
+        ):
+            raise ValueError(f"action_noise must be a number in [0, 1), got {action_noise!r}")
+        self.action_noise = float(action_noise)
+        self._noise_rng = np.random.default_rng(0)
         self.schedule = schedule
         self.jobs = jobs
         self._job = -1
@@ -343,6 +356,9 @@ class TabletopEnv(EnvBase):
             self.expert.reset(
                 expert_episode_seed(self.suite, self.task_index, state_index, self.expert_seed)
             )
+        if self.action_noise:
+            seed = expert_episode_seed(self.suite, self.task_index, state_index, self.expert_seed)
+            self._noise_rng = np.random.default_rng([seed, 0xDA27])
         self._episode += 1
         self._elapsed = 0
         out = self._observe(time_step)
@@ -366,6 +382,9 @@ class TabletopEnv(EnvBase):
         if self.jobs is not None and self._job < 0 and self._last_obs is not None:
             return self._idle_observation(done=True)
         action = tensordict.get("action").detach().cpu().numpy().astype(np.float64)
+        if self.action_noise:  # DART: execute a perturbed action
+            noise = self._noise_rng.normal(0.0, self.action_noise, size=action.shape)
+            action = np.clip(action + noise, -1.0, 1.0)
         time_step = self.dm_env.step(action)
         self._elapsed += 1
         success = bool(time_step.observation["success"][0])
