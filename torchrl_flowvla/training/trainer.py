@@ -22,6 +22,7 @@ global RNG (model init, dropout) before building the model; the Trainer checkpoi
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import os
@@ -494,7 +495,9 @@ class Trainer:
         start, start_step, budget = time.perf_counter(), self.step, stop_after
         spent_before = self.train_seconds
         autocast = (
-            torch.autocast(self.device.type, dtype=torch.bfloat16) if cfg.amp == "bf16" else _null()
+            torch.autocast(self.device.type, dtype=torch.bfloat16)
+            if cfg.amp == "bf16"
+            else contextlib.nullcontext()
         )
         params = [p for g in self.optimizer.param_groups for p in g["params"]]
         self.loss_module.train()
@@ -578,11 +581,3 @@ def _sum_losses(out) -> tuple[torch.Tensor, dict]:
     loss = sum(out.get(k) for k in names)
     terms = {k: out.get(k).detach() for k in out.keys() if isinstance(k, str)}
     return loss, terms
-
-
-class _null:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *args):
-        return False
