@@ -1,0 +1,3 @@
+- preset=quick
+- train.seed=1
+- out_dir=runs/tabletop_vla/quick_seed1

@@ -1,0 +1,3 @@
+- preset=quick
+- train.seed=2
+- out_dir=runs/tabletop_vla/quick_seed2
