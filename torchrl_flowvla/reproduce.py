@@ -3,7 +3,7 @@ it has cached, then ``PAPER.md``, our result beside the paper's for each of its 
 figures, with a line per claim (holds / does not hold / not testable here, and why).
 
     python -m torchrl_flowvla.reproduce preset=cpu data_path=data/tabletop root=results
-    python -m torchrl_flowvla.reproduce preset=ci root=/tmp/paper_ci        # minutes
+    python -m torchrl_flowvla.reproduce preset=ci root=/tmp/paper_ci        # 2 min 42 s here
     python -m torchrl_flowvla.reproduce preset=cpu report_only=true         # PAPER.md only
 
 Options (``key=value``): preset (ci | cpu | paper), root (every recipe writes
@@ -12,8 +12,9 @@ the ci preset, whose recipes write their own), device, steps (a subset of :data:
 their order), keep_going (go on past a failed step, and report it), report_only, jobs
 (steps of a stage run at once, each at one torch thread; their output goes to
 ``<root>/logs/<step>.log``; default: 2 at the ci preset on a machine with two or more
-cores, where the steps are small and single-threaded ones overlap well; 1 otherwise, since
-the cpu studies already train two policies at once).
+cores, where the steps are small and single-threaded ones overlap well (the ci
+reproduction took 2 min 42 s so on this 2-core CPU, beside a one-thread training; 291 s at
+jobs=1); 1 otherwise, since the cpu studies already train two policies at once).
 
 Every step's wall time is recorded in ``<root>/reproduce_<preset>.json`` (atomically, as
 each finishes); cached steps cost seconds. The recipes live in the source checkout
