@@ -35,7 +35,11 @@ def obs(B=3, seed=0):
     img = lambda: torch.randint(0, 256, (B, 3, 64, 64), dtype=torch.uint8, generator=g)  # noqa: E731
     return TensorDict(
         {
-            "observation": {"image": img(), "wrist_image": img(), "state": torch.randn(B, 8, generator=g)},
+            "observation": {
+                "image": img(),
+                "wrist_image": img(),
+                "state": torch.randn(B, 8, generator=g),
+            },
             "language_instruction": NonTensorStack(*INSTRUCTIONS[:B]),
         },
         [B],
@@ -200,3 +204,26 @@ def test_each_lever_is_seeded_and_round_trips_a_checkpoint(lever, tmp_path):
     c = FlowVLAPolicy.from_checkpoint(tmp_path / "p.pt", expect=a.config)
     assert c.config == a.config
     assert torch.equal(chunk(a, obs()), chunk(c, obs()))
+
+
+def test_run_keys_do_not_see_the_levers_while_they_are_off():
+    """The committed runs keep their keys: the quickstart's config hashes to the key its
+    committed run has (44289da5efe3, from before the levers existed, with the dataset
+    facts that run recorded), and turning a lever on changes the key."""
+    from omegaconf import OmegaConf
+    from recipe_utils import load_recipe, recipe_config
+
+    train = load_recipe("tabletop_vla")
+    dataset = {  # data/quickstart as the writer makes it (mujoco 4.0.1)
+        "committed_steps": 7682, "format_version": 2, "suites": ["goal"], "tasks": [0, 1],
+        "n_per_task": 50, "image_size": 64, "expert_seed": 0, "init_set": "demo",
+        "state_dim": 8, "action_dim": 4,
+    }  # fmt: skip
+    cfg = recipe_config("tabletop_vla", preset="quick")
+    OmegaConf.set_struct(cfg, False)
+    assert train.run_key(cfg, dataset) == "44289da5efe3"
+    for lever in ("policy.film=true", "data.random_shift=4", "policy.pooling=spatial_softmax"):
+        on = recipe_config("tabletop_vla", lever, preset="quick")
+        assert train.run_key(on, dataset) != "44289da5efe3", lever
+    kept = recipe_config("tabletop_vla", "train.keep_every=500", preset="quick")
+    assert train.run_key(kept, dataset) == "44289da5efe3"  # which checkpoints stay on disk
