@@ -120,7 +120,7 @@ def decode_frames(
             container.seek(max(0, int(wanted[0] / base)), stream=stream, backward=True)
             for frame in container.decode(stream):
                 t = float(frame.pts * base)
-                while k < len(wanted) and wanted[k] < t - tolerance_s:
+                if k < len(wanted) and wanted[k] < t - tolerance_s:
                     raise DatasetError(
                         f"{path} has no frame at t={wanted[k]:.4f} s (next frame at {t:.4f} s)"
                     )

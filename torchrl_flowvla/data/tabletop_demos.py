@@ -69,7 +69,7 @@ STEP_KEYS = (
     ("next", "reward"),
     ("next", "success"),
 )
-STORE_KEYS = (*STEP_KEYS, ("expert", "action"), ("expert", "task_id"), ("expert", "init_index"))
+STORE_KEYS = (*STEP_KEYS, ("expert", "task_id"), ("expert", "init_index"))
 
 
 def _jobs(suites: Sequence[str], tasks: Sequence[int], n: int) -> list[tuple[str, int, int]]:
@@ -186,8 +186,8 @@ def write_demos(
             init_set="demo",
             expert=True,
             expert_seed=expert_seed,
-            action_noise=float(dart_noise),
-        )
+            action_noise=float(dart_noise),  # the env perturbs what it executes; the stored
+        )  # "action" stays the policy's, i.e. the expert's clean action
         for sch in schedules
     ]
     if workers > 1:  # one env and one policy copy per process; batches come back [W, T]
@@ -225,8 +225,6 @@ def write_demos(
                     episode = torch.cat(pending[w])
                     pending[w] = []
                     remaining[w] -= 1
-                    if dart_noise:  # the label is the expert's clean action, not the executed one
-                        episode.set("action", episode.get(("expert", "action")))
                     cursor = _store_episode(storage, manifest, episode, cursor)
                     new_episodes += 1
                     bar.update(1)
