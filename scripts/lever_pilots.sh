@@ -7,12 +7,20 @@
 # resumable cell; rerun to resume. Two rows run at once, one torch thread each.
 #
 #     bash scripts/lever_pilots.sh DATA ROW [ROW ...]      # e.g. /tmp/demos_v2 base film
+#
+# The same rows at the full budget on all 40 tasks (the gate's policy; still evaluated on
+# init states 40-49, 400 episodes), with checkpoints kept for the training-time curve:
+#
+#     SUITES="[spatial,object,goal,long]" STEPS=20000 KEEP_EVERY=4000 \
+#         ROOT=results/tabletop_levers/full40 bash scripts/lever_pilots.sh DATA base combo
 #     python -m torchrl_flowvla.evaluation.levers results/tabletop_levers/dev   # the table
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DATA="$1"; shift
 STEPS="${STEPS:-6000}"
 ROOT="${ROOT:-results/tabletop_levers/dev}"
+SUITES="${SUITES:-[spatial,object]}"
+KEEP="${KEEP_EVERY:+train.keep_every=$KEEP_EVERY}"
 CL="closed_loop={suites:null,tasks:null,init_states:10,init_indices:[40,41,42,43,44,45,46,47,48,49],fs:[1],replan:10,seed:0,workers:1,videos:2,max_steps:null}"
 row_overrides() {
     case "$1" in
@@ -34,8 +42,8 @@ pids=()
 for row in "$@"; do
     # shellcheck disable=SC2046
     python3 recipes/tabletop_vla/train.py preset=cpu "data.path=$DATA" "out_dir=$ROOT/$row" \
-        threads=1 logger=csv "data.suites=[spatial,object]" "train.steps=$STEPS" train.lr=1e-3 \
-        "$CL" $(row_overrides "$row") > "$ROOT.$row.log" 2>&1 &
+        threads=1 logger=csv "data.suites=$SUITES" "train.steps=$STEPS" train.lr=1e-3 \
+        "$CL" $KEEP $(row_overrides "$row") > "$ROOT.$row.log" 2>&1 &
     pids+=($!)
     echo "[lever_pilots] $row: pid $!, log $ROOT.$row.log"
 done

@@ -20,7 +20,11 @@ def load_recipe(name: str, script: str = "train.py"):
 
 
 def recipe_config(name: str, *overrides: str, preset: str = "ci"):
-    """The recipe's composed config for ``preset`` plus ``overrides``."""
+    """The recipe's composed config for ``preset`` plus ``overrides`` (Hydra's own compose)."""
     conf = ROOT / "recipes" / name / "conf"
+    if not conf.exists():  # the tabletop pipeline's configs live in the package
+        from torchrl_flowvla.experiments.tabletop import conf_dir
+
+        conf = conf_dir(name)
     with initialize_config_dir(str(conf), version_base="1.3"):
         return compose("config", overrides=[f"preset={preset}", "out_dir=/tmp/unused", *overrides])

@@ -211,9 +211,10 @@ def test_run_keys_do_not_see_the_levers_while_they_are_off():
     committed run has (44289da5efe3, from before the levers existed, with the dataset
     facts that run recorded), and turning a lever on changes the key."""
     from omegaconf import OmegaConf
-    from recipe_utils import load_recipe, recipe_config
+    from recipe_utils import recipe_config
 
-    train = load_recipe("tabletop_vla")
+    from torchrl_flowvla.experiments import tabletop as train
+
     dataset = {  # data/quickstart as the writer makes it (mujoco 4.0.1)
         "committed_steps": 7682, "format_version": 2, "suites": ["goal"], "tasks": [0, 1],
         "n_per_task": 50, "image_size": 64, "expert_seed": 0, "init_set": "demo",

@@ -42,10 +42,9 @@ def run_study(study: str, root: Path, *overrides: str) -> subprocess.CompletedPr
 
 
 def study_module():
-    sys.path.insert(0, str(ROOT / "recipes"))
-    import tabletop_studies.run as run
+    from recipe_utils import load_recipe
 
-    return run
+    return load_recipe("tabletop_studies", "run.py")
 
 
 @pytest.fixture(scope="module")
@@ -229,7 +228,7 @@ def test_the_varied_set_is_seeded_fixed_and_mild():
 
 def test_readiness_and_its_rank_correlation():
     study_module()
-    from tabletop_studies.profiles import readiness, spearman
+    from torchrl_flowvla.experiments.studies.profiles import readiness, spearman
 
     assert readiness([0.0, 0.5, 1.0], [1.0, 2.0, 3.0]) == (1.0, 0.0)  # minimum at the noise end
     assert readiness([0.0, 0.5, 1.0], [3.0, 1.0, 2.0]) == (3.0, 0.5)  # lowest mid-path
@@ -261,7 +260,7 @@ def test_pooled_cells_pair_on_the_condition_too():
 
 def test_condition_claims_come_out_badly_when_the_rows_say_so():
     study_module()
-    from tabletop_studies.conditions import check_claims
+    from torchrl_flowvla.experiments.studies.conditions import check_claims
 
     def rows(recipe, successes):
         return [
@@ -288,7 +287,7 @@ def test_condition_claims_come_out_badly_when_the_rows_say_so():
 
 def test_padded_claims_follow_the_papers_sign_per_cell():
     study_module()
-    from tabletop_studies.padded import check_claims
+    from torchrl_flowvla.experiments.studies.padded import check_claims
 
     def rows(schedule, fs, supervision, n_success):
         return [

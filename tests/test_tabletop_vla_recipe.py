@@ -13,16 +13,15 @@ from pathlib import Path
 
 import pytest
 import torch
-from recipe_utils import load_recipe, recipe_config
+from recipe_utils import recipe_config
 
 ROOT = Path(__file__).resolve().parents[1]
 RECIPE = ROOT / "recipes" / "tabletop_vla" / "train.py"
 
 from torchrl_flowvla.data.tabletop_demos import DatasetError  # noqa: E402
+from torchrl_flowvla.experiments import tabletop as recipe  # noqa: E402
 from torchrl_flowvla.policies import FlowVLAPolicy  # noqa: E402
 from torchrl_flowvla.training.trainer import CheckpointError  # noqa: E402
-
-recipe = load_recipe("tabletop_vla")
 
 
 def run(*overrides, timeout=600):

@@ -18,15 +18,11 @@ Paper coordinate: ``t = 0`` is noise, ``t = 1`` is data.
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-import torchrl_flowvla  # noqa: F401  (sets MUJOCO_GL)
 from torchrl_flowvla.components import make_time_sampler
 from torchrl_flowvla.envs import SUITES
 from torchrl_flowvla.evaluation.closed_loop import EvalConfig
@@ -39,10 +35,9 @@ from torchrl_flowvla.evaluation.tables import (
     schedule_table,
     success_rates,
 )
+from torchrl_flowvla.experiments import tabletop
 from torchrl_flowvla.io import atomic_write_text
 from torchrl_flowvla.training.recipe import start_run, training_seconds
-
-TRAIN = Path(__file__).resolve().parents[1] / "tabletop_vla" / "train.py"
 
 # The paper's H10 time-schedule table (standard LIBERO, success %), for comparison only.
 PAPER = {
@@ -85,55 +80,21 @@ def validate(cfg: DictConfig) -> None:
             raise ValueError(f"train_overrides entries are key=value, got {override!r}")
 
 
-def hydra_value(value) -> str:
-    """A Python value as a Hydra override value."""
-    if value is None:
-        return "null"
-    if isinstance(value, list):
-        return "[" + ",".join(hydra_value(v) for v in value) + "]"
-    if isinstance(value, dict):
-        return "{" + ",".join(f"{k}:{hydra_value(v)}" for k, v in value.items()) + "}"
-    return str(value)
-
-
-def train_and_evaluate(cfg: DictConfig, schedule: str, out_dir: Path) -> Path:
-    """Runs (or resumes, or reads from cache) one tabletop_vla policy and its closed-loop
-    cells; returns the evaluation folder."""
-    fields = eval_fields(cfg, schedule)
-    command = [
-        sys.executable,
-        str(TRAIN),
-        f"preset={cfg.train_preset}",
-        f"schedule='{schedule}'",
-        f"out_dir={out_dir / 'train'}",
-        f"data.path={cfg.data_path}",
-        f"device={cfg.device}",
-        f"threads={hydra_value(cfg.threads)}",
-        "logger=none",
-        f"closed_loop={hydra_value(fields)}",
-        *[str(o) for o in cfg.train_overrides],
-    ]
-    print(f"[tabletop_schedules] {schedule}: {' '.join(command[1:])}", flush=True)
-    lines = []
-    with subprocess.Popen(command, stdout=subprocess.PIPE, text=True) as child:
-        for line in child.stdout:  # the run's own report, streamed (its bars go to stderr)
-            if line.startswith("[tabletop_vla]"):
-                print(line, end="", flush=True)
-            lines.append(line)
-    if child.returncode != 0:
-        raise RuntimeError(
-            f"training/evaluating {schedule} failed (exit {child.returncode}); rerun to "
-            f"resume. Last output:\n{''.join(lines[-40:])}"
-        )
-    # the run names the folder of the cell it evaluated (its own key of the EvalConfig): no
-    # guessing among the other cells that other studies add to the same policy
-    marker = "[tabletop_vla] closed-loop evaluation -> "
-    found = [line[len(marker) :].strip() for line in lines if line.startswith(marker)]
-    if not found:
-        raise RuntimeError(
-            f"no closed-loop results for {schedule}; its output:\n{''.join(lines[-40:])}"
-        )
-    return Path(found[-1])
+def run_config(cfg: DictConfig, schedule: str, out_dir: Path) -> DictConfig:
+    """The ``tabletop_vla`` config of one schedule's policy and its closed-loop cell."""
+    return tabletop.compose_config(
+        str(cfg.train_preset),
+        [str(o) for o in cfg.train_overrides],
+        {
+            "schedule": schedule,
+            "out_dir": str(out_dir / "train"),
+            "data.path": str(cfg.data_path),
+            "device": str(cfg.device),
+            "threads": cfg.threads,
+            "logger": "none",
+            "closed_loop": eval_fields(cfg, schedule),
+        },
+    )
 
 
 def read_episodes(ev_dir: Path) -> list[dict]:
@@ -227,20 +188,23 @@ def claims(rows: list[dict]) -> list[str]:
     return out
 
 
-@hydra.main(config_path="conf", config_name="config", version_base="1.3")
+@hydra.main(
+    config_path="pkg://torchrl_flowvla.experiments.conf.tabletop_schedules",
+    config_name="config",
+    version_base="1.3",
+)
 def main(cfg: DictConfig) -> None:
     run = start_run(cfg, "tabletop_schedules", validate)
     out_dir = run.out_dir
 
     # 1-2. one policy per schedule and its closed-loop cells (each cached and resumable)
     specs = [make_time_sampler(s).spec for s in cfg.schedules]
-    first = []
+    cfgs = [run_config(cfg, spec, out_dir) for spec in specs]
+    done = []
     if not (Path(cfg.data_path) / "manifest.json").exists():  # the first run writes the demos,
-        first = [train_and_evaluate(cfg, specs[0], out_dir)]  # alone (no two writers)
-    with ThreadPoolExecutor(max_workers=int(cfg.parallel_runs)) as pool:  # runs are processes
-        ev_dirs = first + list(
-            pool.map(lambda spec: train_and_evaluate(cfg, spec, out_dir), specs[len(first) :])
-        )
+        done = tabletop.train_many(cfgs[:1], evaluate=True)  # alone (no two writers)
+    done += tabletop.train_many(cfgs[len(done) :], int(cfg.parallel_runs), evaluate=True)
+    ev_dirs = [ev_dir for _, ev_dir in done]
     rows = []
     for schedule, ev_dir in zip(specs, ev_dirs, strict=True):
         rows += read_episodes(ev_dir)

@@ -22,19 +22,11 @@ Paper coordinate: ``t = 0`` is noise, ``t = 1`` is data.
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-import torchrl_flowvla  # noqa: F401  (sets MUJOCO_GL)
-from torchrl_flowvla.io import atomic_write_text
-from torchrl_flowvla.training.recipe import start_run
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # recipes/: this recipe's modules
-from tabletop_studies import (  # noqa: E402
+from torchrl_flowvla.experiments.studies import (
     conditions,
     horizon,
     padded,
@@ -43,7 +35,9 @@ from tabletop_studies import (  # noqa: E402
     robustness,
     shift_sweep,
 )
-from tabletop_studies.common import ledger  # noqa: E402
+from torchrl_flowvla.experiments.studies.common import ledger
+from torchrl_flowvla.io import atomic_write_text
+from torchrl_flowvla.training.recipe import start_run
 
 MIN_CELL = 20  # episodes per (recipe, fs, suite) cell below which no claim is judged
 STUDIES = {
@@ -70,7 +64,11 @@ def validate(cfg: DictConfig) -> None:
     STUDIES[cfg.study].validate(cfg)
 
 
-@hydra.main(config_path="conf", config_name="config", version_base="1.3")
+@hydra.main(
+    config_path="pkg://torchrl_flowvla.experiments.conf.tabletop_studies",
+    config_name="config",
+    version_base="1.3",
+)
 def main(cfg: DictConfig) -> None:
     run = start_run(cfg, f"tabletop_{cfg.study}", validate)
     report = STUDIES[cfg.study].run(cfg, run)

@@ -49,7 +49,7 @@ from torchrl_flowvla.envs.libero import (
 from torchrl_flowvla.envs.perturbations import check_perturbation
 from torchrl_flowvla.io import atomic_write_text, write_json
 from torchrl_flowvla.policies import FlowVLAPolicy, actor_transforms
-from torchrl_flowvla.policies.config import COMPONENTS
+from torchrl_flowvla.policies.config import COMPONENTS, LEVER_DEFAULTS
 from torchrl_flowvla.policies.flow_vla import CHUNK_KEY
 
 __all__ = [
@@ -68,6 +68,8 @@ __all__ = [
     "torch_threads",
 ]
 
+#: the FlowVLAConfig fields added after the first cells, in the order they were added
+LEVER_BATCHES = (("pooling", "film", "language_mode"), ("backbone", "vlm", "freeze_backbone"))
 EVAL_TASK_ID = ("episode", "task_id")  # [B, 1] int64, suite-major in [0, 40)
 EVAL_INIT_INDEX = ("episode", "init_index")  # [B, 1] int64
 EVAL_JOB = ("episode", "job")  # [B, 1] int64, -1 for an idle worker
@@ -459,7 +461,8 @@ class Evaluator:
                 env.close()
 
     def _claim_out_dir(self, overwrite: bool) -> None:
-        identity = {"policy": self._policy_digest(), "label": self.label, **self.config.identity()}
+        digest, *legacy = self._policy_digests()
+        identity = {"policy": digest, "label": self.label, **self.config.identity()}
         path = self.out_dir / IDENTITY
         old = None
         if path.exists():
@@ -467,6 +470,8 @@ class Evaluator:
                 old = json.loads(path.read_text())
             except (json.JSONDecodeError, UnicodeDecodeError):
                 quarantine(self.out_dir, f"{IDENTITY} is corrupt")
+        if old is not None and old.get("policy") in legacy:
+            identity["policy"] = old["policy"]  # the same policy, under an older digest
         if old is not None:
             if old != identity:
                 if not overwrite:
@@ -480,12 +485,25 @@ class Evaluator:
                 (self.out_dir / JSONL).unlink(missing_ok=True)
         write_json(path, identity)
 
-    def _policy_digest(self) -> str:
-        h = hashlib.sha256(json.dumps(self.policy.config.to_dict(), sort_keys=True).encode())
-        for name, tensor in sorted(self.policy.state_dict().items()):
-            h.update(name.encode())
-            h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
-        return h.hexdigest()[:16]
+    def _policy_digests(self) -> list[str]:
+        """The policy's identity in a cell: its config and weights. The first (written to new
+        cells) leaves out every config field added later while it is off, as run keys do, so
+        a cell evaluated before those fields existed still finds its policy; the others are
+        the forms that cells written while some of them were hashed have (each batch of
+        :data:`LEVER_BATCHES` kept in turn)."""
+        whole = self.policy.config.to_dict()
+        digests = []
+        for kept in range(len(LEVER_BATCHES) + 1):
+            dropped = {name for batch in LEVER_BATCHES[kept:] for name in batch}
+            config = {
+                k: v for k, v in whole.items() if not (k in dropped and LEVER_DEFAULTS[k] == v)
+            }
+            h = hashlib.sha256(json.dumps(config, sort_keys=True).encode())
+            for name, tensor in sorted(self.policy.state_dict().items()):
+                h.update(name.encode())
+                h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+            digests.append(h.hexdigest()[:16])
+        return digests
 
     # -- results ---------------------------------------------------------------------------------
     @property

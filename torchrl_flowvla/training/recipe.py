@@ -79,7 +79,7 @@ def start_run(cfg: DictConfig, name: str, validate: Callable[[DictConfig], None]
     threads when given, then makes ``out_dir``, the device and the logger (CSV by default,
     wandb offline when asked)."""
     OmegaConf.set_struct(cfg, False)
-    preset = "?"
+    preset = str(cfg.get("_preset", "?"))  # a config composed in-process names its preset
     try:
         from hydra.core.hydra_config import HydraConfig
 

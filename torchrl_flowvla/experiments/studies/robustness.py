@@ -8,7 +8,11 @@ from __future__ import annotations
 from pathlib import Path
 
 from omegaconf import DictConfig
-from tabletop_studies.common import (
+
+from torchrl_flowvla.envs import PERTURBATIONS, get_task
+from torchrl_flowvla.envs.perturbations import check_perturbation
+from torchrl_flowvla.evaluation.tables import EPISODE, result_rows, success_rates
+from torchrl_flowvla.experiments.studies.common import (
     check_eval,
     evaluate,
     load,
@@ -17,10 +21,6 @@ from tabletop_studies.common import (
     train_all,
     trained_H,
 )
-
-from torchrl_flowvla.envs import PERTURBATIONS, get_task
-from torchrl_flowvla.envs.perturbations import check_perturbation
-from torchrl_flowvla.evaluation.tables import EPISODE, result_rows, success_rates
 from torchrl_flowvla.io import save_figure
 
 # The paper's LIBERO-Pro cells (full-encoder policy, one-step success %): base suite ->

@@ -10,7 +10,10 @@ import math
 from pathlib import Path
 
 from omegaconf import DictConfig
-from tabletop_studies.common import (
+
+from torchrl_flowvla.components import make_time_sampler
+from torchrl_flowvla.evaluation.tables import result_rows, schedule_table
+from torchrl_flowvla.experiments.studies.common import (
     check_eval,
     check_horizons,
     evaluate,
@@ -23,9 +26,6 @@ from tabletop_studies.common import (
     train_all,
     trained_H,
 )
-
-from torchrl_flowvla.components import make_time_sampler
-from torchrl_flowvla.evaluation.tables import result_rows, schedule_table
 from torchrl_flowvla.io import save_figure
 
 VARIED = "varied"

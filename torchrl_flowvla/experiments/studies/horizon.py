@@ -6,7 +6,14 @@ from __future__ import annotations
 from pathlib import Path
 
 from omegaconf import DictConfig
-from tabletop_studies.common import (
+
+from torchrl_flowvla.components import make_time_sampler
+from torchrl_flowvla.evaluation.tables import (
+    paired_table,
+    result_rows,
+    schedule_table,
+)
+from torchrl_flowvla.experiments.studies.common import (
     check_eval,
     check_horizons,
     evaluate,
@@ -16,13 +23,6 @@ from tabletop_studies.common import (
     paired_text,
     plot_rate_lines,
     train_all,
-)
-
-from torchrl_flowvla.components import make_time_sampler
-from torchrl_flowvla.evaluation.tables import (
-    paired_table,
-    result_rows,
-    schedule_table,
 )
 
 # The paper's horizon trend is a figure without numbers; its text: "As the horizon grows ...

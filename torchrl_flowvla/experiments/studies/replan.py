@@ -7,7 +7,10 @@ from __future__ import annotations
 from pathlib import Path
 
 from omegaconf import DictConfig
-from tabletop_studies.common import (
+
+from torchrl_flowvla.components import make_time_sampler
+from torchrl_flowvla.evaluation.tables import paired_table, rate_cell, result_rows, success_rates
+from torchrl_flowvla.experiments.studies.common import (
     check_eval,
     evaluate,
     load,
@@ -19,9 +22,6 @@ from tabletop_studies.common import (
     train_all,
     trained_H,
 )
-
-from torchrl_flowvla.components import make_time_sampler
-from torchrl_flowvla.evaluation.tables import paired_table, rate_cell, result_rows, success_rates
 
 PAPER_R = (1, 2, 5, 10)
 # The paper's H10 replanning table (LIBERO-Long, success %): (recipe, fs) -> r=1, 2, 5, 10.

@@ -9,7 +9,14 @@ import dataclasses
 from pathlib import Path
 
 from omegaconf import DictConfig
-from tabletop_studies.common import (
+
+from torchrl_flowvla.evaluation.tables import (
+    plot_suite_trends,
+    result_rows,
+    schedule_table,
+    success_rates,
+)
+from torchrl_flowvla.experiments.studies.common import (
     PolicySpec,
     check_eval,
     evaluate,
@@ -21,13 +28,6 @@ from tabletop_studies.common import (
     suites_of,
     train_all,
     trained_H,
-)
-
-from torchrl_flowvla.evaluation.tables import (
-    plot_suite_trends,
-    result_rows,
-    schedule_table,
-    success_rates,
 )
 from torchrl_flowvla.policies.config import COMPONENTS
 

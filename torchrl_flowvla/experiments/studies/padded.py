@@ -7,7 +7,16 @@ from __future__ import annotations
 from pathlib import Path
 
 from omegaconf import DictConfig
-from tabletop_studies.common import (
+
+from torchrl_flowvla.components import make_time_sampler
+from torchrl_flowvla.evaluation.tables import (
+    paired_table,
+    plot_suite_trends,
+    rate_cell,
+    result_rows,
+    success_rates,
+)
+from torchrl_flowvla.experiments.studies.common import (
     check_eval,
     check_horizons,
     evaluate,
@@ -17,15 +26,6 @@ from tabletop_studies.common import (
     paired_text,
     paper_rows,
     train_all,
-)
-
-from torchrl_flowvla.components import make_time_sampler
-from torchrl_flowvla.evaluation.tables import (
-    paired_table,
-    plot_suite_trends,
-    rate_cell,
-    result_rows,
-    success_rates,
 )
 
 # The paper's table (LIBERO-Long, success %): recipe -> fs=1 Mask7, Full32, fs=10 Mask7, Full32.

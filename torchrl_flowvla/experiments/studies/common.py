@@ -13,15 +13,9 @@ Paper coordinate: ``t = 0`` is noise, ``t = 1`` is data.
 from __future__ import annotations
 
 import dataclasses
-import functools
-import hashlib
-import importlib.util
 import json
 import os
-import subprocess
-import sys
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
@@ -31,13 +25,10 @@ from torchrl_flowvla.components import make_time_sampler
 from torchrl_flowvla.envs import SUITES
 from torchrl_flowvla.evaluation.closed_loop import EvalConfig, Evaluator
 from torchrl_flowvla.evaluation.tables import EPISODE, paired_comparison, success_rates
+from torchrl_flowvla.experiments import tabletop
 from torchrl_flowvla.policies import FlowVLAPolicy
 from torchrl_flowvla.policies.flow_vla import SchemaError
 from torchrl_flowvla.training.recipe import training_seconds
-
-RECIPES = Path(__file__).resolve().parents[1]
-TRAIN = RECIPES / "tabletop_vla" / "train.py"
-SCHEDULES_CONF = RECIPES / "tabletop_schedules" / "conf"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,18 +43,18 @@ class PolicySpec:
 
 
 def schedule_study_policy(cfg: DictConfig, schedule: str) -> PolicySpec:
-    """The schedule study's policy of ``schedule`` at this preset: the exact command that
+    """The schedule study's policy of ``schedule`` at this preset: the exact config that
     study trains it with (its preset's ``train_preset`` and ``train_overrides``), so it is a
     cache hit when that study has run."""
-    base = OmegaConf.load(SCHEDULES_CONF / "config.yaml")
-    path = SCHEDULES_CONF / "preset" / f"{cfg.preset_name}.yaml"
+    conf = tabletop.conf_dir("tabletop_schedules")
+    path = conf / "preset" / f"{cfg.preset_name}.yaml"
     if not path.exists():
         known = sorted(p.stem for p in path.parent.glob("*.yaml"))
         raise ValueError(
             f"the schedule study has no preset {cfg.preset_name!r} (its presets: {known}); "
             "the studies reuse its policies at the same preset"
         )
-    preset = OmegaConf.load(path)
+    base, preset = OmegaConf.load(conf / "config.yaml"), OmegaConf.load(path)
     train_preset = preset.get("train_preset", base.train_preset)
     overrides = list(preset.get("train_overrides", base.train_overrides))
     return PolicySpec(
@@ -74,19 +65,29 @@ def schedule_study_policy(cfg: DictConfig, schedule: str) -> PolicySpec:
     )
 
 
+def spec_config(cfg: DictConfig, spec: PolicySpec) -> DictConfig:
+    """``spec``'s ``tabletop_vla`` config: its preset, this study's data, device and threads,
+    no logger and no closed loop (the study evaluates; neither is part of the run's key),
+    then the spec's overrides."""
+    return tabletop.compose_config(
+        spec.train_preset,
+        spec.overrides,
+        {
+            "schedule": spec.schedule,
+            "out_dir": spec.train_dir,
+            "data.path": str(cfg.data_path),
+            "device": str(cfg.device),
+            "threads": cfg.threads,
+            "logger": "none",
+            "closed_loop": None,
+        },
+    )
+
+
 def trained_H(spec: PolicySpec) -> int:
     """The chunk length ``H`` that ``spec`` trains (its tabletop_vla preset, then its
     ``policy.H=`` override), known before any training."""
-    conf = RECIPES / "tabletop_vla" / "conf"
-    merged = OmegaConf.merge(
-        OmegaConf.load(conf / "config.yaml"),
-        OmegaConf.load(conf / "preset" / f"{spec.train_preset}.yaml"),
-    )
-    H = int(merged.policy.H)
-    for o in spec.overrides:
-        if o.startswith("policy.H="):
-            H = int(o.split("=", 1)[1])
-    return H
+    return int(tabletop.compose_config(spec.train_preset, spec.overrides).policy.H)
 
 
 def hydra_value(value) -> str:
@@ -98,86 +99,32 @@ def hydra_value(value) -> str:
     return str(value)
 
 
-@functools.cache
-def _tabletop_vla():
-    """``recipes/tabletop_vla/train.py`` as a module (its ``run_key``)."""
-    spec = importlib.util.spec_from_file_location("tabletop_studies_tabletop_vla", TRAIN)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def cached_run(cfg: DictConfig, spec: PolicySpec) -> Path | None:
-    """The finished run folder of ``spec`` if it is cached, found without starting a
-    training process: ``tabletop_vla``'s config composed from its preset and the overrides
-    (Hydra's override grammar), hashed by its own ``run_key``. None when not finished (or
-    not computable here, e.g. a LeRobot dataset): :func:`train` then asks the process."""
-    from hydra.core.override_parser.overrides_parser import OverridesParser
-
-    from torchrl_flowvla.data.tabletop_demos import TabletopDemos
-
-    if not (Path(cfg.data_path) / "manifest.json").exists():
-        return None
-    conf = RECIPES / "tabletop_vla" / "conf"
-    tcfg = OmegaConf.merge(
-        OmegaConf.load(conf / "config.yaml"),
-        OmegaConf.load(conf / "preset" / f"{spec.train_preset}.yaml"),
-    )
-    OmegaConf.set_struct(tcfg, False)
-    for override in OverridesParser.create().parse_overrides(list(spec.overrides)):
-        OmegaConf.update(tcfg, override.key_or_group, override.value(), force_add=True)
-    tcfg.schedule, tcfg.out_dir, tcfg.data.path = spec.schedule, spec.train_dir, str(cfg.data_path)
-    try:
-        demos = TabletopDemos(cfg.data_path)
-        key = _tabletop_vla().run_key(
-            tcfg, {"committed_steps": len(demos), **demos.manifest["config"]}
-        )
-    except Exception:  # noqa: BLE001 - the training process is the authority
-        return None
-    run_dir = Path(spec.train_dir) / "runs" / key
-    try:
-        results = json.loads((run_dir / "results.json").read_text())
-    except (OSError, json.JSONDecodeError):
-        return None
-    done = results.get("steps") == int(tcfg.train.steps) and "train_summary" in results
-    return run_dir if done and (run_dir / "policy.pt").exists() else None
+    """The finished run folder of ``spec`` if it is cached (found by its run key, without
+    training anything); None when it is not."""
+    return tabletop.finished_run_dir(spec_config(cfg, spec))
 
 
 def train(cfg: DictConfig, spec: PolicySpec) -> Path:
-    """Trains ``spec`` (or reads it from cache) in a ``tabletop_vla`` process; returns its
-    run folder."""
-    cached = cached_run(cfg, spec)
-    if cached is not None:
-        print(f"[tabletop_studies] cached policy {cached}", flush=True)
-        return cached
-    command = [
-        sys.executable,
-        str(TRAIN),
-        f"preset={spec.train_preset}",
-        f"schedule='{spec.schedule}'",
-        f"out_dir={spec.train_dir}",
-        f"data.path={cfg.data_path}",
-        f"device={cfg.device}",
-        f"threads={hydra_value(cfg.threads)}",
-        "logger=none",
-        "closed_loop=null",  # the study evaluates (not part of the run's key)
-        "hydra.output_subdir=null",  # a cache read leaves the training folder as it was
-        *spec.overrides,
-    ]
-    print(f"[tabletop_studies] train: {' '.join(command[2:])}", flush=True)
-    lines = []
-    with subprocess.Popen(command, stdout=subprocess.PIPE, text=True) as child:
-        for line in child.stdout:  # the run's report, streamed (its progress bar is stderr)
-            if line.startswith("[tabletop_vla]"):
-                print(line, end="", flush=True)
-            lines.append(line)
-    if child.returncode != 0:
-        raise RuntimeError(
-            f"training {spec.schedule} {list(spec.overrides)} failed (exit "
-            f"{child.returncode}); rerun to resume. Last output:\n{''.join(lines[-30:])}"
-        )
-    key = next(x.split()[2].rstrip(":") for x in lines if x.startswith("[tabletop_vla] run "))
-    return Path(spec.train_dir) / "runs" / key
+    """Trains ``spec`` (or reads it from cache) in a process of its own; returns its run
+    folder."""
+    return train_specs(cfg, [spec], workers=1)[0]
+
+
+def train_specs(cfg: DictConfig, specs: Sequence[PolicySpec], workers: int) -> list[Path]:
+    """Every spec's run folder: the cached ones read, the others trained ``workers`` at once,
+    each in its own process."""
+    dirs = [cached_run(cfg, s) for s in specs]
+    for d in dirs:
+        if d is not None:
+            print(f"[tabletop_studies] cached policy {d}", flush=True)
+    todo = [i for i, d in enumerate(dirs) if d is None]
+    for i in todo:
+        print(f"[tabletop_studies] train: {specs[i].schedule} {list(specs[i].overrides)}")
+    trained = tabletop.train_many([spec_config(cfg, specs[i]) for i in todo], workers)
+    for i, (run_dir, _) in zip(todo, trained, strict=True):
+        dirs[i] = run_dir
+    return dirs
 
 
 #: what this process's study used: its policies' run folders and its episodes' seconds
@@ -194,8 +141,7 @@ def train_all(
         dirs = []
         if specs and not (Path(cfg.data_path) / "manifest.json").exists():
             dirs = [train(cfg, specs[0])]  # it writes the demos, alone (no two writers)
-        with ThreadPoolExecutor(max_workers=int(cfg.parallel_runs)) as pool:
-            dirs += list(pool.map(lambda s: train(cfg, s), specs[len(dirs) :]))
+        dirs += train_specs(cfg, specs[len(dirs) :], int(cfg.parallel_runs))
     else:
         dirs = [cached_run(cfg, s) for s in specs]
         missing = [
@@ -245,8 +191,7 @@ def load(cfg: DictConfig, spec: PolicySpec, run_dir: Path) -> FlowVLAPolicy:
 
 
 def cell_key(config: EvalConfig, label: dict) -> str:
-    blob = json.dumps({"eval": config.identity(), "label": label}, sort_keys=True)
-    return hashlib.sha256(blob.encode()).hexdigest()[:12]
+    return tabletop.cell_key(config, label)
 
 
 def evaluate(

@@ -20,15 +20,15 @@ import json
 from pathlib import Path
 
 from omegaconf import DictConfig
-from tabletop_studies.common import (
+
+from torchrl_flowvla.components import make_time_sampler
+from torchrl_flowvla.experiments.studies.common import (
     LEDGER,
     cached_run,
     long_policy,
     schedule_study_policy,
     trained_H,
 )
-
-from torchrl_flowvla.components import make_time_sampler
 from torchrl_flowvla.io import result_row, save_figure
 
 #: the quality metric whose fs=1 against many-step gap each recipe reports

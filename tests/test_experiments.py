@@ -1,0 +1,124 @@
+"""The tabletop pipeline as a library (torchrl_flowvla.experiments): its composed config is
+Hydra's, its keys find every committed policy, and parallel trainings come back as values."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from torchrl_flowvla.components import make_time_sampler
+from torchrl_flowvla.experiments import digest, tabletop
+
+ROOT = Path(__file__).resolve().parents[1]
+#: the committed demo set (python -m torchrl_flowvla.data.tabletop_demos --n 50, mujoco 4.0.1)
+DATASET = {
+    "committed_steps": 213434, "format_version": 2,
+    "suites": ["spatial", "object", "goal", "long"], "tasks": list(range(10)),
+    "n_per_task": 50, "image_size": 64, "expert_seed": 0, "init_set": "demo",
+    "state_dim": 8, "action_dim": 4,
+}  # fmt: skip
+
+
+def hydra_compose(preset: str, overrides: list[str]) -> dict:
+    with initialize_config_dir(str(tabletop.conf_dir()), version_base="1.3"):
+        cfg = compose("config", overrides=[f"preset={preset}", *overrides])
+    out = OmegaConf.to_container(cfg, resolve=True)
+    out.pop("hydra", None)
+    return out
+
+
+@pytest.mark.parametrize("preset", ["ci", "quick", "cpu", "paper_tiny"])
+def test_compose_config_is_hydras_composition(preset):
+    overrides = [
+        "out_dir=/tmp/unused",
+        "schedule=uniform",
+        "data.tasks=[0,1]",
+        "train.steps=16000",
+        "closed_loop={suites:null,tasks:null,init_states:3,fs:[1],replan:10,seed:0,"
+        "workers:1,videos:0}",
+    ]
+    ours = OmegaConf.to_container(tabletop.compose_config(preset, overrides), resolve=True)
+    assert ours.pop("_preset") == preset
+    assert ours == hydra_compose(preset, overrides)
+
+
+def test_compose_config_refuses_an_unknown_preset():
+    with pytest.raises(ValueError, match="no preset 'cpu_big'.*'cpu'"):
+        tabletop.compose_config("cpu_big")
+
+
+def test_digest_is_the_key_every_committed_folder_is_named_by():
+    blob = {"b": [1, 2], "a": {"z": None, "y": "shift(4.0, uniform)"}}
+    legacy = hashlib.sha256(json.dumps(blob, sort_keys=True).encode()).hexdigest()[:12]
+    assert digest(blob) == legacy and len(digest(blob, 16)) == 16
+
+
+@pytest.mark.parametrize("schedule", ["uniform", "shift(3)", "shift(4)", "shift(8)", "pure_noise"])
+def test_the_schedule_studys_committed_policies_are_found(schedule):
+    """The cpu schedule study's policies, composed from the package's configs and keyed by
+    run_key, are the committed run folders (nothing to migrate)."""
+    conf = tabletop.conf_dir("tabletop_schedules")
+    preset = OmegaConf.load(conf / "preset" / "cpu.yaml")
+    cfg = tabletop.compose_config(
+        str(preset.train_preset), list(preset.train_overrides), {"schedule": schedule}
+    )
+    run_dir = ROOT / "results" / "tabletop_schedules" / "cpu" / "train" / "runs"
+    key = tabletop.run_key(cfg, DATASET)
+    assert (run_dir / key / "policy.pt").exists(), (schedule, key, sorted(run_dir.iterdir()))
+    results = json.loads((run_dir / key / "results.json").read_text())
+    assert results["run"] == key and results["schedule"] == make_time_sampler(schedule).spec
+
+
+def test_train_many_trains_in_processes_and_returns_the_run_folders(tmp_path):
+    """Two ci trainings at once, each in its own process: their folders are the run keys of
+    their configs; asked again, both are read from the cache, untouched."""
+    data = {"data.path": str(tmp_path / "data")}
+    first = tabletop.compose_config(
+        "ci", ["train.steps=10"], {"out_dir": str(tmp_path / "a"), **data}
+    )
+    ((a, cell),) = tabletop.train_many([first])  # it writes the demos, alone
+    assert cell is None and a.parent == tmp_path / "a" / "runs"
+    second = tabletop.compose_config(
+        "ci", ["train.steps=10", "schedule=uniform"], {"out_dir": str(tmp_path / "b"), **data}
+    )
+    both = tabletop.train_many([first, second], workers=2)
+    assert [d for d, _ in both][0] == a
+    from torchrl_flowvla.data.tabletop_demos import TabletopDemos
+
+    demos = TabletopDemos(tmp_path / "data")
+    assert both[1][0].name == tabletop.run_key(second, tabletop.dataset_identity(demos))
+    stamps = [(d / "policy.pt").stat().st_mtime_ns for d, _ in both]
+    again = tabletop.train_many([first, second], workers=2)
+    assert [d for d, _ in again] == [d for d, _ in both]
+    assert [(d / "policy.pt").stat().st_mtime_ns for d, _ in again] == stamps
+    assert tabletop.finished_run_dir(second) == both[1][0]
+
+
+def test_train_many_refuses_a_bad_worker_count():
+    with pytest.raises(ValueError, match="workers must be an integer >= 1, got True"):
+        tabletop.train_many([], workers=True)
+
+
+def test_every_committed_cell_finds_its_policy():
+    """Each committed cell's eval_config.json names its policy by a digest of the config and
+    weights; loading the cached policy.pt today gives one of the digests the Evaluator
+    accepts for it, so rerunning any study reads its cells instead of refusing them."""
+    from torchrl_flowvla.cli import load_policy
+    from torchrl_flowvla.evaluation.closed_loop import LEVER_BATCHES, Evaluator
+    from torchrl_flowvla.policies.config import LEVER_DEFAULTS
+
+    assert sorted(n for b in LEVER_BATCHES for n in b) == sorted(LEVER_DEFAULTS)
+    cells = sorted((ROOT / "results").glob("**/closed_loop/*/eval_config.json"))
+    assert len(cells) >= 71
+    lost = []
+    for path in cells:
+        evaluator = Evaluator.__new__(Evaluator)  # only its policy identity is asked
+        evaluator.policy = load_policy(path.parents[2] / "policy.pt", "cpu")
+        if json.loads(path.read_text())["policy"] not in evaluator._policy_digests():
+            lost.append(str(path.relative_to(ROOT)))
+    assert not lost, lost
