@@ -25,11 +25,11 @@ import torch
 from tensordict import NonTensorData, TensorDict
 
 import torchrl_flowvla  # noqa: F401  (sets MUJOCO_GL)
-from torchrl_flowvla.cli import load_policy
 from torchrl_flowvla.components.encoders import WordTokenizer
 from torchrl_flowvla.envs import SUITES, suite_tasks
 from torchrl_flowvla.integrations.openpi import PolicyAdapter, serve_in_thread
 from torchrl_flowvla.policies import FlowVLAConfig, FlowVLAPolicy
+from torchrl_flowvla.policies.checkpoint import load_policy
 
 INSTRUCTIONS = [t.instruction for s in SUITES for t in suite_tasks(s)]
 

@@ -244,3 +244,12 @@ def test_moved_statistics():
     oracle = torch.tensor([4.0, 2.0, 1.0])
     assert profile_follows(oracle * 1.1, oracle, min_corr=0.9, max_rel_gap=0.25)[0]
     assert not profile_follows(oracle.flip(0), oracle, min_corr=0.9, max_rel_gap=0.25)[0]
+
+
+def test_is_int_is_an_integer_but_not_a_bool():
+    import numpy as np
+
+    from torchrl_flowvla._checks import is_int
+
+    assert is_int(3) and is_int(np.int64(3)) and is_int(0)
+    assert not is_int(True) and not is_int(3.0) and not is_int("3") and not is_int(None)

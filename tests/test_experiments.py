@@ -108,8 +108,8 @@ def test_every_committed_cell_finds_its_policy():
     """Each committed cell's eval_config.json names its policy by a digest of the config and
     weights; loading the cached policy.pt today gives one of the digests the Evaluator
     accepts for it, so rerunning any study reads its cells instead of refusing them."""
-    from torchrl_flowvla.cli import load_policy
     from torchrl_flowvla.evaluation.closed_loop import LEVER_BATCHES, Evaluator
+    from torchrl_flowvla.policies.checkpoint import load_policy
     from torchrl_flowvla.policies.config import LEVER_DEFAULTS
 
     assert sorted(n for b in LEVER_BATCHES for n in b) == sorted(LEVER_DEFAULTS)

@@ -31,6 +31,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from torchrl_flowvla._checks import is_int
 from torchrl_flowvla.cli import parse_options
 from torchrl_flowvla.io import write_json
 
@@ -78,7 +79,7 @@ def parse(argv: list[str]) -> dict:
     jobs = opts["jobs"]
     if jobs is None:
         jobs = opts["jobs"] = 2 if opts["preset"] == "ci" and (os.cpu_count() or 1) >= 2 else 1
-    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+    if not is_int(jobs) or jobs < 1:
         raise ValueError(f"jobs must be an integer >= 1, got {jobs!r}")
     if not RECIPES.is_dir():
         raise ValueError(

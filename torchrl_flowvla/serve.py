@@ -22,8 +22,10 @@ from pathlib import Path
 
 import torch
 
-from torchrl_flowvla.cli import load_policy, parse_options
+from torchrl_flowvla._checks import is_int
+from torchrl_flowvla.cli import parse_options
 from torchrl_flowvla.integrations.openpi import PolicyAdapter, PolicyServer
+from torchrl_flowvla.policies.checkpoint import load_policy
 
 OPTIONS = {"checkpoint": None, "host": "0.0.0.0", "port": 8000, "fs": None, "device": "cpu",
            "threads": None}  # fmt: skip
@@ -32,7 +34,7 @@ OPTIONS = {"checkpoint": None, "host": "0.0.0.0", "port": 8000, "fs": None, "dev
 def parse(argv: list[str]) -> dict:
     opts = parse_options(argv, OPTIONS)
     port = opts["port"]
-    if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port < 65536:
+    if not is_int(port) or not 0 <= port < 65536:
         raise SystemExit(f"port must be an integer in [0, 65535], got {port!r}")
     return opts
 

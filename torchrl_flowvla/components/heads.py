@@ -18,6 +18,8 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
+from torchrl_flowvla._checks import is_int
+
 __all__ = ["SinusoidalTimeEmbedding", "MLPVelocityHead", "TransformerVelocityHead", "SimVLAHead"]
 
 
@@ -65,7 +67,7 @@ class MLPVelocityHead(nn.Module):
             ("time_dim", time_dim, 2),
             ("condition_dim", condition_dim, 0),
         ):
-            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            if not is_int(value) or value < low:
                 raise ValueError(
                     f"MLPVelocityHead: {name} must be an integer >= {low}, got {name}={value!r}"
                 )

@@ -15,6 +15,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
+from torchrl_flowvla._checks import is_int
 from torchrl_flowvla.components.keys import FLOW_TIME, NOISE, SAMPLE, TRAJECTORY, VELOCITY
 
 __all__ = ["EulerSampler", "check_event_shape", "check_flow_steps"]
@@ -22,7 +23,7 @@ __all__ = ["EulerSampler", "check_event_shape", "check_flow_steps"]
 
 def check_flow_steps(fs) -> int:
     """Validates a number of Euler steps: an integer ``>= 1``."""
-    if isinstance(fs, bool) or not isinstance(fs, numbers.Integral) or fs < 1:
+    if not is_int(fs) or fs < 1:
         raise ValueError(f"fs (flow steps) must be an integer >= 1, got fs={fs!r}")
     return int(fs)
 
@@ -33,9 +34,7 @@ def check_event_shape(event_shape) -> torch.Size:
         event_shape = (event_shape,)
     if isinstance(event_shape, str | bytes) or not isinstance(event_shape, Sequence):
         raise TypeError(f"event_shape must be a sequence of ints, got {event_shape!r}")
-    if len(event_shape) == 0 or any(
-        isinstance(d, bool) or not isinstance(d, numbers.Integral) or d < 1 for d in event_shape
-    ):
+    if len(event_shape) == 0 or any(not is_int(d) or d < 1 for d in event_shape):
         raise ValueError(
             f"event_shape must be a non-empty sequence of integers >= 1, got {tuple(event_shape)!r}"
         )

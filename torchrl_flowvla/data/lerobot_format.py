@@ -37,6 +37,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import TensorStorage
 from torchrl.data.datasets.lerobot import lerobot_columns_to_tensordict
 
+from torchrl_flowvla._checks import is_int
 from torchrl_flowvla.data.lerobot_v3 import (
     export_lerobot_v3,
     read_episodes,
@@ -341,7 +342,7 @@ class LeRobotDemos:
         meta = {}
         for e in episodes:
             k = e.get("episode_index")
-            if isinstance(k, bool) or not isinstance(k, int) or k in meta:
+            if not is_int(k) or k in meta:
                 raise DatasetError(
                     f"{self.path}: meta/episodes.jsonl lists episode_index {k!r} "
                     "(not an integer, or twice)"

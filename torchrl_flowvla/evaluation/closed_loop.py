@@ -35,6 +35,7 @@ from torchrl.envs import EnvBase, ParallelEnv, SerialEnv, StepCounter, Transform
 from torchrl.modules import MultiStepActorWrapper
 from tqdm.auto import tqdm
 
+from torchrl_flowvla._checks import is_int
 from torchrl_flowvla.compat import shutdown_collector
 from torchrl_flowvla.components.keys import NOISE
 from torchrl_flowvla.envs import SUITES, TASKS_PER_SUITE, TabletopEnv, get_task, task_id
@@ -140,7 +141,7 @@ class EvalConfig:
         if len({s in LIBERO_SUITES for s in self.suites}) > 1:
             raise ValueError(f"suites mixes tabletop and LIBERO suites: {self.suites}")
         for task in self.tasks or ():
-            if isinstance(task, bool) or not isinstance(task, int):
+            if not is_int(task):
                 raise ValueError(f"tasks must be integers, got {task!r}")
             if not self.libero:
                 get_task(self.suites[0], task)  # names a task outside [0, 10)
@@ -151,7 +152,7 @@ class EvalConfig:
                 f"states per task"
             )
         for i in self.init_indices or ():
-            if isinstance(i, bool) or not isinstance(i, int) or not 0 <= i < T.N_INIT_STATES:
+            if not is_int(i) or not 0 <= i < T.N_INIT_STATES:
                 raise ValueError(
                     f"init indices must be integers in [0, {T.N_INIT_STATES}), got {i!r}"
                 )
@@ -256,7 +257,7 @@ def quarantine(directory: Path, why: str) -> Path:
 
 
 def _int_at_least(name: str, value, low: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+    if not is_int(value) or value < low:
         raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
 
 

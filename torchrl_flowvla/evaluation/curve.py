@@ -20,10 +20,11 @@ from pathlib import Path
 
 import torch
 
-from torchrl_flowvla.cli import load_policy, parse_options
+from torchrl_flowvla.cli import parse_options
 from torchrl_flowvla.evaluation.closed_loop import EvalConfig, Evaluator
 from torchrl_flowvla.evaluation.tables import success_rates
 from torchrl_flowvla.io import save_figure, write_json
+from torchrl_flowvla.policies.checkpoint import load_policy
 
 __all__ = ["curve_points", "flattens_at", "plot_curve"]
 

@@ -7,6 +7,8 @@ from collections.abc import Sequence
 
 import torch
 
+from torchrl_flowvla._checks import is_int
+
 __all__ = [
     "energy_distance",
     "conditional_energy_distance",
@@ -113,9 +115,9 @@ def mean_pairwise_distance(x: torch.Tensor) -> float:
 # -- closed-loop success statistics ------------------------------------------------------------
 def wilson_interval(successes: int, n: int, *, z: float = 1.959963984540054) -> tuple[float, float]:
     """Wilson score interval of a success rate (95% by default): ``(low, high)`` in [0, 1]."""
-    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+    if not is_int(n) or n < 1:
         raise ValueError(f"n must be an integer >= 1, got n={n!r}")
-    if isinstance(successes, bool) or not isinstance(successes, int) or not 0 <= successes <= n:
+    if not is_int(successes) or not 0 <= successes <= n:
         raise ValueError(f"successes must be an integer in [0, n={n}], got {successes!r}")
     p = successes / n
     denom = 1 + z * z / n

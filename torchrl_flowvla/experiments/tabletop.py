@@ -35,6 +35,7 @@ from pathlib import Path
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from torchrl_flowvla._checks import is_int
 from torchrl_flowvla.components import make_time_sampler, velocity_profile
 from torchrl_flowvla.components.backbones import check_vlm_paths
 from torchrl_flowvla.components.encoders import TaskTokenizer, WordTokenizer
@@ -614,7 +615,7 @@ def train_many(
     with ``evaluate`` runs each one's ``closed_loop`` cell as the recipe does
     (:func:`train_and_evaluate`). Returns each ``(run folder, cell folder or None)``, in
     order; the results come back as values, never through printed lines."""
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+    if not is_int(workers) or workers < 1:
         raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
     containers = []
     for cfg in cfgs:

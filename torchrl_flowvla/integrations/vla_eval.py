@@ -31,9 +31,10 @@ from vla_eval.specs import (
     DimSpec,
 )
 
-from torchrl_flowvla.cli import load_policy
+from torchrl_flowvla._checks import is_int
 from torchrl_flowvla.integrations.openpi import PolicyAdapter, RequestError
 from torchrl_flowvla.policies import FlowVLAPolicy
+from torchrl_flowvla.policies.checkpoint import load_policy
 from torchrl_flowvla.policies.config import CAMERA_KEYS
 from torchrl_flowvla.policies.flow_vla import INSTRUCTION_KEY, STATE_KEY
 
@@ -95,7 +96,7 @@ class FlowVLAModelServer(PredictModelServer):
         policy = load_policy(checkpoint, device) if policy is None else policy
         H = policy.config.H
         replan = H if replan is None else replan
-        if isinstance(replan, bool) or not isinstance(replan, int) or not 1 <= replan <= H:
+        if not is_int(replan) or not 1 <= replan <= H:
             raise ValueError(f"replan must be an integer in [1, H={H}], got {replan!r}")
         super().__init__(
             chunk_size=replan,

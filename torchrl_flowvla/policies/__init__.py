@@ -1,5 +1,6 @@
 """Flow-matching VLA policies: :class:`FlowVLAConfig`, :class:`FlowVLAPolicy`, :func:`make_actor`."""
 
+from torchrl_flowvla.policies.checkpoint import load_policy
 from torchrl_flowvla.policies.config import CAMERA_KEYS, COMPONENTS, FlowVLAConfig
 from torchrl_flowvla.policies.flow_vla import (
     FlowVLALoss,
@@ -17,5 +18,6 @@ __all__ = [
     "FlowVLAPolicy",
     "SchemaError",
     "actor_transforms",
+    "load_policy",
     "make_actor",
 ]

@@ -12,6 +12,7 @@ import numbers
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+from torchrl_flowvla._checks import is_int
 from torchrl_flowvla.components.encoders import POOLINGS
 from torchrl_flowvla.components.time_samplers import make_time_sampler
 
@@ -93,7 +94,7 @@ class VLMConfig:
                 continue
             if f.name == "image_size" and value is None:
                 continue
-            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+            if not is_int(value) or value < 1:
                 raise ValueError(
                     f"VLMConfig.{f.name} must be an integer >= 1, got {f.name}={value!r}"
                 )
@@ -110,7 +111,7 @@ class VLMConfig:
 
 
 def _int(name: str, value: Any, low: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low:
+    if not is_int(value) or value < low:
         raise ValueError(f"FlowVLAConfig.{name} must be an integer >= {low}, got {name}={value!r}")
     return int(value)
 

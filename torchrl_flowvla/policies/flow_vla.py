@@ -24,6 +24,7 @@ from torchrl.envs import Compose, InitTracker, TensorDictPrimer
 from torchrl.modules import MultiStepActorWrapper
 from torchrl.modules.vla import VLAWrapperBase
 
+from torchrl_flowvla._checks import is_int
 from torchrl_flowvla.components.encoders import (
     CameraEncoder,
     LanguageEncoder,
@@ -659,7 +660,7 @@ def make_actor(policy: FlowVLAPolicy, replan_steps: int | None = None) -> MultiS
     needs :func:`actor_transforms` (``InitTracker`` and the primer of the chunk cache)."""
     H = policy.config.H
     r = H if replan_steps is None else replan_steps
-    if isinstance(r, bool) or not isinstance(r, int) or not 1 <= r <= H:
+    if not is_int(r) or not 1 <= r <= H:
         raise ValueError(f"replan_steps must be an integer in [1, H={H}], got {r!r}")
     return MultiStepActorWrapper(policy, n_steps=H, replan_interval=r)
 

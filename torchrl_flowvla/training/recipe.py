@@ -15,6 +15,7 @@ from pathlib import Path
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from torchrl_flowvla._checks import is_int
 from torchrl_flowvla.io import write_json
 from torchrl_flowvla.training.logging import make_logger
 
@@ -91,7 +92,7 @@ def start_run(cfg: DictConfig, name: str, validate: Callable[[DictConfig], None]
     validate(cfg)
     threads = cfg.get("threads")
     if threads is not None:
-        if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        if not is_int(threads) or threads < 1:
             raise ValueError(f"threads must be an integer >= 1 or null, got {threads!r}")
         torch.set_num_threads(threads)
     out_dir = Path(cfg.out_dir)

@@ -5,6 +5,8 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 
+from torchrl_flowvla._checks import is_int
+
 __all__ = ["RandomBatches", "EpochBatches"]
 
 
@@ -12,7 +14,7 @@ class _InMemory:
     def __init__(self, data: TensorDictBase, batch_size: int, *, seed: int, device=None):
         if data.batch_dims != 1 or data.shape[0] < 1:
             raise ValueError(f"data must be a non-empty [N] tensordict, got {tuple(data.shape)}")
-        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+        if not is_int(batch_size) or batch_size < 1:
             raise ValueError(f"batch_size must be an integer >= 1, got {batch_size!r}")
         self.data, self.batch_size, self.device = data, batch_size, device
         self.generator = torch.Generator().manual_seed(int(seed))

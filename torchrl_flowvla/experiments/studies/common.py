@@ -20,13 +20,14 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
-from torchrl_flowvla.cli import load_policy
+from torchrl_flowvla._checks import is_int
 from torchrl_flowvla.components import make_time_sampler
 from torchrl_flowvla.envs import SUITES
 from torchrl_flowvla.evaluation.closed_loop import EvalConfig, Evaluator
 from torchrl_flowvla.evaluation.tables import EPISODE, paired_comparison, success_rates
 from torchrl_flowvla.experiments import tabletop
 from torchrl_flowvla.policies import FlowVLAPolicy
+from torchrl_flowvla.policies.checkpoint import load_policy
 from torchrl_flowvla.policies.flow_vla import SchemaError
 from torchrl_flowvla.training.recipe import training_seconds
 
@@ -286,7 +287,7 @@ def check_horizons(cfg: DictConfig, horizons: Sequence[int]) -> None:
     """Refuses an ``H`` the dataset cannot supply (longer than the shortest demo of the
     long suite's tasks), when the dataset is already there (else the training refuses it)."""
     for H in horizons:
-        if isinstance(H, bool) or not isinstance(H, int) or H < 1:
+        if not is_int(H) or H < 1:
             raise ValueError(f"horizons must be integers >= 1, got H={H!r}")
     manifest = Path(cfg.data_path) / "manifest.json"
     if not manifest.exists():

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
+from torchrl_flowvla._checks import is_int
 from torchrl_flowvla.components import make_time_sampler
 from torchrl_flowvla.evaluation.tables import paired_table, rate_cell, result_rows, success_rates
 from torchrl_flowvla.experiments.studies.common import (
@@ -41,7 +42,7 @@ PAPER = {
 def _rs(cfg) -> list[int]:
     rs = list(cfg.replan.r)
     for r in rs:
-        if isinstance(r, bool) or not isinstance(r, int) or r < 1:
+        if not is_int(r) or r < 1:
             raise ValueError(f"replan.r must list integers >= 1, got {r!r}")
     if not rs or len(set(rs)) != len(rs):
         raise ValueError(f"replan.r must list distinct values, got {rs}")

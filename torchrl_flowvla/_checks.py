@@ -1,0 +1,16 @@
+"""The validators every module shares (a leaf: it imports nothing of the package).
+
+``is_int`` is "an integer but not a bool": ``True`` is an ``int`` in Python, and a config
+value of ``true`` where a count belongs is a mistake to name, not the number 1.
+"""
+
+from __future__ import annotations
+
+import numbers
+
+__all__ = ["is_int"]
+
+
+def is_int(value) -> bool:
+    """An integer (any ``numbers.Integral``, numpy's included), not a bool."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
