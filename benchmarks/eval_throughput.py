@@ -95,11 +95,11 @@ def collector_steps_per_s(policy, workers: int, steps: int, *, fs: int | None) -
     from tensordict.nn import TensorDictModule
     from torchrl.collectors import MultiSyncCollector
 
-    from torchrl_flowvla.evaluation.closed_loop import _collector_env
+    from torchrl_flowvla.evaluation.closed_loop import collector_env
 
     with tempfile.TemporaryDirectory() as root:
         queue = EpisodeQueue(root, _jobs(10_000))
-        make = partial(_collector_env, make_eval_env, queue, policy.config.H, 4)
+        make = partial(collector_env, make_eval_env, queue, policy.config.H, 4)
         if fs is None:
             actor = TensorDictModule(_ZeroAction(), [("observation", "state")], ["action"])
         else:

@@ -122,3 +122,16 @@ def test_every_committed_cell_finds_its_policy():
         if json.loads(path.read_text())["policy"] not in evaluator._policy_digests():
             lost.append(str(path.relative_to(ROOT)))
     assert not lost, lost
+
+
+def test_console_commands_point_at_functions_that_exist():
+    import importlib
+    import tomllib
+
+    scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
+    assert {"flowvla-train", "flowvla-evaluate", "flowvla-serve", "flowvla-reproduce"} <= set(
+        scripts
+    )
+    for target in scripts.values():
+        module, name = target.split(":")
+        assert callable(getattr(importlib.import_module(module), name)), target

@@ -16,24 +16,16 @@ stopped. The pipeline is :mod:`torchrl_flowvla.experiments.tabletop`; the config
 presets are ``torchrl_flowvla/experiments/conf/tabletop_vla/``.
 
     python recipes/tabletop_vla/train.py preset=quick|ci|cpu|paper schedule=uniform out_dir=...
+    flowvla-train preset=cpu ...                      # the same, as an installed command
+
+In code: ``run = tabletop.train_policy(cfg)``, ``cell = tabletop.evaluate_cell(run,
+tabletop.eval_config(cfg), label={"schedule": run.schedule})``; ``train_and_evaluate`` is
+the two with the run's rows, video and summary.
 """
 
 from __future__ import annotations
 
-import hydra
-from omegaconf import DictConfig
-
-from torchrl_flowvla.experiments import tabletop
-
-
-@hydra.main(
-    config_path="pkg://torchrl_flowvla.experiments.conf.tabletop_vla",
-    config_name="config",
-    version_base="1.3",
-)
-def main(cfg: DictConfig) -> None:
-    tabletop.train_and_evaluate(cfg)
-
+from torchrl_flowvla.experiments.tabletop_main import main
 
 if __name__ == "__main__":
     main()

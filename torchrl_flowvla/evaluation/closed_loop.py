@@ -61,6 +61,7 @@ __all__ = [
     "EvaluationError",
     "EpisodeNoise",
     "Evaluator",
+    "collector_env",
     "make_eval_actor",
     "make_eval_env",
     "make_eval_workers",
@@ -657,7 +658,7 @@ class Evaluator:
 
         cfg, W, T_batch = self.config, self.config.workers, 100
         factory = partial(
-            _collector_env,
+            collector_env,
             self.env_factory,
             queue,
             self.policy.config.H,
@@ -779,7 +780,7 @@ class _PassState:
     recorded: set = dataclasses.field(default_factory=set)
 
 
-def _collector_env(env_factory, queue, H: int, action_dim: int, **kwargs) -> TransformedEnv:
+def collector_env(env_factory, queue, H: int, action_dim: int, **kwargs) -> TransformedEnv:
     """One collector worker's env: the evaluation env with InitTracker, the chunk primer and
     a StepCounter (the transforms the batched path adds in the main process)."""
     from torchrl_flowvla.policies.flow_vla import chunk_transforms

@@ -582,19 +582,17 @@ class FlowVLAPolicy(VLAWrapperBase):
 
 @contextlib.contextmanager
 def _eval_mode(module: nn.Module):
-    """Puts every submodule in eval mode for the block and restores each one's own mode.
-    Only the modules in training mode are touched (a query on an eval policy costs nothing)."""
-    modules = module.__dict__.get("_all_modules")
-    if modules is None:  # cached: walking ~100 submodules every query costs ~0.3 ms
-        modules = module.__dict__["_all_modules"] = tuple(module.modules())
-    training = [m for m in modules if m.training]
-    for m in training:
-        m.__dict__["training"] = False
+    """Puts ``module`` in eval mode for the block, then gives each submodule back its own
+    mode (a frozen tower kept in eval stays in eval). A policy already in eval mode is not
+    touched, so a query costs nothing more."""
+    training = [m for m in module.modules() if m.training]
+    if training:
+        module.eval()
     try:
         yield
     finally:
         for m in training:
-            m.__dict__["training"] = True
+            m.training = True
 
 
 class FlowVLALoss(FlowMatchingLoss):
