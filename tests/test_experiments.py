@@ -126,6 +126,7 @@ def test_every_committed_cell_finds_its_policy():
 
 def test_console_commands_point_at_functions_that_exist():
     import importlib
+
     import tomllib
 
     scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
@@ -135,3 +136,42 @@ def test_console_commands_point_at_functions_that_exist():
     for target in scripts.values():
         module, name = target.split(":")
         assert callable(getattr(importlib.import_module(module), name)), target
+
+
+def test_the_registry_orders_every_experiment_after_what_it_reads():
+    from torchrl_flowvla.experiments import registry
+    from torchrl_flowvla.experiments.studies import MODULES
+
+    stages = [[e.name for e in stage] for stage in registry.stages()]
+    assert stages == [
+        ["toy_ring", "mnist_image_to_text", "class_to_image", "tabletop_vla", "tabletop_schedules"],
+        ["tabletop_conditions", "tabletop_horizon", "tabletop_replan", "tabletop_robustness"],
+        ["tabletop_padded", "tabletop_shift_sweep"],
+        ["tabletop_profiles"],
+    ]
+    done = set()
+    for stage in registry.stages():
+        assert all(set(e.depends) <= done for e in stage)
+        done |= {e.name for e in stage}
+    assert set(MODULES) == set(registry.STUDIES)
+    assert {e.study for e in registry.EXPERIMENTS if e.kind == "study"} == set(registry.STUDIES)
+    ranks = [e.paper_rank for e in registry.PAPER_ITEMS]
+    assert ranks == sorted(ranks) and len(set(ranks)) == len(ranks)
+    with pytest.raises(ValueError, match="unknown experiment 'toy'.*'toy_ring'"):
+        registry.get("toy")
+
+
+def test_paper_md_regenerates_unchanged_but_its_date(tmp_path):
+    """PAPER.md written from the committed results by the registry equals the committed one
+    (every table and claim line), but for the line naming when it was written."""
+    import shutil
+
+    from torchrl_flowvla.paper_report import write_paper
+
+    root = tmp_path / "results"
+    shutil.copytree(ROOT / "results", root, ignore=shutil.ignore_patterns("*.pt", "*.mp4"))
+    text = write_paper(root, "cpu").read_text().splitlines()
+    committed = (ROOT / "results" / "PAPER.md").read_text().splitlines()
+    assert len(text) == len(committed)
+    moved = [(a, b) for a, b in zip(committed, text, strict=True) if a != b]
+    assert len(moved) == 1 and moved[0][0].startswith("Written by"), moved[:3]

@@ -16,8 +16,7 @@ from recipe_utils import ROOT, recipe_config
 from torchrl_flowvla.envs import get_task
 from torchrl_flowvla.envs.perturbations import make_varied_variant, varied_factors
 from torchrl_flowvla.evaluation.closed_loop import EvalConfig
-from torchrl_flowvla.paper_report import SECTIONS
-from torchrl_flowvla.reproduce import STEPS, STUDIES
+from torchrl_flowvla.experiments.registry import PAPER_ITEMS, STEPS, STUDIES
 
 STUDY = ROOT / "recipes" / "tabletop_studies" / "run.py"
 FIGURES = {
@@ -65,10 +64,10 @@ def test_reproduce_runs_every_recipe_in_order_and_writes_paper_md(paper):
     record = json.loads((paper / "reproduce_ci.json").read_text())
     assert list(record) == list(STEPS) and all(r["exit"] == 0 for r in record.values())
     text = (paper / "PAPER.md").read_text()
-    for title, step, _ in SECTIONS:
-        assert f"## {title}" in text
-        if step is not None:
-            assert f"({step}/ci/summary.md)" in text
+    for item in PAPER_ITEMS:
+        assert f"## {item.section}" in text
+        if item.runnable:
+            assert f"({item.name}/ci/summary.md)" in text
     assert text.count("not testable here") >= 2  # the full encoder and the real robot
     claims = [line for line in text.splitlines() if line.startswith("- ")]
     assert claims and all("not testable" in c for c in claims)  # ci never claims a result

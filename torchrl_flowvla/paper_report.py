@@ -3,8 +3,10 @@ the paper's, with a line per claim (holds / does not hold / not testable here, a
 
 Reads what the recipes wrote under ``<root>/<name>/<preset>`` (``summary.md``,
 ``results.json``, the figures) and the step wall times of ``reproduce_<preset>.json``; runs
-nothing. The toy's, MNIST's and class-to-image's claims are checked here from their rows;
-the tabletop recipes check their own and list them in their summaries.
+nothing. The items and their order are :data:`~torchrl_flowvla.experiments.registry.PAPER_ITEMS`;
+each item's claims come from its experiment's checker (the toy, MNIST and class-to-image:
+:mod:`torchrl_flowvla.experiments.claims`) or from what the experiment wrote
+(``results.json["claims"]``).
 """
 
 from __future__ import annotations
@@ -13,85 +15,11 @@ import json
 import time
 from pathlib import Path
 
+from torchrl_flowvla.experiments.registry import PAPER_ITEMS, STEPS
 from torchrl_flowvla.io import atomic_write_text
 from torchrl_flowvla.training.recipe import training_seconds
 
-__all__ = ["write_paper", "SECTIONS"]
-
-#: (paper item, step, what the paper shows); step None: not testable here
-SECTIONS = (
-    (
-        "Section 3, Fig. 1: the 8-mode ring toy",
-        "toy_ring",
-        "condition strength shapes R_v(t,c): R_v(0) falls from the unconditioned ring to exact "
-        "mode identity, and the learned v-MSE follows the oracle",
-    ),
-    (
-        "Section 4, Figs. 4-6: image-to-text MNIST and its ablations",
-        "mnist_image_to_text",
-        "high-noise training (Beta(0.5,1)) and pure noise decode well in one step; a weaker "
-        "encoder degrades one-step, and a larger decoder does not compensate",
-    ),
-    (
-        "Section 4, the class-to-image contrast",
-        "class_to_image",
-        "a sparse condition: a U-shaped v-MSE profile with its minimum mid-path, and one step "
-        "worse than ten",
-    ),
-    (
-        "Section 5, Table: H10 time-schedule controls",
-        "tabletop_schedules",
-        "high-noise schedules improve one-step; under shift(4) one step matches or beats ten; "
-        "shift(8) hurts ten-step most; pure noise is competitive at one step",
-    ),
-    (
-        "Section 5, Fig.: velocity-field diagnostics (and our one-step readiness)",
-        "tabletop_profiles",
-        "VLA v-MSE profiles are lowest at the noise end and rise toward data; class-to-image is "
-        "U-shaped",
-    ),
-    (
-        "Section 5, Fig.: action-horizon controls",
-        "tabletop_horizon",
-        "the one-step advantage shrinks as H grows; high noise still beats uniform at each H",
-    ),
-    (
-        "Section 5, Table: condition ablations",
-        "tabletop_conditions",
-        "no state is catastrophic, no image keeps non-trivial success, no prompt hurts Goal most",
-    ),
-    (
-        "Section 5, Table: the full-encoder model (H10 alpha=3)",
-        None,
-        "not testable here: the full-encoder model (a SigLIP + Gemma stack, 256 x 150k steps) "
-        "needs a GPU; tabletop_vla's paper preset is our closest, on a GPU (device=cuda)",
-    ),
-    (
-        "Section 6, Fig. and appendix tables: LIBERO-Plus distribution shift",
-        "tabletop_shift_sweep",
-        "all 18 comparable recipes on or above the one-step = ten-step diagonal, mean margin +5.4",
-    ),
-    (
-        "Section 6, Fig.: LIBERO-Pro robustness probe",
-        "tabletop_robustness",
-        "one step is not more brittle: 15 of 16 cells within 5 points of ten steps",
-    ),
-    (
-        "Section 6, Table: real-robot bimanual tasks",
-        None,
-        "not testable here: it needs the Yam robot and pi0.5 fine-tunes; no simulator stands in",
-    ),
-    (
-        "Appendix, Table: padded-action supervision",
-        "tabletop_padded",
-        "masking the loss to the physical dims beats supervising all 32 at one step",
-    ),
-    (
-        "Appendix, Table: H10 replanning sensitivity",
-        "tabletop_replan",
-        "a checkpoint looks much worse under r=1 or 2 than r=5 or 10",
-    ),
-)
+__all__ = ["write_paper"]
 
 
 def _section(text: str, match) -> list[str]:
@@ -110,133 +38,6 @@ def _section(text: str, match) -> list[str]:
     while out and not out[0].strip():
         out.pop(0)
     return out
-
-
-def _rows(folder: Path) -> list[dict]:
-    data = json.loads((folder / "results.json").read_text())
-    return data["rows"] if isinstance(data, dict) else data
-
-
-def _mean(values) -> float:
-    values = list(values)
-    return sum(values) / len(values)
-
-
-def toy_claims(folder: Path) -> list[str]:
-    rows = _rows(folder)
-    oracle = {r["condition"]: r["value"] for r in rows if r["metric"] == "oracle_R_v"}
-    learned: dict = {}
-    for r in rows:
-        if r["metric"] == "v_mse":
-            learned.setdefault(r["condition"], []).append(r["value"])
-    ed: dict = {}
-    for r in rows:
-        if r["metric"] == "conditional_energy_distance":
-            ed.setdefault((r["condition"], r["fs"]), []).append(r["value"])
-    order = [c for c in ("none", "group", "mode") if c in oracle]
-    out = []
-    if len(order) >= 2:
-        r0 = [oracle[c][0] for c in order]
-        l0 = [_mean(p[0] for p in learned[c]) for c in order]
-        falls = all(a > b for a, b in zip(r0, r0[1:], strict=False)) and all(
-            a > b for a, b in zip(l0, l0[1:], strict=False)
-        )
-        out.append(
-            f"R_v(0) falls as the condition strengthens ({' > '.join(order)}): "
-            f"{'holds' if falls else 'does not hold'}: oracle "
-            + ", ".join(f"{c} {v:.3f}" for c, v in zip(order, r0, strict=False))
-            + "; learned "
-            + ", ".join(f"{c} {v:.3f}" for c, v in zip(order, l0, strict=False))
-        )
-        rel = [abs(lv - ov) / ov for lv, ov in zip(l0, r0, strict=False)]
-        out.append(
-            "the learned v-MSE(0) follows the oracle (within 10%): "
-            f"{'holds' if max(rel) <= 0.1 else 'does not hold'}: relative gaps "
-            + ", ".join(f"{c} {100 * g:.1f}%" for c, g in zip(order, rel, strict=False))
-        )
-        fss = sorted({fs for _, fs in ed})
-        if len(fss) >= 2:
-            gaps = [_mean(ed[(c, fss[0])]) - _mean(ed[(c, fss[-1])]) for c in order]
-            shrinks = all(a > b for a, b in zip(gaps, gaps[1:], strict=False))
-            out.append(
-                f"the one-step gap (energy distance fs={fss[0]} - fs={fss[-1]}) shrinks as the "
-                f"condition resolves the target: {'holds' if shrinks else 'does not hold'}: "
-                + ", ".join(f"{c} {g:.3f}" for c, g in zip(order, gaps, strict=False))
-            )
-    return out or ["not testable: the toy's results hold fewer than two conditions"]
-
-
-def mnist_claims(folder: Path) -> list[str]:
-    rows = _rows(folder)
-    em = {}
-    for r in rows:
-        if r["metric"] == "exact_match":
-            key = (r["schedule"], r["encoder_width"], r["decoder_depth"])
-            em.setdefault(key, {})[r["fs"]] = r["value"]
-    out = []
-    widths = sorted({k[1] for k in em})
-    top, depth = widths[-1], min(k[2] for k in em)
-    base = {k[0]: v for k, v in em.items() if k[1] == top and k[2] == depth}
-    uniform = base.get("uniform")
-    for s, v in base.items():
-        if s != "uniform" and uniform and 1 in v:
-            out.append(
-                f"{s} beats uniform at fs=1 (exact match): "
-                f"{'holds' if v[1] > uniform[1] else 'does not hold'}: "
-                f"{100 * v[1]:.1f}% vs {100 * uniform[1]:.1f}%"
-            )
-    ab = {k: v for k, v in em.items() if k[2] == depth and k[0] != "uniform"}
-    sched = [k[0] for k in ab if k[1] != top]
-    if sched:
-        s = sched[0]
-        series = [(w, em[(s, w, depth)][1]) for w in widths if (s, w, depth) in em]
-        mono = all(a[1] <= b[1] for a, b in zip(series, series[1:], strict=False))
-        out.append(
-            f"a weaker encoder degrades one-step ({s}): {'holds' if mono else 'does not hold'}: "
-            + ", ".join(f"width {w} {100 * v:.1f}%" for w, v in series)
-        )
-        deep = [k for k in em if k[0] == s and k[1] == widths[0] and k[2] > depth]
-        if deep:
-            d, best = em[deep[0]][1], em[(s, top, depth)][1]
-            out.append(
-                f"a larger decoder does not compensate a weak encoder: "
-                f"{'holds' if d < best else 'does not hold'}: width {widths[0]} with depth "
-                f"{deep[0][2]} {100 * d:.1f}% vs width {top} {100 * best:.1f}% at fs=1"
-            )
-    return out or ["not testable: no exact-match rows"]
-
-
-def class_to_image_claims(folder: Path) -> list[str]:
-    rows = _rows(folder)
-    out = []
-    for r in rows:
-        if r["metric"] == "v_mse" and r["schedule"] == "uniform":
-            v, t = r["value"], r["t"]
-            k = min(range(len(v)), key=v.__getitem__)
-            mid = 0.1 < t[k] < 0.9
-            out.append(
-                f"the uniform profile is U-shaped with its minimum mid-path: "
-                f"{'holds' if mid else 'does not hold'}: minimum {v[k]:.1f} at t={t[k]:.2f}, "
-                f"{v[0]:.1f} at t=0, {v[-1]:.1f} at t=1"
-            )
-    acc = {
-        (r["schedule"], r["fs"]): r["value"] for r in rows if r["metric"] == "classifier_accuracy"
-    }
-    fss = sorted({fs for s, fs in acc if s == "uniform"})
-    if len(fss) >= 2:
-        a, b = acc[("uniform", fss[0])], acc[("uniform", fss[-1])]
-        out.append(
-            f"under uniform, one step is worse than {fss[-1]} (class accuracy): "
-            f"{'holds' if a < b else 'does not hold'}: {100 * a:.1f}% vs {100 * b:.1f}%"
-        )
-    return out or ["not testable: no uniform rows"]
-
-
-CHECKERS = {
-    "toy_ring": toy_claims,
-    "mnist_image_to_text": mnist_claims,
-    "class_to_image": class_to_image_claims,
-}
 
 
 #: overrides that only say where and how to run, not what
@@ -300,8 +101,6 @@ def write_paper(root: str | Path, preset: str) -> Path:
     ]
     seen: dict[str, float] = {}
     total = 0.0
-    from torchrl_flowvla.reproduce import STEPS
-
     for step in STEPS:
         folder = root / step / preset
         rec = record.get(step, {})
@@ -330,8 +129,9 @@ def write_paper(root: str | Path, preset: str) -> Path:
         lines.append(f"| {step} | {shown} | {rec.get('wall_s', '-')} | {status} |")
     total += sum(seen.values())
     lines += ["", f"Total compute so far: {total:.0f} s ({total / 3600:.1f} h).", ""]
-    for title, step, finding in SECTIONS:
-        lines += [f"## {title}", "", f"**The paper:** {finding}.", ""]
+    for item in PAPER_ITEMS:
+        step = item.name if item.runnable else None
+        lines += [f"## {item.section}", "", f"**The paper:** {item.finding}.", ""]
         if step is None:
             lines += ["- not testable here (see above)", ""]
             continue
@@ -345,12 +145,16 @@ def write_paper(root: str | Path, preset: str) -> Path:
         lines += [f"**Ours:** [{rel}/summary.md]({rel}/summary.md)", ""]
         lines += [f"![{f}]({rel}/{f})" for f in figures[:1]] + [""]
         text = summary.read_text()
+        results = folder / "results.json"
+        data = json.loads(results.read_text()) if results.exists() else None
         table = _section(text, lambda h: h.startswith("ours"))
         if table:
             lines += [*table, ""]
-        if step in CHECKERS:
-            claims = [f"- {c}" for c in CHECKERS[step](folder)]
-        else:
+        if item.claims is not None:
+            claims = [f"- {c}" for c in item.claims(folder)]
+        elif isinstance(data, dict) and isinstance(data.get("claims"), list):
+            claims = [f"- {c}" for c in data["claims"]]  # what the experiment wrote
+        else:  # results written before the experiment recorded its claims
             claims = [x for x in _section(text, lambda h: "claims" in h) if x.startswith("- ")]
         if preset == "ci":  # seconds-long runs: the pipeline, never a result
             claims = [

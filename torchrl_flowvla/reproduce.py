@@ -33,21 +33,13 @@ from pathlib import Path
 
 from torchrl_flowvla._checks import is_int
 from torchrl_flowvla.cli import parse_options
+from torchrl_flowvla.experiments.registry import STEPS, get, stages
 from torchrl_flowvla.io import write_json
+from torchrl_flowvla.paper_report import write_paper
 
 ROOT = Path(__file__).resolve().parents[1]
 RECIPES = ROOT / "recipes"
-STUDIES = ("conditions", "horizon", "replan", "padded", "robustness", "shift_sweep", "profiles")
-#: the steps in dependency stages: a stage's steps are independent of each other (and train
-#: into distinct folders); the studies reuse the schedule study's policies, padded and
-#: shift_sweep the horizon study's, and profiles reads every other result
-STAGES = (
-    ("toy_ring", "mnist_image_to_text", "class_to_image", "tabletop_vla", "tabletop_schedules"),
-    ("tabletop_conditions", "tabletop_horizon", "tabletop_replan", "tabletop_robustness"),
-    ("tabletop_padded", "tabletop_shift_sweep"),
-    ("tabletop_profiles",),
-)
-STEPS = tuple(step for stage in STAGES for step in stage)
+STAGES = tuple(tuple(e.name for e in stage) for stage in stages())
 PRESETS = ("ci", "cpu", "paper")
 OPTIONS = {
     "preset": "cpu",
@@ -98,8 +90,9 @@ def command(opts: dict, step: str) -> list[str]:
     p, root, py = opts["preset"], opts["root"], sys.executable
     data = [] if p == "ci" else [f"data_path={opts['data_path']}"]
     device = f"device={opts['device']}"
-    if step.startswith("tabletop_") and step.removeprefix("tabletop_") in STUDIES:
-        study = step.removeprefix("tabletop_")
+    experiment = get(step)
+    if experiment.kind == "study":
+        study = experiment.study
         return [
             py,
             str(RECIPES / "tabletop_studies" / "run.py"),
@@ -109,7 +102,7 @@ def command(opts: dict, step: str) -> list[str]:
             device,
             *data,
         ]
-    if step == "tabletop_schedules":
+    if experiment.kind == "schedules":
         return [
             py,
             str(RECIPES / step / "run.py"),
@@ -179,8 +172,6 @@ def main(argv: list[str] | None = None) -> Path:
     Path(opts["root"]).mkdir(parents=True, exist_ok=True)
     if not opts["report_only"]:
         run_steps(opts)
-    from torchrl_flowvla.paper_report import write_paper
-
     path = write_paper(opts["root"], opts["preset"])
     print(f"[reproduce] wrote {path}")
     return path

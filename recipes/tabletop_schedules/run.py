@@ -220,6 +220,7 @@ def main(cfg: DictConfig) -> None:
     episodes_s = sum(float(r.get("wall_s", 0.0)) for r in rows) / int(cfg.closed_loop.workers)
     run.write_results(
         result_rows(rows, experiment="tabletop_schedules"),
+        claims=claims(rows),  # what PAPER.md lists (paper_report reads them from here)
         policies=[str(p) for p in policies],
         training_s=round(training_s, 1),
         episodes_s=round(episodes_s, 1),

@@ -26,29 +26,12 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from torchrl_flowvla.experiments.studies import (
-    conditions,
-    horizon,
-    padded,
-    profiles,
-    replan,
-    robustness,
-    shift_sweep,
-)
+from torchrl_flowvla.experiments.studies import MODULES as STUDIES
 from torchrl_flowvla.experiments.studies.common import ledger
 from torchrl_flowvla.io import atomic_write_text
 from torchrl_flowvla.training.recipe import start_run
 
 MIN_CELL = 20  # episodes per (recipe, fs, suite) cell below which no claim is judged
-STUDIES = {
-    "conditions": conditions,
-    "horizon": horizon,
-    "replan": replan,
-    "padded": padded,
-    "robustness": robustness,
-    "shift_sweep": shift_sweep,
-    "profiles": profiles,
-}
 
 
 def validate(cfg: DictConfig) -> None:

@@ -1,0 +1,129 @@
+"""The claims of the toy, MNIST and class-to-image experiments, checked from their rows
+(the tabletop experiments check their own and write them to ``results.json``)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+__all__ = ["class_to_image_claims", "mnist_claims", "toy_claims"]
+
+
+def _rows(folder: Path) -> list[dict]:
+    data = json.loads((folder / "results.json").read_text())
+    return data["rows"] if isinstance(data, dict) else data
+
+
+def _mean(values) -> float:
+    values = list(values)
+    return sum(values) / len(values)
+
+
+def toy_claims(folder: Path) -> list[str]:
+    rows = _rows(folder)
+    oracle = {r["condition"]: r["value"] for r in rows if r["metric"] == "oracle_R_v"}
+    learned: dict = {}
+    for r in rows:
+        if r["metric"] == "v_mse":
+            learned.setdefault(r["condition"], []).append(r["value"])
+    ed: dict = {}
+    for r in rows:
+        if r["metric"] == "conditional_energy_distance":
+            ed.setdefault((r["condition"], r["fs"]), []).append(r["value"])
+    order = [c for c in ("none", "group", "mode") if c in oracle]
+    out = []
+    if len(order) >= 2:
+        r0 = [oracle[c][0] for c in order]
+        l0 = [_mean(p[0] for p in learned[c]) for c in order]
+        falls = all(a > b for a, b in zip(r0, r0[1:], strict=False)) and all(
+            a > b for a, b in zip(l0, l0[1:], strict=False)
+        )
+        out.append(
+            f"R_v(0) falls as the condition strengthens ({' > '.join(order)}): "
+            f"{'holds' if falls else 'does not hold'}: oracle "
+            + ", ".join(f"{c} {v:.3f}" for c, v in zip(order, r0, strict=False))
+            + "; learned "
+            + ", ".join(f"{c} {v:.3f}" for c, v in zip(order, l0, strict=False))
+        )
+        rel = [abs(lv - ov) / ov for lv, ov in zip(l0, r0, strict=False)]
+        out.append(
+            "the learned v-MSE(0) follows the oracle (within 10%): "
+            f"{'holds' if max(rel) <= 0.1 else 'does not hold'}: relative gaps "
+            + ", ".join(f"{c} {100 * g:.1f}%" for c, g in zip(order, rel, strict=False))
+        )
+        fss = sorted({fs for _, fs in ed})
+        if len(fss) >= 2:
+            gaps = [_mean(ed[(c, fss[0])]) - _mean(ed[(c, fss[-1])]) for c in order]
+            shrinks = all(a > b for a, b in zip(gaps, gaps[1:], strict=False))
+            out.append(
+                f"the one-step gap (energy distance fs={fss[0]} - fs={fss[-1]}) shrinks as the "
+                f"condition resolves the target: {'holds' if shrinks else 'does not hold'}: "
+                + ", ".join(f"{c} {g:.3f}" for c, g in zip(order, gaps, strict=False))
+            )
+    return out or ["not testable: the toy's results hold fewer than two conditions"]
+
+
+def mnist_claims(folder: Path) -> list[str]:
+    rows = _rows(folder)
+    em = {}
+    for r in rows:
+        if r["metric"] == "exact_match":
+            key = (r["schedule"], r["encoder_width"], r["decoder_depth"])
+            em.setdefault(key, {})[r["fs"]] = r["value"]
+    out = []
+    widths = sorted({k[1] for k in em})
+    top, depth = widths[-1], min(k[2] for k in em)
+    base = {k[0]: v for k, v in em.items() if k[1] == top and k[2] == depth}
+    uniform = base.get("uniform")
+    for s, v in base.items():
+        if s != "uniform" and uniform and 1 in v:
+            out.append(
+                f"{s} beats uniform at fs=1 (exact match): "
+                f"{'holds' if v[1] > uniform[1] else 'does not hold'}: "
+                f"{100 * v[1]:.1f}% vs {100 * uniform[1]:.1f}%"
+            )
+    ab = {k: v for k, v in em.items() if k[2] == depth and k[0] != "uniform"}
+    sched = [k[0] for k in ab if k[1] != top]
+    if sched:
+        s = sched[0]
+        series = [(w, em[(s, w, depth)][1]) for w in widths if (s, w, depth) in em]
+        mono = all(a[1] <= b[1] for a, b in zip(series, series[1:], strict=False))
+        out.append(
+            f"a weaker encoder degrades one-step ({s}): {'holds' if mono else 'does not hold'}: "
+            + ", ".join(f"width {w} {100 * v:.1f}%" for w, v in series)
+        )
+        deep = [k for k in em if k[0] == s and k[1] == widths[0] and k[2] > depth]
+        if deep:
+            d, best = em[deep[0]][1], em[(s, top, depth)][1]
+            out.append(
+                f"a larger decoder does not compensate a weak encoder: "
+                f"{'holds' if d < best else 'does not hold'}: width {widths[0]} with depth "
+                f"{deep[0][2]} {100 * d:.1f}% vs width {top} {100 * best:.1f}% at fs=1"
+            )
+    return out or ["not testable: no exact-match rows"]
+
+
+def class_to_image_claims(folder: Path) -> list[str]:
+    rows = _rows(folder)
+    out = []
+    for r in rows:
+        if r["metric"] == "v_mse" and r["schedule"] == "uniform":
+            v, t = r["value"], r["t"]
+            k = min(range(len(v)), key=v.__getitem__)
+            mid = 0.1 < t[k] < 0.9
+            out.append(
+                f"the uniform profile is U-shaped with its minimum mid-path: "
+                f"{'holds' if mid else 'does not hold'}: minimum {v[k]:.1f} at t={t[k]:.2f}, "
+                f"{v[0]:.1f} at t=0, {v[-1]:.1f} at t=1"
+            )
+    acc = {
+        (r["schedule"], r["fs"]): r["value"] for r in rows if r["metric"] == "classifier_accuracy"
+    }
+    fss = sorted({fs for s, fs in acc if s == "uniform"})
+    if len(fss) >= 2:
+        a, b = acc[("uniform", fss[0])], acc[("uniform", fss[-1])]
+        out.append(
+            f"under uniform, one step is worse than {fss[-1]} (class accuracy): "
+            f"{'holds' if a < b else 'does not hold'}: {100 * a:.1f}% vs {100 * b:.1f}%"
+        )
+    return out or ["not testable: no uniform rows"]
