@@ -139,6 +139,7 @@ def test_corrupt_cached_policy_is_refused_and_recomputed(ci_run, tmp_path):
         ("train.ema_decay=1.5", ValueError, "ema_decay must be in \\(0, 1\\)"),
         ("policy.drop=[smell]", ValueError, "unknown components \\['smell'\\]"),
         ("data.tasks=[12]", ValueError, "task must be an int in \\[0, 10\\)"),
+        ("closed_loop.replan=8", ValueError, "replan=8 exceeds the policy's horizon H=4"),
     ],
 )
 def test_bad_config_fails_before_any_work(override, error, needle):

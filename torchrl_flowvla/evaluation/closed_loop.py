@@ -203,16 +203,18 @@ class EvalConfig:
             ]
         return check_jobs(out)
 
-    def check_policy(self, policy: FlowVLAPolicy) -> None:
-        """Raises ``ValueError`` if ``r > H`` or ``mask`` names a component the policy lacks."""
-        H = policy.config.H
+    def check_policy(self, policy) -> None:
+        """Raises ``ValueError`` if ``r > H`` or ``mask`` names a component the policy lacks
+        (a :class:`FlowVLAPolicy` or only its :class:`FlowVLAConfig`: no model is needed)."""
+        config = getattr(policy, "config", policy)
+        H = config.H
         if self.replan > H:
             raise ValueError(f"replan={self.replan} exceeds the policy's horizon H={H}")
-        absent = [c for c in self.mask if c not in policy.config.components]
+        absent = [c for c in self.mask if c not in config.components]
         if absent:
             raise ValueError(
                 f"mask={self.mask}: the policy has no {absent} component (trained with "
-                f"drop={list(policy.config.drop)}; it has {list(policy.config.components)})"
+                f"drop={list(config.drop)}; it has {list(config.components)})"
             )
 
     def identity(self) -> dict:

@@ -175,7 +175,8 @@ def eval_config(cfg: DictConfig) -> EvalConfig:
 
 
 def validate(cfg: DictConfig) -> None:
-    """Fails before any work on a bad config value, naming it."""
+    """Fails before any work on a bad config value, naming it (the policy's config is
+    checked with placeholder data widths; no model is built)."""
     make_time_sampler(cfg.schedule)
     trainer_config(cfg)
     policy_cfg = policy_config(cfg, image_size=64, action_dim=4, state_dim=8, vocab=("put",))
@@ -193,12 +194,7 @@ def validate(cfg: DictConfig) -> None:
     if str(cfg.device).startswith("cuda") and not torch.cuda.is_available():
         raise ValueError(f"device={cfg.device!r} but CUDA is not available")
     if cfg.closed_loop is not None:
-        eval_config(cfg).check_policy(
-            FlowVLAPolicy(
-                policy_config(cfg, image_size=64, action_dim=4, state_dim=8, vocab=("put",)),
-                load_pretrained=False,
-            )
-        )
+        eval_config(cfg).check_policy(policy_cfg)  # the config alone: no model is built
 
 
 # -- the data --------------------------------------------------------------------------------
