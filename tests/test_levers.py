@@ -228,3 +228,25 @@ def test_run_keys_do_not_see_the_levers_while_they_are_off():
         assert train.run_key(on, dataset) != "44289da5efe3", lever
     kept = recipe_config("tabletop_vla", "train.keep_every=500", preset="quick")
     assert train.run_key(kept, dataset) == "44289da5efe3"  # which checkpoints stay on disk
+
+
+def test_a_100_demo_set_extends_the_50_demo_set():
+    """The data lever "100 demos per task": the demo init states are one seeded stream per
+    task, so the first 50 of 100 are the 50-demo set's (its demos are unchanged); more than
+    100 is refused before any work."""
+    import numpy as np
+
+    from torchrl_flowvla.data.tabletop_demos import MAX_DEMOS_PER_TASK, write_demos
+    from torchrl_flowvla.envs import SUITES, get_task
+    from torchrl_flowvla.envs.perturbations import init_state_salt
+    from torchrl_flowvla.envs.tasks import make_init_states
+
+    assert MAX_DEMOS_PER_TASK == 100
+    salt = init_state_salt("demo")
+    for suite in SUITES:
+        for task in range(10):
+            spec = get_task(suite, task)
+            hundred = make_init_states(spec, 100, salt=salt)
+            assert np.array_equal(hundred[:50], make_init_states(spec, 50, salt=salt))
+    with pytest.raises(ValueError, match="n_per_task must be in \\[1, 100\\], got 101"):
+        write_demos("/nonexistent/never-written", suites=["goal"], tasks=[6], n_per_task=101)

@@ -157,6 +157,8 @@ def test_dataset_of_another_image_size_is_refused(ci_run):
         recipe.check_dataset(demos, config("data.image_size=128"))
     with pytest.raises(DatasetError, match="action_dim=4, the config asks for data.action_dim=7"):
         recipe.check_dataset(demos, config("data.action_dim=7"))
+    with pytest.raises(DatasetError, match="holds 4 demos per task.*data.n_per_task=100"):
+        recipe.check_dataset(demos, config("data.n_per_task=100"))
 
 
 def test_resume_without_checkpoint_is_a_clear_error(tmp_path):

@@ -58,6 +58,9 @@ from torchrl_flowvla.io import DatasetError, atomic_write_text, write_json
 #: 2: success needs contact and release, demos start from the "demo" init-state stream,
 #: memmaps trimmed to the committed steps, per-commit checksums
 FORMAT_VERSION = 2
+#: demos per task at most (the issue's "100 demos per task" data lever; the evaluation init
+#: states are another set, of :data:`N_INIT_STATES` per task)
+MAX_DEMOS_PER_TASK = 100
 IMAGE_KEYS = (("observation", "image"), ("observation", "wrist_image"))
 STEP_KEYS = (
     *IMAGE_KEYS,
@@ -131,8 +134,8 @@ def write_demos(
     for s in suites:
         for t in tasks:
             get_task(s, t)  # names the bad suite or task before any work
-    if not 1 <= n_per_task <= N_INIT_STATES:
-        raise ValueError(f"n_per_task must be in [1, {N_INIT_STATES}], got {n_per_task}")
+    if not 1 <= n_per_task <= MAX_DEMOS_PER_TASK:
+        raise ValueError(f"n_per_task must be in [1, {MAX_DEMOS_PER_TASK}], got {n_per_task}")
     if num_workers < 1:
         raise ValueError(f"num_workers must be >= 1, got {num_workers}")
     out = Path(out_dir)
@@ -184,6 +187,9 @@ def write_demos(
             schedule=sch,
             image_size=image_size,
             init_set="demo",
+            # the demo init states are one seeded stream per task: a 100-demo set's first 50
+            # are the 50-demo set's
+            n_init_states=max(N_INIT_STATES, int(n_per_task)),
             expert=True,
             expert_seed=expert_seed,
             action_noise=float(dart_noise),  # the env perturbs what it executes; the stored

@@ -232,6 +232,13 @@ def check_dataset(demos: TabletopDemos | LeRobotDemos, cfg: DictConfig) -> None:
                 f"{demos.path} has {name}={data_cfg[name]}, the config asks for "
                 f"data.{name}={cfg.data[name]}"
             )
+    if isinstance(demos, TabletopDemos) and int(data_cfg["n_per_task"]) != int(cfg.data.n_per_task):
+        raise DatasetError(
+            f"{demos.path} holds {data_cfg['n_per_task']} demos per task, the config asks for "
+            f"data.n_per_task={cfg.data.n_per_task}: write that set (python -m "
+            f"torchrl_flowvla.data.tabletop_demos --out DIR --n {cfg.data.n_per_task}) and "
+            "point data.path at it"
+        )
     have = {(e["suite"], e["task"]) for e in demos.manifest["episodes"]}
     want = {(s, int(t)) for s in cfg.data.suites for t in cfg.data.tasks}
     missing = sorted(want - have)
