@@ -27,7 +27,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 from torchrl_flowvla.experiments.studies import MODULES as STUDIES
-from torchrl_flowvla.experiments.studies.common import ledger
+from torchrl_flowvla.experiments.studies.common import Ledger
 from torchrl_flowvla.io import atomic_write_text
 from torchrl_flowvla.training.recipe import start_run
 
@@ -54,7 +54,8 @@ def validate(cfg: DictConfig) -> None:
 )
 def main(cfg: DictConfig) -> None:
     run = start_run(cfg, f"tabletop_{cfg.study}", validate)
-    report = STUDIES[cfg.study].run(cfg, run)
+    ledger = Ledger()
+    report = STUDIES[cfg.study].run(cfg, run, ledger)
     sizes = [r["n"] for r in report["rows"] if r.get("n") is not None and r.get("suite") != "all"]
     if sizes and min(sizes) < MIN_CELL:  # the ci preset: the pipeline, not a result
         report["claims"] = [
@@ -68,7 +69,7 @@ def main(cfg: DictConfig) -> None:
             else line
             for line in report["summary"]
         ]
-    spent = ledger()
+    spent = ledger.summary()
     n = len(spent["policies"])
     run.write_results(
         report["rows"],

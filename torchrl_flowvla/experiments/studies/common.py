@@ -128,12 +128,37 @@ def train_specs(cfg: DictConfig, specs: Sequence[PolicySpec], workers: int) -> l
     return dirs
 
 
-#: what this process's study used: its policies' run folders and its episodes' seconds
-LEDGER: dict = {"policies": [], "episode_s": 0.0}
+@dataclasses.dataclass
+class Ledger:
+    """What one study used, cached work included: its policies' run folders and its
+    episodes' wall time over the worker count (each study's ``run`` is handed one)."""
+
+    policies: list[str] = dataclasses.field(default_factory=list)
+    episode_s: float = 0.0
+
+    def add_policies(self, dirs: Sequence[Path | None]) -> None:
+        for d in dirs:
+            if d is not None and str(d) not in self.policies:
+                self.policies.append(str(d))
+
+    def summary(self) -> dict:
+        """The study's compute: the training wall time of every policy it used (each run's
+        results.json) and its episodes' wall time over the worker count."""
+        train_s = 0.0
+        for d in self.policies:
+            path = Path(d) / "results.json"
+            if path.exists():
+                train_s += training_seconds(json.loads(path.read_text()))
+        return {
+            "policies": list(self.policies),
+            "training_s": round(train_s, 1),
+            "episodes_s": round(self.episode_s, 1),
+            "compute_s": round(train_s + self.episode_s, 1),
+        }
 
 
 def train_all(
-    cfg: DictConfig, specs: Sequence[PolicySpec], *, optional: bool = False
+    cfg: DictConfig, ledger: Ledger, specs: Sequence[PolicySpec], *, optional: bool = False
 ) -> list[Path | None]:
     """Every spec's run folder, ``cfg.parallel_runs`` trainings at once (each a process).
     With ``cfg.train_missing=false`` nothing is trained: a policy not cached yet is None
@@ -154,26 +179,8 @@ def train_all(
             raise ValueError(
                 f"train_missing=false, and these policies are not trained yet: {missing}"
             )
-    LEDGER["policies"] += [
-        str(d) for d in dirs if d is not None and str(d) not in LEDGER["policies"]
-    ]
+    ledger.add_policies(dirs)
     return dirs
-
-
-def ledger() -> dict:
-    """The study's compute, cached work included: the training wall time of every policy it
-    used (each run's results.json) and its episodes' wall time over the worker count."""
-    train_s = 0.0
-    for d in LEDGER["policies"]:
-        path = Path(d) / "results.json"
-        if path.exists():
-            train_s += training_seconds(json.loads(path.read_text()))
-    return {
-        "policies": list(LEDGER["policies"]),
-        "training_s": round(train_s, 1),
-        "episodes_s": round(LEDGER["episode_s"], 1),
-        "compute_s": round(train_s + LEDGER["episode_s"], 1),
-    }
 
 
 def load(cfg: DictConfig, spec: PolicySpec, run_dir: Path) -> FlowVLAPolicy:
@@ -196,7 +203,7 @@ def cell_key(config: EvalConfig, label: dict) -> str:
 
 
 def evaluate(
-    cfg: DictConfig, policy: FlowVLAPolicy, run_dir: Path, label: dict, **fields
+    cfg: DictConfig, ledger: Ledger, policy: FlowVLAPolicy, run_dir: Path, label: dict, **fields
 ) -> list[dict]:
     """One cached closed-loop cell: ``cfg.closed_loop`` with ``fields`` over it, rows
     labelled with ``label`` (and the cell's ``r``, ``H``, ``fs``)."""
@@ -205,7 +212,7 @@ def evaluate(
     ev_dir = run_dir / "closed_loop" / cell_key(config, label)
     print(f"[tabletop_studies] cell {label} -> {ev_dir}", flush=True)
     rows = Evaluator(policy, config, ev_dir, label=label, threads=1).run()
-    LEDGER["episode_s"] += sum(float(r.get("wall_s", 0.0)) for r in rows) / config.workers
+    ledger.episode_s += sum(float(r.get("wall_s", 0.0)) for r in rows) / config.workers
     return rows
 
 

@@ -17,6 +17,7 @@ from torchrl_flowvla.evaluation.tables import (
     success_rates,
 )
 from torchrl_flowvla.experiments.studies.common import (
+    Ledger,
     PolicySpec,
     check_eval,
     evaluate,
@@ -58,7 +59,7 @@ def validate(cfg: DictConfig) -> None:
     check_eval(cfg, trained_H(full), fs=list(c.fs), mask=list(c.components))
 
 
-def run(cfg: DictConfig, run) -> dict:
+def run(cfg: DictConfig, run, ledger: Ledger) -> dict:
     c = cfg.conditions
     full = schedule_study_policy(cfg, c.schedule)
     drops = {
@@ -69,26 +70,28 @@ def run(cfg: DictConfig, run) -> dict:
         )
         for comp in c.components
     }
-    (full_dir,) = train_all(cfg, [full])
+    (full_dir,) = train_all(cfg, ledger, [full])
     drop_specs: list[PolicySpec] = list(drops.values()) if "drop" in c.ways else []
     run_dirs = {
         full: full_dir,
-        **dict(zip(drop_specs, train_all(cfg, drop_specs, optional=True), strict=True)),
+        **dict(zip(drop_specs, train_all(cfg, ledger, drop_specs, optional=True), strict=True)),
     }
     pending = [comp for comp in c.components if "drop" in c.ways and run_dirs[drops[comp]] is None]
 
     fs = list(c.fs)
     rows = []
     full_policy = load(cfg, full, run_dirs[full])
-    rows += evaluate(cfg, full_policy, run_dirs[full], {"recipe": "full"}, fs=fs)
+    rows += evaluate(cfg, ledger, full_policy, run_dirs[full], {"recipe": "full"}, fs=fs)
     for comp in c.components:
         if "mask" in c.ways:
             label = {"recipe": f"{NAMES[comp]} (mask)"}
-            rows += evaluate(cfg, full_policy, run_dirs[full], label, fs=fs, mask=[comp])
+            rows += evaluate(cfg, ledger, full_policy, run_dirs[full], label, fs=fs, mask=[comp])
         if "drop" in c.ways and comp not in pending:
             spec = drops[comp]
             label = {"recipe": f"{NAMES[comp]} (drop)"}
-            rows += evaluate(cfg, load(cfg, spec, run_dirs[spec]), run_dirs[spec], label, fs=fs)
+            rows += evaluate(
+                cfg, ledger, load(cfg, spec, run_dirs[spec]), run_dirs[spec], label, fs=fs
+            )
     for r in rows:
         r["schedule"] = full.schedule
 

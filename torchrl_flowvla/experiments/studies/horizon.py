@@ -14,6 +14,7 @@ from torchrl_flowvla.evaluation.tables import (
     schedule_table,
 )
 from torchrl_flowvla.experiments.studies.common import (
+    Ledger,
     check_eval,
     check_horizons,
     evaluate,
@@ -49,14 +50,14 @@ def cells(cfg: DictConfig) -> list[tuple[int, str]]:
     ]
 
 
-def run(cfg: DictConfig, run) -> dict:
+def run(cfg: DictConfig, run, ledger: Ledger) -> dict:
     grid = cells(cfg)
     specs = [long_policy(cfg, s, H) for H, s in grid]
-    run_dirs = train_all(cfg, specs)
+    run_dirs = train_all(cfg, ledger, specs)
     rows = []
     for (H, s), spec, d in zip(grid, specs, run_dirs, strict=True):
         label = {"recipe": f"H{H} {s}", "schedule": s}
-        rows += evaluate(cfg, load(cfg, spec, d), d, label, **long_cell(cfg, H))
+        rows += evaluate(cfg, ledger, load(cfg, spec, d), d, label, **long_cell(cfg, H))
     claims = check_claims(rows, cfg)
     plot_rate_lines(
         rows,

@@ -17,6 +17,7 @@ from torchrl_flowvla.evaluation.tables import (
     success_rates,
 )
 from torchrl_flowvla.experiments.studies.common import (
+    Ledger,
     check_eval,
     check_horizons,
     evaluate,
@@ -44,15 +45,15 @@ def validate(cfg: DictConfig) -> None:
     check_eval(cfg, H, **long_cell(cfg, H))
 
 
-def run(cfg: DictConfig, run) -> dict:
+def run(cfg: DictConfig, run, ledger: Ledger) -> dict:
     H = int(cfg.padded.H)
     grid = [(make_time_sampler(s).spec, p) for s in cfg.padded.schedules for p in (False, True)]
     specs = [long_policy(cfg, s, H, padded=p) for s, p in grid]
-    run_dirs = train_all(cfg, specs)
+    run_dirs = train_all(cfg, ledger, specs)
     rows = []
     for (s, p), spec, d in zip(grid, specs, run_dirs, strict=True):
         label = {"schedule": s, "supervision": SUPERVISION[p], "recipe": f"{s} {SUPERVISION[p]}"}
-        rows += evaluate(cfg, load(cfg, spec, d), d, label, **long_cell(cfg, H))
+        rows += evaluate(cfg, ledger, load(cfg, spec, d), d, label, **long_cell(cfg, H))
     fss = sorted({r["fs"] for r in rows})
     cells = success_rates(rows, lambda r: (r["schedule"], r["fs"], r["supervision"]))
     head = [f"fs={fs} {sup}" for fs in fss for sup in SUPERVISION.values()]

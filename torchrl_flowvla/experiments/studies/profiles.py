@@ -23,7 +23,7 @@ from omegaconf import DictConfig
 
 from torchrl_flowvla.components import make_time_sampler
 from torchrl_flowvla.experiments.studies.common import (
-    LEDGER,
+    Ledger,
     cached_run,
     long_policy,
     schedule_study_policy,
@@ -53,7 +53,7 @@ def readiness(t: list[float], v: list[float]) -> tuple[float, float]:
     return float(v[0] / v[k]), float(t[k])
 
 
-def tabletop_profiles(cfg: DictConfig) -> list[dict]:
+def tabletop_profiles(cfg: DictConfig, ledger: Ledger) -> list[dict]:
     """Profiles of the schedule study's H10 policies and the horizon study's, with their
     fs=1 - fs=10 success gap where the study evaluated them."""
     h10 = [schedule_study_policy(cfg, s) for s in cfg.replan.schedules]
@@ -64,7 +64,7 @@ def tabletop_profiles(cfg: DictConfig) -> list[dict]:
         for s in cfg.horizon.schedules
     ]
     dirs = [cached_run(cfg, s) for _, s in specs]  # read-only: trains nothing
-    LEDGER["policies"] += [str(d) for d in dirs if d is not None]
+    ledger.add_policies(dirs)
     H = trained_H(specs[0][1]) if specs else 10
     gaps = {**success_gaps(Path(cfg.schedules_dir) / "results.json", f"H{H} "), **horizon_gaps(cfg)}
     out = []
@@ -220,8 +220,8 @@ def predicts(table: list[dict], key: str, name: str) -> str:
     )
 
 
-def run(cfg: DictConfig, run) -> dict:
-    profiles = tabletop_profiles(cfg)
+def run(cfg: DictConfig, run, ledger: Ledger) -> dict:
+    profiles = tabletop_profiles(cfg, ledger)
     missing = [f"{p['recipe']} (not trained yet)" for p in profiles if p.get("missing")]
     profiles = [p for p in profiles if not p.get("missing")]
     others, not_run = other_profiles(cfg)

@@ -12,6 +12,7 @@ from torchrl_flowvla._checks import is_int
 from torchrl_flowvla.components import make_time_sampler
 from torchrl_flowvla.evaluation.tables import paired_table, rate_cell, result_rows, success_rates
 from torchrl_flowvla.experiments.studies.common import (
+    Ledger,
     check_eval,
     evaluate,
     load,
@@ -66,9 +67,9 @@ def validate(cfg: DictConfig) -> None:
             check_eval(cfg, H, **long_cell(cfg, H, replan=r, fs=_fs(cfg, spec.schedule)))
 
 
-def run(cfg: DictConfig, run) -> dict:
+def run(cfg: DictConfig, run, ledger: Ledger) -> dict:
     specs = [schedule_study_policy(cfg, s) for s in cfg.replan.schedules]
-    run_dirs = train_all(cfg, specs)
+    run_dirs = train_all(cfg, ledger, specs)
     rows = []
     for spec, d in zip(specs, run_dirs, strict=True):
         policy = load(cfg, spec, d)
@@ -76,7 +77,12 @@ def run(cfg: DictConfig, run) -> dict:
         for r in _rs(cfg):
             label = {"schedule": spec.schedule}
             rows += evaluate(
-                cfg, policy, d, label, **long_cell(cfg, H, replan=r, fs=_fs(cfg, spec.schedule))
+                cfg,
+                ledger,
+                policy,
+                d,
+                label,
+                **long_cell(cfg, H, replan=r, fs=_fs(cfg, spec.schedule)),
             )
     rs = _rs(cfg)
     claims = check_claims(rows, rs)

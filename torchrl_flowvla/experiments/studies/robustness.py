@@ -13,6 +13,7 @@ from torchrl_flowvla.envs import PERTURBATIONS, get_task
 from torchrl_flowvla.envs.perturbations import check_perturbation
 from torchrl_flowvla.evaluation.tables import EPISODE, result_rows, success_rates
 from torchrl_flowvla.experiments.studies.common import (
+    Ledger,
     check_eval,
     evaluate,
     load,
@@ -68,14 +69,15 @@ def validate(cfg: DictConfig) -> None:
         check_eval(cfg, H, suites=suites, perturbation=p)
 
 
-def run(cfg: DictConfig, run) -> dict:
+def run(cfg: DictConfig, run, ledger: Ledger) -> dict:
     spec = schedule_study_policy(cfg, cfg.robustness.schedule)
-    (run_dir,) = train_all(cfg, [spec])
+    (run_dir,) = train_all(cfg, ledger, [spec])
     policy = load(cfg, spec, run_dir)
     rows = []
     for p in cfg.robustness.probes:
         rows += evaluate(
             cfg,
+            ledger,
             policy,
             run_dir,
             {"schedule": spec.schedule, "probe": p},

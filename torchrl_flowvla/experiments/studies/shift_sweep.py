@@ -14,6 +14,7 @@ from omegaconf import DictConfig
 from torchrl_flowvla.components import make_time_sampler
 from torchrl_flowvla.evaluation.tables import result_rows, schedule_table
 from torchrl_flowvla.experiments.studies.common import (
+    Ledger,
     check_eval,
     check_horizons,
     evaluate,
@@ -47,21 +48,21 @@ def validate(cfg: DictConfig) -> None:
         check_eval(cfg, H, **long_cell(cfg, H, perturbation=VARIED))
 
 
-def run(cfg: DictConfig, run) -> dict:
+def run(cfg: DictConfig, run, ledger: Ledger) -> dict:
     s = cfg.shift_sweep
     h10 = [schedule_study_policy(cfg, x) for x in s.schedules]
     longs = [
         (int(H), long_policy(cfg, x, int(H))) for H in s.horizon_H for x in cfg.horizon.schedules
     ]
-    dirs = train_all(cfg, [*h10, *(spec for _, spec in longs)])
+    dirs = train_all(cfg, ledger, [*h10, *(spec for _, spec in longs)])
     rows = []
     for spec, d in zip(h10, dirs[: len(h10)], strict=True):
         label = {"recipe": f"H{trained_H(spec)} {spec.schedule}", "schedule": spec.schedule}
-        rows += evaluate(cfg, load(cfg, spec, d), d, label, perturbation=VARIED)
+        rows += evaluate(cfg, ledger, load(cfg, spec, d), d, label, perturbation=VARIED)
     for (H, spec), d in zip(longs, dirs[len(h10) :], strict=True):
         label = {"recipe": f"H{H} {spec.schedule} ({cfg.long.suite})", "schedule": spec.schedule}
         rows += evaluate(
-            cfg, load(cfg, spec, d), d, label, **long_cell(cfg, H, perturbation=VARIED)
+            cfg, ledger, load(cfg, spec, d), d, label, **long_cell(cfg, H, perturbation=VARIED)
         )
     points, claims = scatter_points(rows)
     plot(points, Path(cfg.out_dir) / "figure_shift_sweep.png")
