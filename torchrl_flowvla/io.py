@@ -3,6 +3,7 @@ figure writers, results rows, and the one :class:`DatasetError` of the package."
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -11,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 __all__ = [
+    "digest",
     "DatasetError",
     "atomic_write_text",
     "atomic_write_bytes",
@@ -74,3 +76,10 @@ def result_row(experiment: str, metric: str, value, **fields) -> dict:
     row.update(fields)
     row["value"] = value
     return row
+
+
+def digest(obj: Any, length: int = 12) -> str:
+    """The cache key of ``obj`` (a JSON-serializable value): the first ``length`` hex digits
+    of the SHA-256 of its canonical JSON (sorted keys). Every run and cell folder is named by
+    it, so its form never changes."""
+    return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:length]

@@ -18,7 +18,6 @@ execution knobs r and H of the VLA tables do not apply (null in results.json).
 
 from __future__ import annotations
 
-import hashlib
 import json
 import time
 
@@ -53,6 +52,7 @@ from torchrl_flowvla.data.mnist import (
 from torchrl_flowvla.evaluation.statistics import sequence_accuracy
 from torchrl_flowvla.io import (
     atomic_write_text,
+    digest,
     result_row,
     save_figure,
     write_json,
@@ -250,7 +250,7 @@ def config_hash(cfg, run) -> str:
         k: OmegaConf.to_container(cfg[k], resolve=True) for k in ("data", "model", "train", "eval")
     }
     keep["run"] = {k: v for k, v in run.items() if k != "roles"}
-    return hashlib.sha256(json.dumps(keep, sort_keys=True).encode()).hexdigest()[:16]
+    return digest(keep, 16)
 
 
 # -- figures and summary ----------------------------------------------------------------------
@@ -423,10 +423,10 @@ def main(cfg: DictConfig) -> None:
     results, rows = {}, []
     for run in runs:
         run_file = out_dir / "runs" / f"{run['name']}.json"
-        digest = config_hash(cfg, run)
+        key = config_hash(cfg, run)
         if cfg.resume and run_file.exists():
             cached = json.loads(run_file.read_text())
-            if cached.get("config_hash") == digest:
+            if cached.get("config_hash") == key:
                 print(f"reusing finished run {run['name']}")
                 results[run["name"]] = cached
                 continue
@@ -441,7 +441,7 @@ def main(cfg: DictConfig) -> None:
         )
         acc = decode_accuracy(cfg, encoder, velocity, embedding, test, device)
         results[run["name"]] = {
-            "config_hash": digest,
+            "config_hash": key,
             "run": run,
             "train_time_s": time.time() - t0,
             "v_mse": prof["v_mse"].tolist(),

@@ -48,7 +48,7 @@ from torchrl_flowvla.envs.libero import (
     make_libero_eval_env,
 )
 from torchrl_flowvla.envs.perturbations import check_perturbation
-from torchrl_flowvla.io import atomic_write_text, write_json
+from torchrl_flowvla.io import atomic_write_text, digest, write_json
 from torchrl_flowvla.policies import FlowVLAPolicy, actor_transforms
 from torchrl_flowvla.policies.config import COMPONENTS, LEVER_DEFAULTS
 from torchrl_flowvla.policies.flow_vla import CHUNK_KEY
@@ -227,7 +227,7 @@ class EvalConfig:
             out.pop("perturbation")
         if not out["mask"]:
             out.pop("mask")
-        out["jobs"] = hashlib.sha256(json.dumps(self.jobs()).encode()).hexdigest()[:16]
+        out["jobs"] = digest(self.jobs(), 16)
         return out
 
 

@@ -60,8 +60,13 @@ from torchrl_flowvla.evaluation.tables import (
     schedule_table,
     write_report,
 )
-from torchrl_flowvla.experiments.digest import digest
-from torchrl_flowvla.io import atomic_write_bytes, atomic_write_text, result_row, write_json
+from torchrl_flowvla.io import (
+    atomic_write_bytes,
+    atomic_write_text,
+    digest,
+    result_row,
+    write_json,
+)
 from torchrl_flowvla.policies import FlowVLAConfig, FlowVLAPolicy
 from torchrl_flowvla.policies.config import LEVER_DEFAULTS
 from torchrl_flowvla.policies.flow_vla import SchemaError
