@@ -15,7 +15,6 @@ Paper coordinate: ``t = 0`` is noise, ``t = 1`` is data (the policy integrates 0
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import hashlib
 import json
@@ -23,40 +22,52 @@ import os
 import tempfile
 import time
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from functools import partial
 from pathlib import Path
 
 import numpy as np
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase, TensorDictSequential
-from torchrl.envs import EnvBase, ParallelEnv, SerialEnv, StepCounter, TransformedEnv
-from torchrl.modules import MultiStepActorWrapper
+from torchrl.envs import EnvBase, TransformedEnv
 from tqdm.auto import tqdm
 
-from torchrl_flowvla._checks import is_int
 from torchrl_flowvla.compat import shutdown_collector
-from torchrl_flowvla.components.keys import NOISE
-from torchrl_flowvla.envs import SUITES, TASKS_PER_SUITE, TabletopEnv, get_task, task_id
-from torchrl_flowvla.envs import tasks as T
-from torchrl_flowvla.envs.jobs import EpisodeQueue, check_jobs
+from torchrl_flowvla.envs import task_id
+from torchrl_flowvla.envs.jobs import EpisodeQueue
 from torchrl_flowvla.envs.libero import (
-    LIBERO_N_TASKS,
     LIBERO_SUITES,
     libero_task_id,
     make_libero_eval_env,
 )
-from torchrl_flowvla.envs.perturbations import check_perturbation
-from torchrl_flowvla.io import atomic_write_text, digest, write_json
-from torchrl_flowvla.policies import FlowVLAPolicy, actor_transforms
-from torchrl_flowvla.policies.config import COMPONENTS, LEVER_DEFAULTS
-from torchrl_flowvla.policies.flow_vla import CHUNK_KEY
+from torchrl_flowvla.evaluation.actors import (
+    EpisodeNoise,
+    collector_env,
+    make_eval_actor,
+    make_eval_env,
+    make_eval_workers,
+)
+from torchrl_flowvla.evaluation.config import (
+    EVAL_INIT_INDEX,
+    EVAL_JOB,
+    EVAL_TASK_ID,
+    STEP_COUNT,
+    EvalConfig,
+    EvaluationError,
+)
+from torchrl_flowvla.evaluation.latency import probe_observation, query_latency, torch_threads
+from torchrl_flowvla.evaluation.store import IDENTITY, JSONL, quarantine, valid_row
+from torchrl_flowvla.io import atomic_write_text, write_json
+from torchrl_flowvla.policies import FlowVLAPolicy
+from torchrl_flowvla.policies.config import LEVER_DEFAULTS
 
+# the evaluator's parts live in evaluation/{config,store,actors,latency}.py; their public
+# names are re-exported here, where the callers have always found them
 __all__ = [
     "EVAL_TASK_ID",
     "EVAL_INIT_INDEX",
     "EVAL_JOB",
+    "LEVER_BATCHES",
     "EvalConfig",
     "EvaluationError",
     "EpisodeNoise",
@@ -72,302 +83,6 @@ __all__ = [
 
 #: the FlowVLAConfig fields added after the first cells, in the order they were added
 LEVER_BATCHES = (("pooling", "film", "language_mode"), ("backbone", "vlm", "freeze_backbone"))
-EVAL_TASK_ID = ("episode", "task_id")  # [B, 1] int64, suite-major in [0, 40)
-EVAL_INIT_INDEX = ("episode", "init_index")  # [B, 1] int64
-EVAL_JOB = ("episode", "job")  # [B, 1] int64, -1 for an idle worker
-STEP_COUNT = "step_count"  # [B, 1] int64, from StepCounter
-JSONL = "episodes.jsonl"
-IDENTITY = "eval_config.json"
-
-
-class EvaluationError(RuntimeError):
-    """A failure during an evaluation (a worker crash); the message names the jobs that were
-    running and says that the finished episodes are kept for a resume."""
-
-
-@dataclasses.dataclass
-class EvalConfig:
-    """What to evaluate: the jobs, the decoders and the execution.
-
-    Args:
-        suites: suites to run: the tabletop's (spatial | object | goal | long), or real
-            LIBERO's (libero_spatial | libero_object | libero_goal | libero_10 | libero_90,
-            in the LIBERO environment: envs/libero.py), not both.
-        tasks: task indices per suite (tabletop: [0, 10)); None for all.
-        init_states: init indices ``0..init_states-1`` per task (LIBERO's protocol: 50).
-        init_indices: an explicit list of init indices instead (overrides ``init_states``).
-        fs: Euler-step counts to evaluate, each on every job (the paired comparison).
-        replan: ``r``, actions executed per query (``1 <= r <= H``).
-        seed: seeds the decoding noise of every episode (with task, init index and step).
-        workers: env worker processes (1: one env in this process).
-        videos: mp4 videos of the first ``videos`` jobs per task (per fs).
-        max_steps: episode step limit; None for the suite's limit.
-        perturbation: a robustness probe of :data:`~torchrl_flowvla.envs.PERTURBATIONS`, or
-            ``"varied"`` (a seeded mild combination per episode, the distribution-shift
-            set); None for the standard scenes. Tabletop only; a probe that cannot apply to
-            a job's task is refused here.
-        mask: condition components (``image``, ``wrist``, ``language``, ``state``) masked
-            out of attention at every query (the evaluation-time ablation); the policy must
-            have them.
-    """
-
-    suites: Sequence[str] = SUITES
-    tasks: Sequence[int] | None = None
-    init_states: int = T.N_INIT_STATES
-    init_indices: Sequence[int] | None = None
-    fs: Sequence[int] = (1, 10)
-    replan: int = 10
-    seed: int = 0
-    workers: int = 1
-    videos: int = 0
-    max_steps: int | None = None
-    perturbation: str | None = None
-    mask: Sequence[str] = ()
-
-    def __post_init__(self) -> None:
-        self.suites = [self.suites] if isinstance(self.suites, str) else list(self.suites)
-        self.fs = [self.fs] if isinstance(self.fs, int) else list(self.fs)
-        if self.tasks is not None:
-            self.tasks = [self.tasks] if isinstance(self.tasks, int) else list(self.tasks)
-        if self.init_indices is not None:
-            self.init_indices = list(self.init_indices)
-        if not self.suites:
-            raise ValueError("suites is empty")
-        for suite in self.suites:
-            if suite not in SUITES and suite not in LIBERO_SUITES:
-                raise ValueError(
-                    f"unknown suite {suite!r}; the suites are {SUITES} (tabletop) and "
-                    f"{LIBERO_SUITES} (real LIBERO)"
-                )
-        if len({s in LIBERO_SUITES for s in self.suites}) > 1:
-            raise ValueError(f"suites mixes tabletop and LIBERO suites: {self.suites}")
-        for task in self.tasks or ():
-            if not is_int(task):
-                raise ValueError(f"tasks must be integers, got {task!r}")
-            if not self.libero:
-                get_task(self.suites[0], task)  # names a task outside [0, 10)
-        _int_at_least("init_states", self.init_states, 1)
-        if self.init_indices is None and self.init_states > T.N_INIT_STATES:
-            raise ValueError(
-                f"init_states={self.init_states} exceeds the {T.N_INIT_STATES} seeded init "
-                f"states per task"
-            )
-        for i in self.init_indices or ():
-            if not is_int(i) or not 0 <= i < T.N_INIT_STATES:
-                raise ValueError(
-                    f"init indices must be integers in [0, {T.N_INIT_STATES}), got {i!r}"
-                )
-        if not self.fs:
-            raise ValueError("fs is empty")
-        for fs in self.fs:
-            _int_at_least("fs", fs, 1)
-        if len(set(self.fs)) != len(self.fs):
-            raise ValueError(f"fs lists a value twice: {self.fs}")
-        _int_at_least("replan", self.replan, 1)
-        _int_at_least("workers", self.workers, 1)
-        _int_at_least("videos", self.videos, 0)
-        if self.max_steps is not None:
-            _int_at_least("max_steps", self.max_steps, 1)
-        _int_at_least("seed", self.seed, 0)
-        self.mask = [self.mask] if isinstance(self.mask, str) else list(self.mask)
-        bad = [c for c in self.mask if c not in COMPONENTS]
-        if bad or len(set(self.mask)) != len(self.mask):
-            raise ValueError(
-                f"mask must list distinct components from {list(COMPONENTS)}, got {self.mask}"
-            )
-        jobs = self.jobs()  # names a bad task or init index before any work
-        if self.perturbation is not None:
-            if self.libero:
-                raise ValueError(
-                    f"perturbation={self.perturbation!r}: the probes are the tabletop's; "
-                    "LIBERO-Plus/Pro are their own suites"
-                )
-            for suite, task in dict.fromkeys(j[:2] for j in jobs):
-                check_perturbation(get_task(suite, task), self.perturbation)
-
-    @property
-    def libero(self) -> bool:
-        """Whether the jobs are real LIBERO's (else the tabletop's)."""
-        return self.suites[0] in LIBERO_SUITES
-
-    def jobs(self) -> list[tuple[str, int, int]]:
-        """Every ``(suite, task, init_index)``: suite-major, then task, then init index."""
-        inits = self.init_indices if self.init_indices is not None else range(self.init_states)
-        out = []
-        for s in self.suites:
-            n = LIBERO_N_TASKS[s] if self.libero else TASKS_PER_SUITE
-            out += [
-                (s, t, i)
-                for t in (self.tasks if self.tasks is not None else range(n))
-                for i in inits
-            ]
-        return check_jobs(out)
-
-    def check_policy(self, policy) -> None:
-        """Raises ``ValueError`` if ``r > H`` or ``mask`` names a component the policy lacks
-        (a :class:`FlowVLAPolicy` or only its :class:`FlowVLAConfig`: no model is needed)."""
-        config = getattr(policy, "config", policy)
-        H = config.H
-        if self.replan > H:
-            raise ValueError(f"replan={self.replan} exceeds the policy's horizon H={H}")
-        absent = [c for c in self.mask if c not in config.components]
-        if absent:
-            raise ValueError(
-                f"mask={self.mask}: the policy has no {absent} component (trained with "
-                f"drop={list(config.drop)}; it has {list(config.components)})"
-            )
-
-    def identity(self) -> dict:
-        """The fields that change results (not ``workers`` or ``videos``; ``perturbation``
-        and ``mask`` only when set, so older cells keep their keys)."""
-        out = dataclasses.asdict(self)
-        for field in ("workers", "videos"):
-            out.pop(field)
-        if out["perturbation"] is None:
-            out.pop("perturbation")
-        if not out["mask"]:
-            out.pop("mask")
-        out["jobs"] = digest(self.jobs(), 16)
-        return out
-
-
-#: the fields and types every episode row has
-ROW_FIELDS = {"suite": str, "task": int, "init_index": int, "fs": int, "success": bool}
-
-
-def valid_row(row, config: EvalConfig) -> bool:
-    """Whether ``row`` is a well-formed episode row of ``config`` (its fields typed, its fs
-    and job among the config's)."""
-    if not isinstance(row, dict):
-        return False
-    for name, kind in ROW_FIELDS.items():
-        value = row.get(name)
-        if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
-            return False
-    return row["fs"] in config.fs and row.get("r", config.replan) == config.replan
-
-
-def quarantine(directory: Path, why: str) -> Path:
-    """Moves a corrupt cached cell's files aside (``<dir>/corrupt-<time>/``), with a
-    warning, so it is recomputed; returns where they went."""
-    aside = directory / f"corrupt-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
-    aside.mkdir(parents=True, exist_ok=True)
-    for name in (IDENTITY, JSONL):
-        if (directory / name).exists():
-            os.replace(directory / name, aside / name)
-    warnings.warn(f"{directory}: {why}; refused, moved to {aside} and recomputed", stacklevel=3)
-    return aside
-
-
-def _int_at_least(name: str, value, low: int) -> None:
-    if not is_int(value) or value < low:
-        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
-
-
-# -- the env and the actor ------------------------------------------------------------------------
-def make_eval_env(
-    queue: EpisodeQueue,
-    *,
-    image_size: int = 64,
-    wrist: bool = True,
-    max_steps: int | None = None,
-    release_render_context: bool = False,
-    perturbation: str | None = None,
-) -> TabletopEnv:
-    """One worker's env: a :class:`TabletopEnv` that claims its episodes from ``queue``
-    (module-level, so spawned ``ParallelEnv`` workers can import it).
-    ``release_render_context``: see :class:`TabletopEnv` (the Ray backend sets it);
-    ``perturbation``: a probe, or ``"varied"`` (see :class:`EvalConfig`)."""
-    return TabletopEnv(
-        jobs=queue,
-        image_size=image_size,
-        wrist_camera="wrist" if wrist else None,
-        max_steps=max_steps,
-        release_render_context=release_render_context,
-        perturbation=perturbation,
-    )
-
-
-def make_eval_workers(
-    policy: FlowVLAPolicy,
-    queue: EpisodeQueue,
-    workers: int,
-    *,
-    env_factory: Callable[..., EnvBase] = make_eval_env,
-    max_steps: int | None = None,
-    perturbation: str | None = None,
-) -> TransformedEnv:
-    """``workers`` envs claiming from ``queue`` (a spawned ``ParallelEnv``; one in-process
-    env for 1), rendered for ``policy``, with ``InitTracker``, the chunk primer and a
-    ``StepCounter``: batch ``[workers]``. ``perturbation`` is passed to ``env_factory``
-    only when set."""
-    cfg = policy.config
-    factory = partial(
-        env_factory,
-        queue,
-        image_size=cfg.image_size,
-        wrist="wrist_image" in cfg.cameras,
-        max_steps=max_steps,
-        **({"perturbation": perturbation} if perturbation is not None else {}),
-    )
-    if workers == 1:
-        base = SerialEnv(1, factory)
-    else:
-        base = ParallelEnv(workers, factory, mp_start_method="spawn")
-    env = TransformedEnv(base, actor_transforms(policy))
-    env.append_transform(StepCounter())
-    return env
-
-
-class EpisodeNoise(TensorDictModuleBase):
-    """Writes the decoding noise ``("flow", "x0")`` ``[B, H, D]`` of each row from a generator
-    seeded by ``(seed, task_id, init_index, step_count)``: the same episode and step always get
-    the same draw, whatever the batch, the worker or ``fs``. Drawn on CPU, then moved to
-    ``device``, so CPU and CUDA runs decode from the same noise."""
-
-    in_keys = [EVAL_TASK_ID, EVAL_INIT_INDEX, STEP_COUNT]
-    out_keys = [NOISE]
-
-    def __init__(self, H: int, width: int, *, seed: int = 0, device=None) -> None:
-        super().__init__()
-        self.H, self.width, self.seed, self.device = H, width, int(seed), device
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        rows = torch.stack(
-            [
-                tensordict.get(EVAL_TASK_ID).reshape(-1),
-                tensordict.get(EVAL_INIT_INDEX).reshape(-1),
-                tensordict.get(STEP_COUNT).reshape(-1),
-            ],
-            -1,
-        ).tolist()
-        noise = torch.empty(len(rows), self.H, self.width)
-        g = torch.Generator()
-        for k, (task, init, step) in enumerate(rows):
-            g.manual_seed(episode_seed(self.seed, task, init, step))
-            noise[k] = torch.randn(self.H, self.width, generator=g)
-        device = self.device or tensordict.device or "cpu"
-        tensordict.set(NOISE, noise.reshape(*tensordict.batch_size, self.H, self.width).to(device))
-        return tensordict
-
-
-def episode_seed(seed: int, task_id: int, init_index: int, step: int) -> int:
-    """A 63-bit seed for one query of one episode (numpy's SeedSequence mixing)."""
-    state = np.random.SeedSequence([int(seed), int(task_id), int(init_index), int(step)])
-    return int(state.generate_state(1, np.uint64)[0] >> np.uint64(1))
-
-
-def make_eval_actor(policy: FlowVLAPolicy, replan_steps: int, *, seed: int = 0):
-    """``MultiStepActorWrapper`` over (episode noise -> policy): a query every ``r`` actions,
-    decoded from :class:`EpisodeNoise`."""
-    cfg = policy.config
-    noise = EpisodeNoise(cfg.H, cfg.model_action_dim, seed=seed, device=policy.action_low.device)
-    return MultiStepActorWrapper(
-        TensorDictSequential(noise, policy),
-        n_steps=cfg.H,
-        replan_interval=replan_steps,
-        chunk_keys=[CHUNK_KEY],
-    )
 
 
 # -- the evaluator ------------------------------------------------------------------------------
@@ -782,16 +497,6 @@ class _PassState:
     recorded: set = dataclasses.field(default_factory=set)
 
 
-def collector_env(env_factory, queue, H: int, action_dim: int, **kwargs) -> TransformedEnv:
-    """One collector worker's env: the evaluation env with InitTracker, the chunk primer and
-    a StepCounter (the transforms the batched path adds in the main process)."""
-    from torchrl_flowvla.policies.flow_vla import chunk_transforms
-
-    env = TransformedEnv(env_factory(queue, **kwargs), chunk_transforms(H, action_dim))
-    env.append_transform(StepCounter())
-    return env
-
-
 def _video_jobs(jobs: list, k: int) -> set[int]:
     """Indices of the first ``k`` jobs of each (suite, task)."""
     seen: dict[tuple, int] = {}
@@ -811,48 +516,3 @@ def _frame(td: TensorDictBase) -> np.ndarray:
     if "wrist_image" in obs.keys():
         views.append(obs.get("wrist_image"))
     return torch.cat([v.permute(1, 2, 0) for v in views], 1).cpu().numpy()
-
-
-@contextlib.contextmanager
-def torch_threads(n: int | None):
-    """Runs the block with ``torch.set_num_threads(n)`` (None: unchanged), then restores it."""
-    before = torch.get_num_threads()
-    if n is not None:
-        torch.set_num_threads(int(n))
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
-
-
-def probe_observation(policy: FlowVLAPolicy, suite: str, task: int) -> TensorDictBase:
-    """One reset observation of ``suite``/``task`` rendered for ``policy`` (batch ``[1]``)."""
-    cfg = policy.config
-    env = TabletopEnv(
-        suite,
-        task,
-        image_size=cfg.image_size,
-        wrist_camera="wrist" if "wrist_image" in cfg.cameras else None,
-    )
-    try:
-        return env.reset().unsqueeze(0)
-    finally:
-        env.close()
-
-
-def query_latency(
-    policy: FlowVLAPolicy, observation: TensorDictBase, fs: int, *, repeats: int = 20
-) -> float:
-    """Median wall time in ms of one policy query (encode once + ``fs`` Euler steps) on
-    ``observation``, after two warm-up calls, with the threads already set (see
-    :func:`torch_threads`). A report, never an assertion."""
-    for _ in range(2):
-        policy(observation.clone(), fs=fs)
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        policy(observation.clone(), fs=fs)
-        if observation.device is not None and observation.device.type == "cuda":
-            torch.cuda.synchronize()
-        times.append(time.perf_counter() - start)
-    return 1000 * float(np.median(times))

@@ -1,0 +1,146 @@
+"""The evaluation env and actor: the tabletop (or LIBERO) env of one worker, the worker
+pool, the per-episode decoding noise and the chunking actor, and a collector worker's env."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from functools import partial
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from torchrl.envs import EnvBase, ParallelEnv, SerialEnv, StepCounter, TransformedEnv
+from torchrl.modules import MultiStepActorWrapper
+
+from torchrl_flowvla.components.keys import NOISE
+from torchrl_flowvla.envs import TabletopEnv
+from torchrl_flowvla.envs.jobs import EpisodeQueue
+from torchrl_flowvla.evaluation.config import EVAL_INIT_INDEX, EVAL_TASK_ID, STEP_COUNT
+from torchrl_flowvla.policies import FlowVLAPolicy, actor_transforms
+from torchrl_flowvla.policies.flow_vla import CHUNK_KEY
+
+__all__ = [
+    "EpisodeNoise",
+    "collector_env",
+    "episode_seed",
+    "make_eval_actor",
+    "make_eval_env",
+    "make_eval_workers",
+]
+
+
+# -- the env and the actor ------------------------------------------------------------------------
+def make_eval_env(
+    queue: EpisodeQueue,
+    *,
+    image_size: int = 64,
+    wrist: bool = True,
+    max_steps: int | None = None,
+    release_render_context: bool = False,
+    perturbation: str | None = None,
+) -> TabletopEnv:
+    """One worker's env: a :class:`TabletopEnv` that claims its episodes from ``queue``
+    (module-level, so spawned ``ParallelEnv`` workers can import it).
+    ``release_render_context``: see :class:`TabletopEnv` (the Ray backend sets it);
+    ``perturbation``: a probe, or ``"varied"`` (see :class:`EvalConfig`)."""
+    return TabletopEnv(
+        jobs=queue,
+        image_size=image_size,
+        wrist_camera="wrist" if wrist else None,
+        max_steps=max_steps,
+        release_render_context=release_render_context,
+        perturbation=perturbation,
+    )
+
+
+def make_eval_workers(
+    policy: FlowVLAPolicy,
+    queue: EpisodeQueue,
+    workers: int,
+    *,
+    env_factory: Callable[..., EnvBase] = make_eval_env,
+    max_steps: int | None = None,
+    perturbation: str | None = None,
+) -> TransformedEnv:
+    """``workers`` envs claiming from ``queue`` (a spawned ``ParallelEnv``; one in-process
+    env for 1), rendered for ``policy``, with ``InitTracker``, the chunk primer and a
+    ``StepCounter``: batch ``[workers]``. ``perturbation`` is passed to ``env_factory``
+    only when set."""
+    cfg = policy.config
+    factory = partial(
+        env_factory,
+        queue,
+        image_size=cfg.image_size,
+        wrist="wrist_image" in cfg.cameras,
+        max_steps=max_steps,
+        **({"perturbation": perturbation} if perturbation is not None else {}),
+    )
+    if workers == 1:
+        base = SerialEnv(1, factory)
+    else:
+        base = ParallelEnv(workers, factory, mp_start_method="spawn")
+    env = TransformedEnv(base, actor_transforms(policy))
+    env.append_transform(StepCounter())
+    return env
+
+
+class EpisodeNoise(TensorDictModuleBase):
+    """Writes the decoding noise ``("flow", "x0")`` ``[B, H, D]`` of each row from a generator
+    seeded by ``(seed, task_id, init_index, step_count)``: the same episode and step always get
+    the same draw, whatever the batch, the worker or ``fs``. Drawn on CPU, then moved to
+    ``device``, so CPU and CUDA runs decode from the same noise."""
+
+    in_keys = [EVAL_TASK_ID, EVAL_INIT_INDEX, STEP_COUNT]
+    out_keys = [NOISE]
+
+    def __init__(self, H: int, width: int, *, seed: int = 0, device=None) -> None:
+        super().__init__()
+        self.H, self.width, self.seed, self.device = H, width, int(seed), device
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        rows = torch.stack(
+            [
+                tensordict.get(EVAL_TASK_ID).reshape(-1),
+                tensordict.get(EVAL_INIT_INDEX).reshape(-1),
+                tensordict.get(STEP_COUNT).reshape(-1),
+            ],
+            -1,
+        ).tolist()
+        noise = torch.empty(len(rows), self.H, self.width)
+        g = torch.Generator()
+        for k, (task, init, step) in enumerate(rows):
+            g.manual_seed(episode_seed(self.seed, task, init, step))
+            noise[k] = torch.randn(self.H, self.width, generator=g)
+        device = self.device or tensordict.device or "cpu"
+        tensordict.set(NOISE, noise.reshape(*tensordict.batch_size, self.H, self.width).to(device))
+        return tensordict
+
+
+def episode_seed(seed: int, task_id: int, init_index: int, step: int) -> int:
+    """A 63-bit seed for one query of one episode (numpy's SeedSequence mixing)."""
+    state = np.random.SeedSequence([int(seed), int(task_id), int(init_index), int(step)])
+    return int(state.generate_state(1, np.uint64)[0] >> np.uint64(1))
+
+
+def make_eval_actor(policy: FlowVLAPolicy, replan_steps: int, *, seed: int = 0):
+    """``MultiStepActorWrapper`` over (episode noise -> policy): a query every ``r`` actions,
+    decoded from :class:`EpisodeNoise`."""
+    cfg = policy.config
+    noise = EpisodeNoise(cfg.H, cfg.model_action_dim, seed=seed, device=policy.action_low.device)
+    return MultiStepActorWrapper(
+        TensorDictSequential(noise, policy),
+        n_steps=cfg.H,
+        replan_interval=replan_steps,
+        chunk_keys=[CHUNK_KEY],
+    )
+
+
+def collector_env(env_factory, queue, H: int, action_dim: int, **kwargs) -> TransformedEnv:
+    """One collector worker's env: the evaluation env with InitTracker, the chunk primer and
+    a StepCounter (the transforms the batched path adds in the main process)."""
+    from torchrl_flowvla.policies.flow_vla import chunk_transforms
+
+    env = TransformedEnv(env_factory(queue, **kwargs), chunk_transforms(H, action_dim))
+    env.append_transform(StepCounter())
+    return env
