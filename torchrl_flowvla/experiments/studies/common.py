@@ -24,7 +24,7 @@ from torchrl_flowvla._checks import is_int
 from torchrl_flowvla.components import make_time_sampler
 from torchrl_flowvla.envs import SUITES
 from torchrl_flowvla.evaluation.closed_loop import EvalConfig, Evaluator
-from torchrl_flowvla.evaluation.tables import EPISODE, paired_comparison, success_rates
+from torchrl_flowvla.evaluation.tables import EPISODE, paired_comparison, result_rows, success_rates
 from torchrl_flowvla.experiments import tabletop
 from torchrl_flowvla.policies import FlowVLAPolicy
 from torchrl_flowvla.policies.checkpoint import load_policy
@@ -214,6 +214,30 @@ def evaluate(
     rows = Evaluator(policy, config, ev_dir, label=label, threads=1).run()
     ledger.episode_s += sum(float(r.get("wall_s", 0.0)) for r in rows) / config.workers
     return rows
+
+
+def study_report(
+    experiment: str,
+    rows: Sequence[dict],
+    claims: Sequence[str],
+    summary: Sequence[str],
+    *,
+    recipe_key: str = "recipe",
+    **extra,
+) -> dict:
+    """A study's report: its result rows (``recipe_key`` names each row's recipe), its
+    claims, and its summary lines ending in the claims section."""
+    return {
+        "rows": result_rows(rows, experiment=experiment, recipe_key=recipe_key),
+        "claims": list(claims),
+        "summary": [
+            *summary,
+            "## The paper's claims at this scale",
+            "",
+            *[f"- {c}" for c in claims],
+        ],
+        **extra,
+    }
 
 
 def check_eval(cfg: DictConfig, H: int, **fields) -> EvalConfig:

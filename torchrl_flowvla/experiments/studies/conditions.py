@@ -12,7 +12,6 @@ from omegaconf import DictConfig
 
 from torchrl_flowvla.evaluation.tables import (
     plot_suite_trends,
-    result_rows,
     schedule_table,
     success_rates,
 )
@@ -26,6 +25,7 @@ from torchrl_flowvla.experiments.studies.common import (
     paired_text,
     paper_rows,
     schedule_study_policy,
+    study_report,
     suites_of,
     train_all,
     trained_H,
@@ -130,16 +130,10 @@ def run(cfg: DictConfig, run, ledger: Ledger) -> dict:
         "",
         paper_rows(["condition", *suites], paper),
         "",
-        "## The paper's claims at this scale",
-        "",
-        *[f"- {line}" for line in claims],
     ]
-    return {
-        "rows": result_rows(rows, experiment="tabletop_conditions", recipe_key="recipe"),
-        "claims": claims,
-        "summary": summary,
-        "pending": [f"{p} (drop)" for p in pending],
-    }
+    return study_report(
+        "tabletop_conditions", rows, claims, summary, pending=[f"{p} (drop)" for p in pending]
+    )
 
 
 def check_claims(rows: list[dict], suites: list[str], fs: int) -> list[str]:

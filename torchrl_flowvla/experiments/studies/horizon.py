@@ -10,7 +10,6 @@ from omegaconf import DictConfig
 from torchrl_flowvla.components import make_time_sampler
 from torchrl_flowvla.evaluation.tables import (
     paired_table,
-    result_rows,
     schedule_table,
 )
 from torchrl_flowvla.experiments.studies.common import (
@@ -23,6 +22,7 @@ from torchrl_flowvla.experiments.studies.common import (
     long_policy,
     paired_text,
     plot_rate_lines,
+    study_report,
     train_all,
 )
 
@@ -88,15 +88,8 @@ def run(cfg: DictConfig, run, ledger: Ledger) -> dict:
         "one-step advantage shrinks as H grows; under uniform, multi-step gradually "
         "outperforms one-step; high noise still improves one-step over uniform at each H.",
         "",
-        "## The paper's claims at this scale",
-        "",
-        *[f"- {c}" for c in claims],
     ]
-    return {
-        "rows": result_rows(rows, experiment="tabletop_horizon", recipe_key="recipe"),
-        "claims": claims,
-        "summary": summary,
-    }
+    return study_report("tabletop_horizon", rows, claims, summary)
 
 
 def _pick(rows, H, schedule, fs):

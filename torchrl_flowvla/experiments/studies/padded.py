@@ -13,7 +13,6 @@ from torchrl_flowvla.evaluation.tables import (
     paired_table,
     plot_suite_trends,
     rate_cell,
-    result_rows,
     success_rates,
 )
 from torchrl_flowvla.experiments.studies.common import (
@@ -26,6 +25,7 @@ from torchrl_flowvla.experiments.studies.common import (
     long_policy,
     paired_text,
     paper_rows,
+    study_report,
     train_all,
 )
 
@@ -95,15 +95,8 @@ def run(cfg: DictConfig, run, ledger: Ledger) -> dict:
             [(s, *v) for s, v in PAPER.items()],
         ),
         "",
-        "## The paper's claims at this scale",
-        "",
-        *[f"- {c}" for c in claims],
     ]
-    return {
-        "rows": result_rows(rows, experiment="tabletop_padded", recipe_key="recipe"),
-        "claims": claims,
-        "summary": summary,
-    }
+    return study_report("tabletop_padded", rows, claims, summary)
 
 
 def check_claims(rows: list[dict]) -> list[str]:

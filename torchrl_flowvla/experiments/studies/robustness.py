@@ -11,7 +11,7 @@ from omegaconf import DictConfig
 
 from torchrl_flowvla.envs import PERTURBATIONS, get_task
 from torchrl_flowvla.envs.perturbations import check_perturbation
-from torchrl_flowvla.evaluation.tables import EPISODE, result_rows, success_rates
+from torchrl_flowvla.evaluation.tables import EPISODE, success_rates
 from torchrl_flowvla.experiments.studies.common import (
     Ledger,
     check_eval,
@@ -19,6 +19,7 @@ from torchrl_flowvla.experiments.studies.common import (
     load,
     paired_text,
     schedule_study_policy,
+    study_report,
     train_all,
     trained_H,
 )
@@ -104,15 +105,8 @@ def run(cfg: DictConfig, run, ledger: Ledger) -> dict:
         f"Its summary: {PAPER_SUMMARY}. Our nearest probes: swap_positions (swap), "
         "object_colour (object), paraphrase (language), changed_task (task).",
         "",
-        "## The paper's claims at this scale",
-        "",
-        *[f"- {c}" for c in claims],
     ]
-    return {
-        "rows": result_rows(rows, experiment="tabletop_robustness", recipe_key="probe"),
-        "claims": claims,
-        "summary": summary,
-    }
+    return study_report("tabletop_robustness", rows, claims, summary, recipe_key="probe")
 
 
 def check_claims(rows: list[dict], suites: list[str]) -> tuple[list[str], list[str]]:

@@ -12,7 +12,7 @@ from pathlib import Path
 from omegaconf import DictConfig
 
 from torchrl_flowvla.components import make_time_sampler
-from torchrl_flowvla.evaluation.tables import result_rows, schedule_table
+from torchrl_flowvla.evaluation.tables import schedule_table
 from torchrl_flowvla.experiments.studies.common import (
     Ledger,
     check_eval,
@@ -24,6 +24,7 @@ from torchrl_flowvla.experiments.studies.common import (
     mean_over_suites,
     paired_text,
     schedule_study_policy,
+    study_report,
     train_all,
     trained_H,
 )
@@ -91,15 +92,8 @@ def run(cfg: DictConfig, run, ledger: Ledger) -> dict:
         "",
         PAPER_SUMMARY + ".",
         "",
-        "## The paper's claims at this scale",
-        "",
-        *[f"- {c}" for c in claims],
     ]
-    return {
-        "rows": result_rows(rows, experiment="tabletop_shift_sweep", recipe_key="recipe"),
-        "claims": claims,
-        "summary": summary,
-    }
+    return study_report("tabletop_shift_sweep", rows, claims, summary)
 
 
 def scatter_points(rows: list[dict]) -> tuple[list[dict], list[str]]:
