@@ -1,0 +1,75 @@
+"""``FlowVLALoss``: the flow-matching loss of a FlowVLAPolicy (normalized, padded chunks,
+the physical-dims mask and the chunk-padding mask)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+
+from torchrl_flowvla.components.losses import FlowMatchingLoss
+from torchrl_flowvla.policies.modules import ACTION_NORM, CHUNK_KEY, SchemaError
+
+if TYPE_CHECKING:
+    from torchrl_flowvla.policies.flow_vla import FlowVLAPolicy
+
+__all__ = ["FlowVLALoss"]
+
+
+class FlowVLALoss(FlowMatchingLoss):
+    """:class:`FlowMatchingLoss` for a :class:`FlowVLAPolicy`: the raw chunk
+    ``("vla_action", "chunk")`` ``[B, H, action_dim]`` is normalized and zero-padded to
+    ``model_action_dim`` inside the loss; ``loss_mask`` covers the physical dims unless
+    ``config.supervise_padded``; ``action_is_pad`` masks chunk steps past an episode's end."""
+
+    @dataclass
+    class _AcceptedKeys(FlowMatchingLoss._AcceptedKeys):
+        target: NestedKey = ACTION_NORM
+        action_chunk: NestedKey = CHUNK_KEY
+
+    default_keys = _AcceptedKeys
+
+    def __init__(self, policy: FlowVLAPolicy, time_sampler, **kwargs) -> None:
+        cfg = policy.config
+        mask = None
+        if not cfg.supervise_padded and cfg.model_action_dim > cfg.action_dim:
+            mask = [1.0] * cfg.action_dim + [0.0] * (cfg.model_action_dim - cfg.action_dim)
+        super().__init__(
+            policy.velocity_network(),
+            time_sampler,
+            condition_encoder=policy.condition_encoder(),
+            loss_mask=mask,
+            **kwargs,
+        )
+        self.__dict__["policy"] = policy  # not a submodule: its parameters are the network's
+
+    @property
+    def in_keys(self):
+        keys = [k for k in super().in_keys if k != self.tensor_keys.target]
+        return list(dict.fromkeys([self.tensor_keys.action_chunk, *keys]))
+
+    @in_keys.setter
+    def in_keys(self, values):
+        self._in_keys = values
+
+    def prepare(self, tensordict: TensorDictBase) -> TensorDictBase:
+        chunk = tensordict.get(self.tensor_keys.action_chunk, None)
+        if chunk is None:
+            raise ValueError(
+                f"the batch lacks the action chunk {self.tensor_keys.action_chunk!r}; keys: "
+                f"{sorted(str(k) for k in tensordict.keys(True, True))}"
+            )
+        cfg = self.policy.config
+        if tuple(chunk.shape[-2:]) != (cfg.H, cfg.action_dim):
+            raise SchemaError(
+                f"the batch's chunk is {tuple(chunk.shape[-2:])}; the policy expects "
+                f"(H={cfg.H}, action_dim={cfg.action_dim})"
+            )
+        if tensordict.batch_dims != 1:
+            tensordict = tensordict.reshape(-1)
+        self.policy.check_observation(tensordict)
+        out = tensordict.copy()
+        out.set(self.tensor_keys.target, self.policy.normalize_chunk(chunk))
+        return out
