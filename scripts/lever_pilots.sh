@@ -25,6 +25,7 @@ CL="closed_loop={suites:null,tasks:null,init_states:10,init_indices:[40,41,42,43
 row_overrides() {
     case "$1" in
         base) echo "" ;;
+        uniform) echo "schedule=uniform" ;;  # the gate's other half (read at fs=10)
         aug) echo "data.random_shift=4 data.color_jitter=0.1" ;;
         film) echo "policy.film=true" ;;
         ssm) echo "policy.pooling=spatial_softmax" ;;
