@@ -31,7 +31,7 @@ import torchrl_flowvla  # noqa: F401  (sets MUJOCO_GL before torchrl imports muj
 from torchrl_flowvla.components.encoders import WordTokenizer
 from torchrl_flowvla.envs import SUITES, suite_tasks
 from torchrl_flowvla.policies import FlowVLAConfig, FlowVLAPolicy
-from torchrl_flowvla.policies.flow_vla import PREFIX_MASK, PREFIX_TOKENS
+from torchrl_flowvla.policies.modules import PREFIX_MASK, PREFIX_TOKENS
 
 INSTRUCTIONS = [t.instruction for s in SUITES for t in suite_tasks(s)]
 PAPER_HEAD = {"d_model": 768, "depth": 4, "heads": 12, "mlp_dim": 3072}

@@ -175,3 +175,56 @@ def test_paper_md_regenerates_unchanged_but_its_date(tmp_path):
     assert len(text) == len(committed)
     moved = [(a, b) for a, b in zip(committed, text, strict=True) if a != b]
     assert len(moved) == 1 and moved[0][0].startswith("Written by"), moved[:3]
+
+
+def test_a_cell_of_another_policy_is_still_refused(tmp_path):
+    """The older digest forms the Evaluator accepts are forms of the SAME policy: a cell
+    written by one committed policy is refused for another, and accepted, untouched, for its
+    own."""
+    import shutil
+
+    from torchrl_flowvla.evaluation.closed_loop import EvalConfig, Evaluator
+    from torchrl_flowvla.policies import load_policy
+
+    runs = ROOT / "results" / "tabletop_schedules" / "cpu" / "train" / "runs"
+    cell = runs / "e406ff50c234" / "closed_loop" / "60679faf8b64"
+    stored = json.loads((cell / "eval_config.json").read_text())
+    fields = ("suites", "tasks", "init_states", "init_indices", "fs", "replan", "seed")
+    config = EvalConfig(**{k: stored[k] for k in fields}, max_steps=stored.get("max_steps"))
+    shutil.copy(cell / "eval_config.json", tmp_path / "eval_config.json")
+
+    def claim(run_key: str) -> None:
+        evaluator = Evaluator.__new__(Evaluator)  # only the claim of the folder is asked
+        evaluator.policy = load_policy(runs / run_key / "policy.pt")
+        evaluator.config, evaluator.label, evaluator.out_dir = config, stored["label"], tmp_path
+        evaluator._claim_out_dir(overwrite=False)
+
+    claim("e406ff50c234")  # its own policy, under the older digest form: accepted as written
+    assert json.loads((tmp_path / "eval_config.json").read_text()) == stored
+    with pytest.raises(ValueError, match=r"different evaluation \(differing: \['policy'\]\)"):
+        claim("90518f60d136")  # the shift(4) policy
+
+
+def test_compare_results_finds_a_moved_table(tmp_path):
+    """scripts/compare_results.py, the regeneration check: equal trees pass; a changed
+    success line or a changed row fails; a changed wall time does not."""
+    import subprocess
+    import sys
+
+    def tree(root, rate, wall, value):
+        (root / "s").mkdir(parents=True)
+        (root / "s" / "summary.md").write_text(
+            f"| uniform | 1 | {rate} |\nTotal wall time {wall} s.\n"
+        )
+        rows = {"rows": [{"metric": "success", "value": value}], "claims": ["c"]}
+        (root / "s" / "results.json").write_text(json.dumps(rows))
+        return root
+
+    def compare(a, b):
+        script = ROOT / "scripts" / "compare_results.py"
+        return subprocess.run([sys.executable, str(script), str(a), str(b)], capture_output=True)
+
+    base = tree(tmp_path / "a", 65.0, 10, 0.65)
+    assert compare(base, tree(tmp_path / "b", 65.0, 99, 0.65)).returncode == 0
+    assert compare(base, tree(tmp_path / "c", 66.0, 10, 0.65)).returncode == 1
+    assert compare(base, tree(tmp_path / "d", 65.0, 10, 0.66)).returncode == 1

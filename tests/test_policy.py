@@ -22,7 +22,7 @@ from torchrl_flowvla.policies import (
     actor_transforms,
     make_actor,
 )
-from torchrl_flowvla.policies.flow_vla import ACTION_NORM, PREFIX_MASK, PREFIX_TOKENS
+from torchrl_flowvla.policies.modules import ACTION_NORM, PREFIX_MASK, PREFIX_TOKENS
 
 INSTRUCTIONS = [s.instruction for s in suite_tasks("goal")]
 VOCAB = WordTokenizer.build_vocab(INSTRUCTIONS)

@@ -18,7 +18,7 @@ from torchrl_flowvla.envs import TabletopEnv
 from torchrl_flowvla.envs.jobs import EpisodeQueue
 from torchrl_flowvla.evaluation.config import EVAL_INIT_INDEX, EVAL_TASK_ID, STEP_COUNT
 from torchrl_flowvla.policies import FlowVLAPolicy, actor_transforms
-from torchrl_flowvla.policies.flow_vla import CHUNK_KEY
+from torchrl_flowvla.policies.modules import CHUNK_KEY
 
 __all__ = [
     "EpisodeNoise",
@@ -139,7 +139,7 @@ def make_eval_actor(policy: FlowVLAPolicy, replan_steps: int, *, seed: int = 0):
 def collector_env(env_factory, queue, H: int, action_dim: int, **kwargs) -> TransformedEnv:
     """One collector worker's env: the evaluation env with InitTracker, the chunk primer and
     a StepCounter (the transforms the batched path adds in the main process)."""
-    from torchrl_flowvla.policies.flow_vla import chunk_transforms
+    from torchrl_flowvla.policies.actor import chunk_transforms
 
     env = TransformedEnv(env_factory(queue, **kwargs), chunk_transforms(H, action_dim))
     env.append_transform(StepCounter())

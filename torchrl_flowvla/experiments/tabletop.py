@@ -69,7 +69,7 @@ from torchrl_flowvla.io import (
 )
 from torchrl_flowvla.policies import FlowVLAConfig, FlowVLAPolicy
 from torchrl_flowvla.policies.config import LEVER_DEFAULTS
-from torchrl_flowvla.policies.flow_vla import SchemaError
+from torchrl_flowvla.policies.modules import SchemaError
 from torchrl_flowvla.training.recipe import Run, environment_record, start_run
 from torchrl_flowvla.training.trainer import Trainer, TrainerConfig
 

@@ -39,7 +39,8 @@ from tensordict import NonTensorData, TensorDict
 from torchrl_flowvla.components.keys import NOISE
 from torchrl_flowvla.components.samplers import check_flow_steps
 from torchrl_flowvla.policies.config import CAMERA_KEYS
-from torchrl_flowvla.policies.flow_vla import INSTRUCTION_KEY, STATE_KEY, FlowVLAPolicy
+from torchrl_flowvla.policies.flow_vla import FlowVLAPolicy
+from torchrl_flowvla.policies.modules import INSTRUCTION_KEY, STATE_KEY
 
 __all__ = [
     "OPENPI_LIBERO_KEYS",

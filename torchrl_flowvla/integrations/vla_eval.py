@@ -36,7 +36,7 @@ from torchrl_flowvla.integrations.openpi import PolicyAdapter, RequestError
 from torchrl_flowvla.policies import FlowVLAPolicy
 from torchrl_flowvla.policies.checkpoint import load_policy
 from torchrl_flowvla.policies.config import CAMERA_KEYS
-from torchrl_flowvla.policies.flow_vla import INSTRUCTION_KEY, STATE_KEY
+from torchrl_flowvla.policies.modules import INSTRUCTION_KEY, STATE_KEY
 
 __all__ = ["FlowVLAModelServer", "flatten_observation"]
 

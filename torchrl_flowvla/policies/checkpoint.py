@@ -11,7 +11,8 @@ from pathlib import Path
 
 import torch
 
-from torchrl_flowvla.policies.flow_vla import FlowVLAPolicy, SchemaError
+from torchrl_flowvla.policies.flow_vla import FlowVLAPolicy
+from torchrl_flowvla.policies.modules import SchemaError
 
 __all__ = ["load_policy"]
 

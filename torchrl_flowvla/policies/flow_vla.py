@@ -10,6 +10,7 @@ unnormalized and clipped to the env's action bounds.
 from __future__ import annotations
 
 import contextlib
+import weakref
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
@@ -23,17 +24,10 @@ from torchrl_flowvla.components.heads import SimVLAHead
 from torchrl_flowvla.components.keys import NOISE
 from torchrl_flowvla.components.samplers import EulerSampler, check_flow_steps
 from torchrl_flowvla.components.time_samplers import TimeSampler
-from torchrl_flowvla.policies.actor import actor_transforms, chunk_transforms, make_actor
 from torchrl_flowvla.policies.config import CAMERA_KEYS, COMPONENTS, FlowVLAConfig
 from torchrl_flowvla.policies.loss import FlowVLALoss
 from torchrl_flowvla.policies.modules import (
     ACTION_NORM,
-    CHUNK_KEY,
-    INSTRUCTION_KEY,
-    PREFIX_KEYS,
-    PREFIX_MASK,
-    PREFIX_TOKENS,
-    PREFIX_VALUES,
     STATE_KEY,
     CachedPrefixEncoder,
     FlowVLAEncoder,
@@ -42,28 +36,7 @@ from torchrl_flowvla.policies.modules import (
     VelocityModule,
 )
 
-# the policy's pieces live in policies/{modules,loss,actor}.py; their public names are
-# re-exported here, where the callers have always found them
-__all__ = [
-    "ACTION_NORM",
-    "CHUNK_KEY",
-    "INSTRUCTION_KEY",
-    "PREFIX_KEYS",
-    "PREFIX_MASK",
-    "PREFIX_TOKENS",
-    "PREFIX_VALUES",
-    "STATE_KEY",
-    "CachedPrefixEncoder",
-    "FlowVLAEncoder",
-    "FlowVLALoss",
-    "FlowVLAPolicy",
-    "Normalizer",
-    "SchemaError",
-    "VelocityModule",
-    "actor_transforms",
-    "chunk_transforms",
-    "make_actor",
-]
+__all__ = ["FlowVLAPolicy"]
 
 
 class FlowVLAPolicy(VLAWrapperBase):
@@ -352,14 +325,21 @@ class FlowVLAPolicy(VLAWrapperBase):
         return sum(p.numel() for p in self.parameters())
 
 
+#: each policy's submodules, walked once (walking its ~100 modules costs ~55 us; a query ~4 ms)
+_SUBMODULES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
 @contextlib.contextmanager
 def _eval_mode(module: nn.Module):
-    """Puts ``module`` in eval mode for the block, then gives each submodule back its own
-    mode (a frozen tower kept in eval stays in eval). A policy already in eval mode is not
-    touched, so a query costs nothing more."""
-    training = [m for m in module.modules() if m.training]
-    if training:
-        module.eval()
+    """Puts every submodule of ``module`` in eval mode for the block, then gives each one
+    back its own mode (a frozen tower kept in eval stays in eval). Only the modules in
+    training mode are touched, so a query on a policy in eval mode costs nothing more."""
+    modules = _SUBMODULES.get(module)
+    if modules is None:
+        modules = _SUBMODULES[module] = tuple(module.modules())
+    training = [m for m in modules if m.training]
+    for m in training:
+        m.training = False
     try:
         yield
     finally:

@@ -28,7 +28,7 @@ from torchrl_flowvla.evaluation.tables import EPISODE, paired_comparison, result
 from torchrl_flowvla.experiments import tabletop
 from torchrl_flowvla.policies import FlowVLAPolicy
 from torchrl_flowvla.policies.checkpoint import load_policy
-from torchrl_flowvla.policies.flow_vla import SchemaError
+from torchrl_flowvla.policies.modules import SchemaError
 from torchrl_flowvla.training.recipe import training_seconds
 
 
