@@ -12,7 +12,7 @@ import torch
 pytest.importorskip("libero.libero")
 
 from libero.libero import benchmark  # noqa: E402
-from torchrl.envs import TransformedEnv  # noqa: E402
+from torchrl.envs import StepCounter, TransformedEnv  # noqa: E402
 
 from torchrl_flowvla.components.encoders import WordTokenizer  # noqa: E402
 from torchrl_flowvla.envs.libero import (  # noqa: E402
@@ -153,3 +153,103 @@ def test_the_evaluator_runs_libero_jobs_with_a_random_init_policy(tmp_path):
     assert all(r["steps"] == 3 and not r["success"] and r["H"] == 4 for r in rows)
     assert [r["task_id"] for r in rows] == [0, 1, 0, 1]
     assert (tmp_path / "episodes.jsonl").read_text().count("\n") == 4
+
+
+#: the action's gripper sign (robosuite's Panda, OpenPI's LIBERO data): -1 opens, +1 closes
+GRIPPER_OPEN, GRIPPER_CLOSE = -1.0, 1.0
+
+
+def _scripted(td):
+    """Small seeded arm deltas; the gripper open for 8 steps, then closing."""
+    k = int(td.get("step_count").reshape(-1)[0])
+    action = (torch.rand(7, generator=torch.Generator().manual_seed(k)) - 0.5) * 0.4
+    action[-1] = GRIPPER_OPEN if k < 8 else GRIPPER_CLOSE
+    return td.set("action", action)
+
+
+@pytest.mark.slow
+def test_the_libero_preset_end_to_end(tmp_path):
+    """Issue 22, part 3, at a tiny size: real LIBERO episodes recorded with a scripted
+    policy, written as a LeRobot v3.0 dataset, 20 training steps under the ``libero``
+    preset, one closed-loop episode on real LIBERO through the Evaluator, then the policy
+    served over OpenPI's protocol and queried with ``openpi-client``. Success is 0 at this
+    size; what is checked is that every piece connects with the right keys, shapes and
+    conventions."""
+    from openpi_client.websocket_client_policy import WebsocketClientPolicy
+
+    from torchrl_flowvla.data.lerobot_format import LeRobotDemos
+    from torchrl_flowvla.data.lerobot_v3 import export_lerobot_v3
+    from torchrl_flowvla.data.recording import record_episodes
+    from torchrl_flowvla.envs.libero import libero_task_id
+    from torchrl_flowvla.experiments.tabletop import compose_config, train_and_evaluate
+    from torchrl_flowvla.integrations.openpi import PolicyAdapter, serve_in_thread
+    from torchrl_flowvla.policies.checkpoint import load_policy
+
+    def make(suite, task, init):  # StepCounter: the scripted policy reads step_count
+        env = make_libero_env(suite, task, image_size=S, init_state_mode="fixed",
+                              init_state_id=init, max_steps=16)  # fmt: skip
+        return TransformedEnv(env, StepCounter())
+
+    jobs = [("libero_spatial", 0, 0), ("libero_spatial", 0, 1), ("libero_spatial", 0, 2)]
+    rec = record_episodes(make, jobs, _scripted, max_steps=16, task_id=libero_task_id,
+                          robot_type="panda")  # fmt: skip
+    assert rec.manifest["config"] == {"format": "recorded", "robot_type": "panda",
+                                      "image_size": S, "state_dim": 8, "action_dim": 7}  # fmt: skip
+    assert [e["length"] for e in rec.manifest["episodes"]] == [16, 16, 16]
+    # the state convention (OpenPI's 8-D state): eef position, eef axis-angle, then the two
+    # finger joints, +q and -q (about +-0.039 m open); the gripper action closes them
+    state = rec.storage.get(("observation", "state"))
+    first, last = state[0], state[15]
+    assert first[6] > 0.03 and first[7] < -0.03
+    assert (first[6] - first[7]) - (last[6] - last[7]) > 0.01  # +1 for 8 steps: closing
+    actions = rec.storage.get("action")
+    assert set(actions[:, -1].tolist()) == {GRIPPER_OPEN, GRIPPER_CLOSE}
+
+    root = export_lerobot_v3(rec, tmp_path / "libero_v3")
+    back = LeRobotDemos(root, key_map="openpi_libero", action_dim=7)
+    torch.testing.assert_close(back.storage[:].get("action"), actions, rtol=0, atol=0)
+    torch.testing.assert_close(back.storage[:].get(("observation", "state")), state,
+                               rtol=0, atol=0)  # fmt: skip
+    assert back.manifest["instructions"] == rec.manifest["instructions"]
+
+    cfg = compose_config(
+        "libero",
+        values={
+            "data.path": str(root), "data.image_size": S, "out_dir": str(tmp_path / "out"),
+            "logger": "none", "threads": 1, "train.steps": 20, "train.warmup_steps": 5,
+            "train.log_every": 10, "train.checkpoint_every": 10,
+            "policy.encoder_width": 8, "policy.d_model": 32, "policy.depth": 1,
+            "policy.mlp_dim": 64, "policy.heads": 2,
+            "eval.heldout_samples": 16, "eval.t_points": 3,
+            "closed_loop.tasks": [0], "closed_loop.init_states": 1, "closed_loop.fs": [1],
+            "closed_loop.max_steps": 20, "closed_loop.videos": 0,
+        },
+    )  # fmt: skip
+    assert (cfg.policy.H, cfg.closed_loop.replan, cfg.data.action_dim) == (10, 5, 7)
+    run, cell = train_and_evaluate(cfg)
+    assert run.results["steps"] == 20
+    pc = run.policy.config
+    assert (pc.image_size, pc.state_dim, pc.action_dim, pc.H) == (S, 8, 7, 10)
+    [episode] = cell.episodes
+    assert (episode["suite"], episode["task"], episode["init_index"], episode["fs"]) == (
+        "libero_spatial", 0, 0, 1)  # fmt: skip
+    assert episode["steps"] == 20 and episode["r"] == 5 and len(episode["final_state"]) == 8
+
+    policy = load_policy(run.run_dir / "policy.pt")
+    env = make_libero_env("libero_spatial", 0, image_size=S, init_state_mode="fixed",
+                          init_state_id=0)  # fmt: skip
+    try:
+        obs = env.reset()
+    finally:
+        env.close()
+    with serve_in_thread(PolicyAdapter(policy, fs=1)) as server:
+        client = WebsocketClientPolicy("127.0.0.1", server.port)
+        meta = client.get_server_metadata()
+        reply = client.infer({
+            "observation/image": obs["observation", "image"].permute(1, 2, 0).numpy(),
+            "observation/wrist_image": obs["observation", "wrist_image"].permute(1, 2, 0).numpy(),
+            "observation/state": obs["observation", "state"].numpy(),
+            "prompt": str(obs["language_instruction"]),
+        })  # fmt: skip
+    assert (meta["H"], meta["action_dim"], meta["image_size"], meta["state_dim"]) == (10, 7, S, 8)
+    assert reply["actions"].shape == (10, 7) and np.isfinite(reply["actions"]).all()

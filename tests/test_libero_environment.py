@@ -86,3 +86,19 @@ def test_setup_inside_a_fresh_venv_gives_a_working_libero_environment(tmp_path):
     assert missing_module(libero) is None
     done = run_libero_suite(libero, cwd=repo)
     assert done.returncode == 0 and "7 passed" in done.stdout, done.stdout[-3000:]
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(
+    not PYTHON.exists(), reason="no .venv-libero: bash scripts/setup.sh --with-libero"
+)
+def test_the_libero_preset_end_to_end_in_its_environment():
+    """tests/test_libero.py's slow end-to-end test (record real LIBERO, write v3.0, train
+    the ``libero`` preset 20 steps, evaluate one episode, serve and query it), in
+    ``.venv-libero``."""
+    done = subprocess.run(
+        [str(PYTHON), "-m", "pytest", "-q", "-p", "no:cacheprovider", "-m", "slow",
+         "tests/test_libero.py"],
+        cwd=ROOT, capture_output=True, text=True, timeout=1800,
+    )  # fmt: skip
+    assert done.returncode == 0 and "1 passed" in done.stdout, done.stdout[-3000:]

@@ -90,6 +90,18 @@ EXTRA = {"next.done": "bool", "next.reward": "float32", "next.success": "bool",
          "init_index": "int64"}  # fmt: skip
 
 
+def resize_frames(frames: torch.Tensor, size: int) -> torch.Tensor:
+    """uint8 ``[n, 3, H, W]`` frames resized to ``[n, 3, size, size]`` (``cv2.INTER_AREA``
+    when shrinking, bilinear when growing)."""
+    import cv2
+
+    shrink = size < frames.shape[-1]
+    interpolation = cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
+    hwc = frames.permute(0, 2, 3, 1).numpy()
+    out = np.stack([cv2.resize(f, (size, size), interpolation=interpolation) for f in hwc])
+    return torch.from_numpy(out).permute(0, 3, 1, 2).contiguous()
+
+
 def is_lerobot_dataset(path: str | Path) -> bool:
     return (Path(path) / "meta" / "info.json").exists()
 
@@ -219,6 +231,9 @@ class LeRobotDemos:
             ``"action"`` and ``"language_instruction"`` are required.
         action_dim: the action width the caller expects; a dataset of another width is
             refused.
+        image_size: when set, both cameras are resized to ``image_size`` square at load
+            time (OpenPI's LIBERO transform resizes the 256x256 frames to the model's size;
+            ``cv2.INTER_AREA``). None keeps the stored size.
     """
 
     REQUIRED = (
@@ -235,8 +250,12 @@ class LeRobotDemos:
         *,
         key_map: Mapping[str, NestedKey] | None = None,
         action_dim: int | None = None,
+        image_size: int | None = None,
     ) -> None:
         self.path = Path(root)
+        if image_size is not None and (not is_int(image_size) or image_size < 1):
+            raise ValueError(f"image_size must be an integer >= 1 or None, got {image_size!r}")
+        self.image_size = image_size
         meta = self.path / "meta"
         if not (meta / "info.json").exists():
             raise DatasetError(f"{self.path} is not a LeRobot dataset (no meta/info.json)")
@@ -322,6 +341,8 @@ class LeRobotDemos:
             image = data.get(("observation", cam))
             if image.shape[-1] == 3 and image.shape[1] != 3:  # HWC (datasets' torch format
                 image = image.permute(0, 3, 1, 2).contiguous()  # gives CHW already)
+            if self.image_size is not None and image.shape[-1] != self.image_size:
+                image = resize_frames(image, self.image_size)
             data.set(("observation", cam), image)
         action = data.get("action")
         if action_dim is not None and action.shape[-1] != action_dim:

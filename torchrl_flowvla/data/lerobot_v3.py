@@ -43,7 +43,8 @@ def _write_parquet(table: dict, path: Path) -> None:
 
 
 def export_lerobot_v3(demos, root: str | Path, *, fps: int = 10, codec: dict | None = None) -> Path:
-    """Writes ``demos`` (a :class:`TabletopDemos`) as a LeRobot v3.0 dataset at ``root``
+    """Writes ``demos`` (a :class:`TabletopDemos`, or recorded episodes in its shape:
+    :class:`~torchrl_flowvla.data.recording.RecordedDemos`) as a LeRobot v3.0 dataset at ``root``
     (refused if it exists; built beside it and renamed into place). One data file, one
     episodes file and one mp4 per camera; ``codec`` overrides :data:`DEFAULT_CODEC`."""
     root = Path(root)
@@ -118,7 +119,7 @@ def export_lerobot_v3(demos, root: str | Path, *, fps: int = 10, codec: dict | N
     scalar = {"shape": [1], "names": None}
     info = {
         "codebase_version": "v3.0",
-        "robot_type": "torchrl_flowvla_tabletop",
+        "robot_type": cfg.get("robot_type", "torchrl_flowvla_tabletop"),
         "total_episodes": len(demos.manifest["episodes"]),
         "total_frames": index,
         "total_tasks": len(task_ids),

@@ -11,6 +11,7 @@ import torch
 from tensordict import TensorDictBase
 
 from torchrl_flowvla.envs import TabletopEnv
+from torchrl_flowvla.envs.libero import LIBERO_SUITES, make_libero_env
 from torchrl_flowvla.policies import FlowVLAPolicy
 
 __all__ = ["probe_observation", "query_latency", "torch_threads"]
@@ -29,14 +30,16 @@ def torch_threads(n: int | None):
 
 
 def probe_observation(policy: FlowVLAPolicy, suite: str, task: int) -> TensorDictBase:
-    """One reset observation of ``suite``/``task`` rendered for ``policy`` (batch ``[1]``)."""
+    """One reset observation of ``suite``/``task`` (a tabletop or a real LIBERO one)
+    rendered for ``policy`` (batch ``[1]``)."""
     cfg = policy.config
-    env = TabletopEnv(
-        suite,
-        task,
-        image_size=cfg.image_size,
-        wrist_camera="wrist" if "wrist_image" in cfg.cameras else None,
-    )
+    wrist = "wrist_image" in cfg.cameras
+    if suite in LIBERO_SUITES:
+        env = make_libero_env(suite, task, image_size=cfg.image_size, wrist=wrist)
+    else:
+        env = TabletopEnv(
+            suite, task, image_size=cfg.image_size, wrist_camera="wrist" if wrist else None
+        )
     try:
         return env.reset().unsqueeze(0)
     finally:

@@ -77,10 +77,12 @@ def paired_comparison(
 
 
 def _suites(rows: Sequence[dict]) -> list[str]:
+    """The rows' suites in the benchmark's order: the tabletop suites, then real LIBERO's."""
+    from torchrl_flowvla.envs.libero import LIBERO_SUITES
     from torchrl_flowvla.envs.tasks import SUITES
 
     present = {r["suite"] for r in rows}
-    return [s for s in SUITES if s in present]
+    return [s for s in (*SUITES, *LIBERO_SUITES) if s in present]
 
 
 def schedule_table(rows: Sequence[dict], *, recipe_key: str = "schedule") -> str:

@@ -47,6 +47,7 @@ from torchrl_flowvla.data.tabletop_demos import (
     write_demos,
 )
 from torchrl_flowvla.envs import get_task
+from torchrl_flowvla.envs.libero import check_libero_job
 from torchrl_flowvla.evaluation.closed_loop import (
     EvalConfig,
     Evaluator,
@@ -95,7 +96,7 @@ __all__ = [
 #: the package holding the recipes' Hydra configs (``<recipe>/config.yaml``, ``preset/*.yaml``)
 CONF_MODULE = "torchrl_flowvla.experiments.conf"
 #: the loader's augmentation fields (``data.*``) and their off values
-LOADER_DEFAULTS = {"random_shift": 0, "color_jitter": 0.0}
+LOADER_DEFAULTS = {"random_shift": 0, "color_jitter": 0.0, "resize": False}
 #: the ``train`` keys that are the Trainer's (the others are the batch and the loader's)
 TRAINER_FIELDS = tuple(f.name for f in dataclasses.fields(TrainerConfig))
 NAME = "tabletop_vla"
@@ -165,9 +166,16 @@ def eval_config(cfg: DictConfig) -> EvalConfig:
     """The closed-loop evaluation: the trained suites and tasks unless ``closed_loop`` names
     others."""
     c = cfg.closed_loop
+    suites = c.suites if c.suites is not None else cfg.data.suites
+    tasks = c.tasks if c.tasks is not None else cfg.data.tasks
+    if suites is None or tasks is None:
+        raise ValueError(
+            "closed_loop.suites and closed_loop.tasks must name the evaluated tasks when "
+            "data.suites / data.tasks are null (every episode of the dataset)"
+        )
     return EvalConfig(
-        suites=list(c.suites if c.suites is not None else cfg.data.suites),
-        tasks=[int(t) for t in (c.tasks if c.tasks is not None else cfg.data.tasks)],
+        suites=list(suites),
+        tasks=[int(t) for t in tasks],
         init_states=int(c.init_states),
         init_indices=None if c.get("init_indices") is None else [int(i) for i in c.init_indices],
         fs=[int(f) for f in c.fs],
@@ -182,14 +190,27 @@ def eval_config(cfg: DictConfig) -> EvalConfig:
 def validate(cfg: DictConfig) -> None:
     """Fails before any work on a bad config value, naming it (the policy's config is
     checked with placeholder data widths; no model is built)."""
+    if cfg.data.path is None:
+        raise ValueError("data.path is null: name the dataset's root (data.path=DIR)")
     make_time_sampler(cfg.schedule)
     trainer_config(cfg)
     policy_cfg = policy_config(cfg, image_size=64, action_dim=4, state_dim=8, vocab=("put",))
     if policy_cfg.backbone == "siglip_gemma":
         check_vlm_paths(policy_cfg.vlm)  # the local checkpoint and tokenizer, before any work
-    for suite in cfg.data.suites:
-        for task in cfg.data.tasks:
-            get_task(suite, int(task))
+    if (cfg.data.suites is None) != (cfg.data.tasks is None):
+        raise ValueError(
+            f"data.suites={cfg.data.suites!r} and data.tasks={cfg.data.tasks!r}: set both "
+            "(the trained tasks) or neither (null: every episode of the dataset)"
+        )
+    for suite, task in trained_tasks(cfg) or ():
+        if suite.startswith("libero"):  # a LeRobot LIBERO dataset's tasks (no env needed)
+            check_libero_job(suite, task, 0)
+        else:
+            get_task(suite, task)
+    if cfg.data.get("resize") and not is_lerobot_dataset(cfg.data.path):
+        raise ValueError(
+            f"data.resize=true resizes a LeRobot dataset's cameras; {cfg.data.path} is not one"
+        )
     if int(cfg.train.batch_size) < 1:
         raise ValueError(f"train.batch_size must be >= 1, got {cfg.train.batch_size!r}")
     if int(cfg.eval.t_points) < 2 or int(cfg.eval.heldout_samples) < 1:
@@ -203,6 +224,14 @@ def validate(cfg: DictConfig) -> None:
 
 
 # -- the data --------------------------------------------------------------------------------
+def trained_tasks(cfg: DictConfig) -> list[tuple[str, int]] | None:
+    """The ``(suite, task)`` pairs the run trains on; None (``data.suites`` and
+    ``data.tasks`` null) for every episode of the dataset."""
+    if cfg.data.suites is None:
+        return None
+    return [(str(s), int(t)) for s in cfg.data.suites for t in cfg.data.tasks]
+
+
 def open_demos(cfg: DictConfig, *, write: bool = True) -> TabletopDemos | LeRobotDemos:
     """The dataset: a LeRobot-format root (``meta/info.json``, columns mapped by
     ``data.key_map``), or the tabletop demos, written first with the expert writer when they
@@ -212,8 +241,18 @@ def open_demos(cfg: DictConfig, *, write: bool = True) -> TabletopDemos | LeRobo
         key_map = cfg.data.get("key_map")  # a name of KEY_MAPS, or column -> canonical key
         if key_map is not None and not isinstance(key_map, str):
             key_map = OmegaConf.to_container(key_map, resolve=True)
-        return LeRobotDemos(path, key_map=key_map, action_dim=int(cfg.data.action_dim))
+        return LeRobotDemos(
+            path,
+            key_map=key_map,
+            action_dim=int(cfg.data.action_dim),
+            image_size=int(cfg.data.image_size) if cfg.data.get("resize") else None,
+        )
     if not (path / "manifest.json").exists():
+        if cfg.data.suites is None:
+            raise DatasetError(
+                f"no dataset at {path}, and data.suites is null (every episode of a dataset "
+                "that must exist): point data.path at a dataset, or name data.suites/tasks"
+            )
         if not (cfg.data.write_if_missing and write):
             raise DatasetError(
                 f"no dataset at {path}; write it with: python -m "
@@ -245,7 +284,7 @@ def check_dataset(demos: TabletopDemos | LeRobotDemos, cfg: DictConfig) -> None:
             "point data.path at it"
         )
     have = {(e["suite"], e["task"]) for e in demos.manifest["episodes"]}
-    want = {(s, int(t)) for s in cfg.data.suites for t in cfg.data.tasks}
+    want = set(trained_tasks(cfg) or have)
     missing = sorted(want - have)
     if missing:
         raise DatasetError(f"{demos.path} holds no episodes of {missing[:5]} (data.suites/tasks)")
@@ -538,7 +577,7 @@ def train_policy(cfg: DictConfig) -> TrainedRun | None:
         demos,
         float(cfg.data.holdout),
         seed=int(cfg.data.split_seed),
-        tasks=[(s, int(t)) for s in cfg.data.suites for t in cfg.data.tasks],
+        tasks=trained_tasks(cfg),
     )
     instructions = sorted(set(demos.manifest["instructions"].values()))
     tokenizer = TaskTokenizer if cfg.policy.language_mode == "task" else WordTokenizer
@@ -717,9 +756,14 @@ def cell_lines(run: TrainedRun, cell: Cell, video: Path | None) -> list[str]:
         if config.init_indices is None
         else ", ".join(str(i) for i in config.init_indices)
     )
+    where = (
+        "LIBERO's own init states of each task"
+        if config.libero
+        else "the evaluation set, never a demo's"
+    )
     lines = [
         f"## Closed loop: {len(config.jobs())} episodes per fs (init states "
-        f"{inits} of the evaluation set, never a demo's), r="
+        f"{inits} of {where}), r="
         f"{config.replan}, H={run.policy.config.H}",
         "",
         "Success (%), Wilson 95% half-width:",

@@ -17,10 +17,12 @@ data:
                        # lerobot); null: physical-intelligence/libero's
                        # names (image, wrist_image, state, actions, task)
   write_if_missing: true
-  suites: [spatial, object, goal, long]
+  suites: [spatial, object, goal, long]  # null (with tasks null): every episode of the data
   tasks: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]
   n_per_task: 50
   image_size: 64       # what the policy is built for: a dataset of another size is refused
+  resize: false        # a LeRobot dataset's cameras resized to image_size at load (OpenPI's
+                       # LIBERO transform: its 256x256 frames to the model's size)
   action_dim: 4
   holdout: 0.1         # fraction of each task's episodes held out (whole episodes)
   split_seed: 0
