@@ -23,7 +23,7 @@ import time
 import torch
 
 from torchrl_flowvla.components.encoders import WordTokenizer
-from torchrl_flowvla.data.tabletop_demos import TabletopDemos
+from torchrl_flowvla.data.tabletop_dataset import TabletopDemos
 from torchrl_flowvla.policies import FlowVLAConfig, FlowVLAPolicy
 
 CONFIGS = {

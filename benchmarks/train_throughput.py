@@ -21,7 +21,7 @@ import torch
 
 import torchrl_flowvla  # noqa: F401  (sets MUJOCO_GL before torchrl imports mujoco)
 from torchrl_flowvla.components.encoders import WordTokenizer
-from torchrl_flowvla.data.tabletop_demos import TabletopDemos
+from torchrl_flowvla.data.tabletop_dataset import TabletopDemos
 from torchrl_flowvla.policies import FlowVLAConfig, FlowVLAPolicy
 from torchrl_flowvla.training.trainer import Trainer, TrainerConfig
 

@@ -125,3 +125,19 @@ def test_bad_task_selections_are_refused_before_any_work(recorded, tmp_path):
     with pytest.raises(ValueError, match="closed_loop.suites and closed_loop.tasks must name"):
         tabletop.validate(cfg)
     assert OmegaConf.select(cfg, "closed_loop.suites") is None
+
+
+def test_recorded_lerobot_and_tabletop_datasets_are_demo_sources(recorded):
+    from torchrl_flowvla.data.source import DemoSource
+    from torchrl_flowvla.data.tabletop_dataset import TabletopDemos
+
+    rec, root = recorded
+    back = LeRobotDemos(root, action_dim=4)
+    assert isinstance(rec, DemoSource) and isinstance(back, DemoSource)
+    assert issubclass(TabletopDemos, type(back).__mro__[1])  # the same DemoSourceMixin
+    assert rec.num_episodes == back.num_episodes == 4 and len(rec) == len(back)
+    a = rec.chunk_loader(4, 8, seed=0).sample()
+    b = back.chunk_loader(4, 8, seed=0).sample()
+    assert torch.equal(a.get("action"), b.get("action"))  # same steps, same draws
+    assert set(rec.norm_stats) == {"action", "state"}
+    assert rec.norm_stats["action"] == back.norm_stats["action"]

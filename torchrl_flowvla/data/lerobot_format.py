@@ -44,7 +44,8 @@ from torchrl_flowvla.data.lerobot_v3 import (
     read_tasks,
     video_columns,
 )
-from torchrl_flowvla.data.tabletop_demos import TabletopDemos, _stats
+from torchrl_flowvla.data.source import DemoSourceMixin
+from torchrl_flowvla.data.tabletop_dataset import TabletopDemos, norm_stats_of
 from torchrl_flowvla.io import DatasetError, atomic_write_text, write_json
 
 __all__ = [
@@ -219,8 +220,9 @@ def _read_jsonl(path: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
-class LeRobotDemos:
-    """A local LeRobot-format dataset in :class:`TabletopDemos`' shape.
+class LeRobotDemos(DemoSourceMixin):
+    """A local LeRobot-format dataset, a :class:`~torchrl_flowvla.data.source.DemoSource`
+    in :class:`TabletopDemos`' shape.
 
     Args:
         root: the dataset directory (``meta/info.json``, ``data/``).
@@ -352,8 +354,8 @@ class LeRobotDemos:
             )
         self.storage, self.manifest = self._tabletop_layout(data, episodes, columns["task"])
         self.norm_stats = {
-            "action": _stats(data.get("action")),
-            "state": _stats(data.get(("observation", "state"))),
+            "action": norm_stats_of(data.get("action")),
+            "state": norm_stats_of(data.get(("observation", "state"))),
         }
 
     def _check_episodes(self, episodes: list[dict], columns: dict) -> None:
@@ -501,12 +503,6 @@ class LeRobotDemos:
             h.update(f"{f.relative_to(self.path)}:{f.stat().st_size}".encode())
         h.update(json.dumps({str(k): str(v) for k, v in self.key_map.items()}).encode())
         return h.hexdigest()[:16]
-
-    # the read side of TabletopDemos, shared
-    __len__ = TabletopDemos.__len__
-    num_episodes = TabletopDemos.num_episodes
-    instruction = TabletopDemos.instruction
-    chunk_loader = TabletopDemos.chunk_loader
 
 
 def main(argv: list[str] | None = None) -> None:

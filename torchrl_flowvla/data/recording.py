@@ -13,12 +13,15 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import EnvBase
 
 from torchrl_flowvla._checks import is_int
+from torchrl_flowvla.data.source import DemoSourceMixin
+from torchrl_flowvla.data.tabletop_dataset import norm_stats_of
 
 __all__ = ["RecordedDemos", "record_episodes"]
 
@@ -27,18 +30,21 @@ OBSERVATION_KEYS = ("image", "wrist_image", "state")
 
 
 @dataclass
-class RecordedDemos:
+class RecordedDemos(DemoSourceMixin):
     """Recorded episodes, back to back in ``storage`` (one row per step), with a manifest
-    of :class:`~torchrl_flowvla.data.tabletop_demos.TabletopDemos`' form."""
+    of :class:`~torchrl_flowvla.data.tabletop_dataset.TabletopDemos`' form: a
+    :class:`~torchrl_flowvla.data.source.DemoSource` (``norm_stats`` from its steps)."""
 
     storage: TensorDictBase
     manifest: dict
+    path: Path = Path("<recorded>")
 
-    def __len__(self) -> int:
-        return self.storage.shape[0]
-
-    def instruction(self, task_id: int) -> str:
-        return self.manifest["instructions"][str(int(task_id))]
+    @property
+    def norm_stats(self) -> dict:
+        return {
+            "action": norm_stats_of(self.storage.get("action")),
+            "state": norm_stats_of(self.storage.get(("observation", "state"))),
+        }
 
 
 def _instruction(td: TensorDictBase) -> str:

@@ -39,13 +39,11 @@ from torchrl_flowvla._checks import is_int
 from torchrl_flowvla.components import make_time_sampler, velocity_profile
 from torchrl_flowvla.components.backbones import check_vlm_paths
 from torchrl_flowvla.components.encoders import TaskTokenizer, WordTokenizer
+from torchrl_flowvla.data.chunk_loader import split_episodes
 from torchrl_flowvla.data.lerobot_format import LeRobotDemos, is_lerobot_dataset
-from torchrl_flowvla.data.tabletop_demos import (
-    DatasetError,
-    TabletopDemos,
-    split_episodes,
-    write_demos,
-)
+from torchrl_flowvla.data.source import DemoSource
+from torchrl_flowvla.data.tabletop_dataset import TabletopDemos
+from torchrl_flowvla.data.tabletop_demos import write_demos
 from torchrl_flowvla.envs import get_task
 from torchrl_flowvla.envs.libero import check_libero_job
 from torchrl_flowvla.evaluation.closed_loop import (
@@ -62,6 +60,7 @@ from torchrl_flowvla.evaluation.tables import (
     write_report,
 )
 from torchrl_flowvla.io import (
+    DatasetError,
     atomic_write_bytes,
     atomic_write_text,
     digest,
@@ -232,7 +231,7 @@ def trained_tasks(cfg: DictConfig) -> list[tuple[str, int]] | None:
     return [(str(s), int(t)) for s in cfg.data.suites for t in cfg.data.tasks]
 
 
-def open_demos(cfg: DictConfig, *, write: bool = True) -> TabletopDemos | LeRobotDemos:
+def open_demos(cfg: DictConfig, *, write: bool = True) -> DemoSource:
     """The dataset: a LeRobot-format root (``meta/info.json``, columns mapped by
     ``data.key_map``), or the tabletop demos, written first with the expert writer when they
     are missing (``data.write_if_missing`` and ``write``)."""
@@ -267,7 +266,7 @@ def open_demos(cfg: DictConfig, *, write: bool = True) -> TabletopDemos | LeRobo
     return TabletopDemos(path)
 
 
-def check_dataset(demos: TabletopDemos | LeRobotDemos, cfg: DictConfig) -> None:
+def check_dataset(demos: DemoSource, cfg: DictConfig) -> None:
     """The dataset must hold the asked suites/tasks; its widths come into the policy config."""
     data_cfg = demos.manifest["config"]
     for name in ("image_size", "action_dim"):
@@ -301,7 +300,7 @@ def check_dataset(demos: TabletopDemos | LeRobotDemos, cfg: DictConfig) -> None:
         )
 
 
-def dataset_identity(demos: TabletopDemos | LeRobotDemos) -> dict:
+def dataset_identity(demos: DemoSource) -> dict:
     """What a run key records of its dataset: its step count and its writer's config."""
     return {"committed_steps": len(demos), **demos.manifest["config"]}
 

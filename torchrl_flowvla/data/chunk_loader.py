@@ -1,0 +1,246 @@
+"""Training batches of action chunks from a demo source (:class:`ChunkLoader`, with the
+training-time image augmentation), and the held-out episode split (:func:`split_episodes`)."""
+
+from __future__ import annotations
+
+import numbers
+from collections.abc import Iterable, Sequence
+from typing import TYPE_CHECKING
+
+import torch
+from tensordict import NonTensorStack, TensorDict
+from torchrl.collectors.utils import split_trajectories
+from torchrl.data import (
+    SliceSampler,
+    TensorDictReplayBuffer,
+)
+from torchrl.envs import ActionChunkTransform
+
+from torchrl_flowvla._checks import is_int
+from torchrl_flowvla.io import DatasetError
+
+if TYPE_CHECKING:  # annotations only: source.py imports this module
+    from torchrl_flowvla.data.source import DemoSource
+
+SAMPLING_MODES = ("steps", "episodes")
+#: the stored camera keys that training-time augmentation touches
+CAMERA_STORAGE_KEYS = (("observation", "image"), ("observation", "wrist_image"))
+
+
+def augment_images(
+    images: torch.Tensor, shift: int, jitter: float, generator: torch.Generator
+) -> torch.Tensor:
+    """uint8 ``[B, C, S, S]`` -> the same, each image randomly shifted by up to ``shift``
+    pixels (edge-padded, then cropped back; DrQ) and its brightness and contrast scaled by
+    factors from ``U(1 - jitter, 1 + jitter)``; every draw from ``generator``."""
+    b, _, h, w = images.shape
+    out = images
+    if shift:
+        padded = torch.nn.functional.pad(out.float(), (shift,) * 4, mode="replicate")
+        dy, dx = torch.randint(0, 2 * shift + 1, (2, b), generator=generator)
+        rows = (dy[:, None] + torch.arange(h))[:, None, :, None]  # [B, 1, h, 1]
+        cols = (dx[:, None] + torch.arange(w))[:, None, None, :]  # [B, 1, 1, w]
+        index = torch.arange(b)[:, None, None, None]
+        chans = torch.arange(images.shape[1])[None, :, None, None]
+        out = padded[index, chans, rows, cols]
+    if jitter:
+        factors = 1.0 + (torch.rand(2, b, 1, 1, 1, generator=generator) * 2 - 1) * jitter
+        x = out.float() * factors[0]  # brightness
+        mean = x.mean(dim=(1, 2, 3), keepdim=True)
+        out = (x - mean) * factors[1] + mean  # contrast
+    return out.round().clamp(0, 255).to(torch.uint8)
+
+
+class ChunkLoader:
+    """Samples ``batch_size`` steps with their next ``horizon`` actions.
+
+    ``sampling="steps"`` (default, as LeRobot does): every stored step (of ``episodes``, all by
+    default) is equally likely, drawn from the loader's generator and read from the TorchRL
+    storage; each chunk gathers the step's next ``horizon``
+    actions inside its episode, repeating the last action past the episode's end (as
+    TorchRL's ``ActionChunkTransform`` pads) and flagging those entries in ``action_is_pad``.
+
+    ``sampling="episodes"``: a ``SliceSampler`` picks an episode uniformly, then a window in
+    it (``span=(False, True)``, so the last steps are drawn too), and ``ActionChunkTransform``
+    turns the window into the chunk of its first step. Short episodes are then over-sampled
+    (goal/6 holds 37% of the steps of a goal/6 + goal/8 set and gets 50% of the samples).
+
+    Each sample is a ``[B]`` tensordict with the step's observation, ``("vla_action",
+    "chunk")`` ``[B, H, A]``, ``action_is_pad`` ``[B, H]``, ``language_instruction``,
+    ``task_id``, ``episode`` and ``step``. The loader owns a ``torch.Generator``
+    (:attr:`generator`; its state can be checkpointed) and never touches the global RNG.
+
+    Training-time image augmentation (off by default; a loader with both off draws exactly
+    what it drew before they existed), per sample and per camera, from the same generator,
+    so a resumed run stays bit-identical:
+
+    - ``random_shift=p``: DrQ's random shift, the image padded by ``p`` pixels (edge
+      replication), then cropped back to its size at a random offset;
+    - ``color_jitter=j``: brightness and contrast, each scaled by a factor drawn from
+      ``U(1 - j, 1 + j)``.
+
+    The held-out and evaluation paths build their own loaders without them.
+    """
+
+    def __init__(
+        self,
+        demos: DemoSource,
+        horizon: int,
+        batch_size: int,
+        *,
+        seed: int | None = None,
+        sampling: str = "steps",
+        episodes: Sequence[int] | None = None,
+        random_shift: int = 0,
+        color_jitter: float = 0.0,
+    ):
+        if not is_int(horizon) or not is_int(batch_size) or horizon < 1 or batch_size < 1:
+            raise ValueError(
+                f"horizon and batch_size must be integers >= 1, got {horizon!r}, {batch_size!r}"
+            )
+        if not is_int(random_shift) or random_shift < 0:
+            raise ValueError(f"random_shift must be an integer >= 0, got {random_shift!r}")
+        if (
+            isinstance(color_jitter, bool)
+            or not isinstance(color_jitter, numbers.Real)
+            or not 0.0 <= color_jitter < 1.0
+        ):
+            raise ValueError(f"color_jitter must be a number in [0, 1), got {color_jitter!r}")
+        self.random_shift, self.color_jitter = int(random_shift), float(color_jitter)
+        if sampling not in SAMPLING_MODES:
+            raise ValueError(f"sampling must be one of {SAMPLING_MODES}, got {sampling!r}")
+        self.horizon, self.batch_size, self.sampling = int(horizon), int(batch_size), sampling
+        self.generator = torch.Generator()
+        if seed is not None:
+            self.generator.manual_seed(int(seed))
+        else:
+            self.generator.seed()
+        self.storage = demos.storage
+        self.instructions = {int(k): v for k, v in demos.manifest["instructions"].items()}
+        rows = demos.manifest["episodes"]
+        if episodes is not None:
+            wanted = {int(e) for e in episodes}
+            unknown = sorted(wanted - {r["episode"] for r in rows})
+            if unknown or not wanted:
+                raise ValueError(f"episodes must name stored episodes, got unknown {unknown[:5]}")
+            if sampling != "steps":
+                raise ValueError("an episode subset needs sampling='steps'")
+            rows = [r for r in rows if r["episode"] in wanted]
+        self.episodes = [r["episode"] for r in rows]
+        if sampling == "steps":
+            end = torch.zeros(len(demos), dtype=torch.int64)
+            for row in demos.manifest["episodes"]:
+                end[row["start"] : row["start"] + row["length"]] = row["start"] + row["length"]
+            self._episode_end = end
+            self._actions = demos.storage[: len(demos)]["action"]
+            # every step of the chosen episodes is equally likely (LeRobot's sampling)
+            self._steps = torch.cat(
+                [torch.arange(r["start"], r["start"] + r["length"]) for r in rows]
+            )
+        else:
+            self.buffer = TensorDictReplayBuffer(
+                storage=demos.storage,
+                sampler=SliceSampler(
+                    slice_len=self.horizon,
+                    traj_key="episode",
+                    span=(False, True),
+                    strict_length=False,
+                    cache_values=True,
+                ),
+                batch_size=self.batch_size * self.horizon,
+                generator=self.generator,
+            )
+            self.chunk = ActionChunkTransform(chunk_size=self.horizon)
+
+    def sample(self) -> TensorDict:
+        if self.sampling == "steps":
+            batch = self._sample_steps()
+        else:
+            rows, have = [], 0
+            while have < self.batch_size:  # a window may come back empty (start past the end)
+                chunked = self._sample_windows()
+                rows.append(chunked)
+                have += chunked.shape[0]
+            batch = torch.cat(rows)[: self.batch_size]
+        batch["language_instruction"] = NonTensorStack(
+            *(self.instructions[int(t)] for t in batch["task_id"])
+        )
+        if self.random_shift or self.color_jitter:
+            for key in CAMERA_STORAGE_KEYS:
+                if key in batch.keys(True, True):
+                    batch[key] = augment_images(
+                        batch[key], self.random_shift, self.color_jitter, self.generator
+                    )
+        return batch
+
+    def _sample_steps(self) -> TensorDict:
+        pick = torch.randint(len(self._steps), (self.batch_size,), generator=self.generator)
+        index = self._steps[pick]
+        batch = self.storage[index]
+        offsets = index.unsqueeze(-1) + torch.arange(self.horizon)  # [B, H]
+        last = (self._episode_end[index] - 1).unsqueeze(-1)
+        batch["action_is_pad"] = offsets > last
+        batch["vla_action", "chunk"] = self._actions[torch.minimum(offsets, last)]
+        return batch.exclude(("next", "truncated"))
+
+    def _sample_windows(self) -> TensorDict:
+        flat = self.buffer.sample().exclude("index")
+        # a window ends where the sampler truncated it or where its episode is done
+        flat["next", "window_end"] = flat["next", "truncated"] | flat["next", "done"]
+        windows = split_trajectories(flat, done_key="window_end")  # [B', <=H], zero-padded
+        windows = windows[windows["mask"][:, 0]].exclude("mask")  # drop all-padding rows
+        if windows.shape[1] < self.horizon:  # every window was cut by its episode's end
+            pad = (
+                windows[:, :1]
+                .apply(torch.zeros_like)
+                .expand(windows.shape[0], self.horizon - windows.shape[1])
+                .clone()
+            )
+            windows = torch.cat([windows, pad], dim=1)
+        first = self.chunk(windows)[:, 0]
+        return first.exclude("collector", ("next", "truncated"), ("next", "window_end"))
+
+    def __iter__(self):
+        while True:
+            yield self.sample()
+
+    def state_dict(self) -> dict:
+        """The generator state: a checkpoint resumes the exact batch sequence."""
+        return {"generator": self.generator.get_state()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.generator.set_state(state["generator"])
+
+
+def split_episodes(
+    demos: DemoSource,
+    holdout: float,
+    *,
+    seed: int = 0,
+    tasks: Iterable[tuple[str, int]] | None = None,
+):
+    """Whole episodes held out for validation: ``round(holdout * n)`` of each task's ``n``
+    episodes (at least one when ``holdout > 0``), chosen by a seeded permutation. With
+    ``tasks`` (``(suite, task)`` pairs) only those tasks' episodes are used.
+    Returns ``(train_episode_ids, heldout_episode_ids)``."""
+    if not 0.0 <= holdout < 1.0:
+        raise ValueError(f"holdout must be in [0, 1), got {holdout!r}")
+    keep = None if tasks is None else {(str(s), int(t)) for s, t in tasks}
+    by_task: dict[int, list[int]] = {}
+    for row in demos.manifest["episodes"]:
+        if keep is not None and (row["suite"], row["task"]) not in keep:
+            continue
+        by_task.setdefault(row["task_id"], []).append(row["episode"])
+    if not by_task:
+        raise DatasetError(f"{demos.path} holds no episodes of the tasks {sorted(keep or ())}")
+    g = torch.Generator().manual_seed(int(seed))
+    train, held = [], []
+    for tid in sorted(by_task):
+        eps = by_task[tid]
+        k = 0 if holdout == 0 else max(1, round(holdout * len(eps)))
+        if k >= len(eps):
+            raise ValueError(f"task_id {tid} has {len(eps)} episodes: cannot hold out {k}")
+        order = torch.randperm(len(eps), generator=g).tolist()
+        held += [eps[i] for i in order[:k]]
+        train += [eps[i] for i in order[k:]]
+    return sorted(train), sorted(held)
