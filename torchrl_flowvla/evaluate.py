@@ -23,6 +23,7 @@ threads (torch threads of this process; 1 by default during the episodes), backe
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -35,20 +36,14 @@ from torchrl_flowvla.evaluation.closed_loop import EvalConfig, Evaluator
 from torchrl_flowvla.evaluation.tables import write_report
 from torchrl_flowvla.policies.checkpoint import load_policy
 
+#: the EvalConfig fields, each a ``key=value`` option with the dataclass's default
+EVAL_FIELDS = tuple(f.name for f in dataclasses.fields(EvalConfig))
 OPTIONS = {
     "checkpoint": None,
-    "suites": ["spatial", "object", "goal", "long"],
-    "tasks": None,
-    "init_states": 50,
-    "init_indices": None,
-    "fs": [1, 10],
-    "replan": 10,
-    "seed": 0,
-    "workers": 1,
-    "videos": 0,
-    "max_steps": None,
-    "perturbation": None,
-    "mask": [],
+    **{
+        f.name: list(f.default) if isinstance(f.default, tuple) else f.default
+        for f in dataclasses.fields(EvalConfig)
+    },
     "out_dir": "runs/evaluate",
     "overwrite": False,
     "schedule": None,
@@ -56,20 +51,6 @@ OPTIONS = {
     "threads": None,
     "backend": "auto",
 }
-EVAL_FIELDS = (
-    "suites",
-    "tasks",
-    "init_states",
-    "init_indices",
-    "fs",
-    "replan",
-    "seed",
-    "workers",
-    "videos",
-    "max_steps",
-    "perturbation",
-    "mask",
-)
 
 
 def parse(argv: list[str]) -> dict:
