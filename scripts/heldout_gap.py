@@ -1,0 +1,61 @@
+"""The generalization gap of a trained tabletop policy, per suite: the fixed-time v-MSE of
+its EMA weights on its training episodes against its held-out ones (the same split the
+recipe made: holdout 0.1, split seed 0), at a few flow times. A diagnostic of issue 24.
+
+    python scripts/heldout_gap.py RUN_DIR DATA [SUITE ...]
+
+RUN_DIR holds ``policy.pt``; DATA is the demo set it was trained on.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import torch
+
+from torchrl_flowvla.components import velocity_profile
+from torchrl_flowvla.data.chunk_loader import split_episodes
+from torchrl_flowvla.data.tabletop_dataset import TabletopDemos
+from torchrl_flowvla.envs import SUITES
+from torchrl_flowvla.policies.checkpoint import load_policy
+
+T_POINTS = (0.0, 0.5, 0.9)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run_dir")
+    parser.add_argument("data")
+    parser.add_argument("suites", nargs="*", default=list(SUITES))
+    parser.add_argument("--samples", type=int, default=512)
+    args = parser.parse_args()
+    unknown = sorted(set(args.suites) - set(SUITES))
+    if unknown:
+        parser.error(f"unknown suites {unknown}; the suites are {list(SUITES)}")
+    torch.set_num_threads(1)
+    policy = load_policy(f"{args.run_dir}/policy.pt")
+    demos = TabletopDemos(args.data)
+    trained = sorted({(r["suite"], r["task"]) for r in demos.manifest["episodes"]})
+    train, held = split_episodes(demos, 0.1, seed=0, tasks=trained)
+    suite_of = {r["episode"]: r["suite"] for r in demos.manifest["episodes"]}
+    t = torch.tensor(T_POINTS)
+    print(f"| suite | split | episodes | {' | '.join(f'v-MSE t={x}' for x in T_POINTS)} |")
+    print("|---|---|---|" + "---|" * len(T_POINTS))
+    for suite in args.suites:
+        for name, eps in (("train", train), ("held-out", held)):
+            chosen = [e for e in eps if suite_of[e] == suite]
+            if not chosen:
+                continue
+            batch = demos.chunk_loader(
+                policy.config.H, args.samples, seed=99, episodes=chosen
+            ).sample()
+            prof = velocity_profile(
+                policy.loss_module(), batch, t, batch_size=128,
+                generator=torch.Generator().manual_seed(7),
+            )  # fmt: skip
+            cells = " | ".join(f"{float(v):.3f}" for v in prof["v_mse"])
+            print(f"| {suite} | {name} | {len(chosen)} | {cells} |")
+
+
+if __name__ == "__main__":
+    main()
