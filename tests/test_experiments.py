@@ -228,3 +228,35 @@ def test_compare_results_finds_a_moved_table(tmp_path):
     assert compare(base, tree(tmp_path / "b", 65.0, 99, 0.65)).returncode == 0
     assert compare(base, tree(tmp_path / "c", 66.0, 10, 0.65)).returncode == 1
     assert compare(base, tree(tmp_path / "d", 65.0, 10, 0.66)).returncode == 1
+
+
+def test_claims_are_dataclasses_with_a_three_valued_verdict():
+    """Every committed claim reads back as a Claim whose sentence is unchanged; its
+    ``holds`` is True, False, or None for a direction without significance."""
+    from torchrl_flowvla.experiments import registry
+    from torchrl_flowvla.experiments.claims import Claim
+
+    c = Claim.parse("x beats y (the paper: 5 vs 4): holds (not significant): 40% vs 25% (p=0.45)")
+    assert (c.text, c.holds, c.why) == (
+        "x beats y (the paper: 5 vs 4)",
+        None,
+        "40% vs 25% (p=0.45)",
+    )
+    assert Claim.parse("a: does not hold: -4.2 points").holds is False
+    assert Claim.parse("the profiles rise toward data: hold. spatial 1.0").holds is True
+    assert Claim.parse("no verdict here").holds is None
+    assert str(Claim("a claim", True, "3 vs 2")) == "a claim: holds: 3 vs 2"
+    seen = 0
+    for experiment in registry.EXPERIMENTS:
+        for folder in (ROOT / "results" / experiment.name).glob("*"):
+            if not (folder / "results.json").exists():
+                continue
+            claims = experiment.read_claims(folder)
+            if claims is None:
+                continue
+            data = json.loads((folder / "results.json").read_text())
+            if experiment.claims is None:  # sentences written by the experiment
+                assert [str(c) for c in claims] == data["claims"]
+            assert all(isinstance(c, Claim) and c.holds in (True, False, None) for c in claims)
+            seen += len(claims)
+    assert seen >= 20

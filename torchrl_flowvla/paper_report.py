@@ -15,6 +15,7 @@ import json
 import time
 from pathlib import Path
 
+from torchrl_flowvla.experiments.claims import Claim
 from torchrl_flowvla.experiments.registry import PAPER_ITEMS, STEPS
 from torchrl_flowvla.io import atomic_write_text
 from torchrl_flowvla.training.recipe import training_seconds
@@ -150,12 +151,14 @@ def write_paper(root: str | Path, preset: str) -> Path:
         table = _section(text, lambda h: h.startswith("ours"))
         if table:
             lines += [*table, ""]
-        if item.claims is not None:
-            claims = [f"- {c}" for c in item.claims(folder)]
-        elif isinstance(data, dict) and isinstance(data.get("claims"), list):
-            claims = [f"- {c}" for c in data["claims"]]  # what the experiment wrote
-        else:  # results written before the experiment recorded its claims
-            claims = [x for x in _section(text, lambda h: "claims" in h) if x.startswith("- ")]
+        found = item.read_claims(folder)
+        if found is None:  # results written before the experiment recorded its claims
+            found = [
+                Claim.parse(x[2:])
+                for x in _section(text, lambda h: "claims" in h)
+                if x.startswith("- ")
+            ]
+        claims = [f"- {c}" for c in found]
         if preset == "ci":  # seconds-long runs: the pipeline, never a result
             claims = [
                 f"- not testable at the ci preset (the pipeline only): {c[2:]}" for c in claims

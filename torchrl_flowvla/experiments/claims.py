@@ -1,12 +1,72 @@
-"""The claims of the toy, MNIST and class-to-image experiments, checked from their rows
-(the tabletop experiments check their own and write them to ``results.json``)."""
+"""A paper claim checked against our results (:class:`Claim`), and the claims of the toy,
+MNIST and class-to-image experiments, checked from their rows (the tabletop experiments
+check their own and write each claim's sentence to ``results.json["claims"]``, which
+:meth:`Claim.parse` reads back)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import re
 from pathlib import Path
 
-__all__ = ["class_to_image_claims", "mnist_claims", "toy_claims"]
+__all__ = ["Claim", "class_to_image_claims", "mnist_claims", "toy_claims"]
+
+#: how a claim's sentence names its verdict, after ``TEXT: ``; the first that matches wins
+_VERDICTS = re.compile(
+    r": (?P<verdict>does not hold|do not hold|holds|hold|direction only|not testable)"
+    r"(?P<rest>.*)$",
+    re.S,
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class Claim:
+    """One claim of the paper, judged on our results.
+
+    Attributes:
+        text: what is claimed (the paper's statement, as we test it).
+        holds: True or False when decided; None when it is not (not testable here, or a
+            direction without significance).
+        why: the evidence: the numbers, the test and its p-value.
+        sentence: the sentence an experiment wrote, when the claim was read back from one
+            (:meth:`parse`); ``str(claim)`` returns it unchanged.
+    """
+
+    text: str
+    holds: bool | None
+    why: str = ""
+    sentence: str = ""
+
+    def __str__(self) -> str:
+        if self.sentence:
+            return self.sentence
+        verdict = {True: "holds", False: "does not hold", None: "undecided"}[self.holds]
+        return f"{self.text}: {verdict}: {self.why}" if self.why else f"{self.text}: {verdict}"
+
+    @classmethod
+    def parse(cls, sentence: str) -> Claim:
+        """A claim from the sentence an experiment wrote (``TEXT: VERDICT[: WHY]``). A
+        verdict qualified "not significant", "direction only", "not testable", or no
+        verdict at all, is undecided (``holds=None``)."""
+        m = _VERDICTS.search(sentence)
+        if m is None:
+            return cls(sentence, None, sentence=sentence)
+        verdict, rest = m["verdict"], m["rest"]
+        qualifier = re.match(r" \([^)]*\)", rest)  # "holds (not significant): ..."
+        if qualifier:
+            verdict, rest = verdict + qualifier[0], rest[qualifier.end() :]
+        holds = {"holds": True, "hold": True, "does not hold": False, "do not hold": False}.get(
+            m["verdict"]
+        )
+        if "not significant" in verdict:
+            holds = None
+        why = re.sub(r"^[:.]?\s*", "", rest)
+        return cls(sentence[: m.start()], holds, why, sentence)
+
+
+def _untestable(why: str) -> Claim:
+    return Claim("not testable", None, why, sentence=f"not testable: {why}")
 
 
 def _rows(folder: Path) -> list[dict]:
@@ -19,7 +79,7 @@ def _mean(values) -> float:
     return sum(values) / len(values)
 
 
-def toy_claims(folder: Path) -> list[str]:
+def toy_claims(folder: Path) -> list[Claim]:
     rows = _rows(folder)
     oracle = {r["condition"]: r["value"] for r in rows if r["metric"] == "oracle_R_v"}
     learned: dict = {}
@@ -39,31 +99,40 @@ def toy_claims(folder: Path) -> list[str]:
             a > b for a, b in zip(l0, l0[1:], strict=False)
         )
         out.append(
-            f"R_v(0) falls as the condition strengthens ({' > '.join(order)}): "
-            f"{'holds' if falls else 'does not hold'}: oracle "
-            + ", ".join(f"{c} {v:.3f}" for c, v in zip(order, r0, strict=False))
-            + "; learned "
-            + ", ".join(f"{c} {v:.3f}" for c, v in zip(order, l0, strict=False))
+            Claim(
+                f"R_v(0) falls as the condition strengthens ({' > '.join(order)})",
+                falls,
+                "oracle "
+                + ", ".join(f"{c} {v:.3f}" for c, v in zip(order, r0, strict=False))
+                + "; learned "
+                + ", ".join(f"{c} {v:.3f}" for c, v in zip(order, l0, strict=False)),
+            )
         )
         rel = [abs(lv - ov) / ov for lv, ov in zip(l0, r0, strict=False)]
         out.append(
-            "the learned v-MSE(0) follows the oracle (within 10%): "
-            f"{'holds' if max(rel) <= 0.1 else 'does not hold'}: relative gaps "
-            + ", ".join(f"{c} {100 * g:.1f}%" for c, g in zip(order, rel, strict=False))
+            Claim(
+                "the learned v-MSE(0) follows the oracle (within 10%)",
+                max(rel) <= 0.1,
+                "relative gaps "
+                + ", ".join(f"{c} {100 * g:.1f}%" for c, g in zip(order, rel, strict=False)),
+            )
         )
         fss = sorted({fs for _, fs in ed})
         if len(fss) >= 2:
             gaps = [_mean(ed[(c, fss[0])]) - _mean(ed[(c, fss[-1])]) for c in order]
             shrinks = all(a > b for a, b in zip(gaps, gaps[1:], strict=False))
             out.append(
-                f"the one-step gap (energy distance fs={fss[0]} - fs={fss[-1]}) shrinks as the "
-                f"condition resolves the target: {'holds' if shrinks else 'does not hold'}: "
-                + ", ".join(f"{c} {g:.3f}" for c, g in zip(order, gaps, strict=False))
+                Claim(
+                    f"the one-step gap (energy distance fs={fss[0]} - fs={fss[-1]}) shrinks as "
+                    "the condition resolves the target",
+                    shrinks,
+                    ", ".join(f"{c} {g:.3f}" for c, g in zip(order, gaps, strict=False)),
+                )
             )
-    return out or ["not testable: the toy's results hold fewer than two conditions"]
+    return out or [_untestable("the toy's results hold fewer than two conditions")]
 
 
-def mnist_claims(folder: Path) -> list[str]:
+def mnist_claims(folder: Path) -> list[Claim]:
     rows = _rows(folder)
     em = {}
     for r in rows:
@@ -78,9 +147,11 @@ def mnist_claims(folder: Path) -> list[str]:
     for s, v in base.items():
         if s != "uniform" and uniform and 1 in v:
             out.append(
-                f"{s} beats uniform at fs=1 (exact match): "
-                f"{'holds' if v[1] > uniform[1] else 'does not hold'}: "
-                f"{100 * v[1]:.1f}% vs {100 * uniform[1]:.1f}%"
+                Claim(
+                    f"{s} beats uniform at fs=1 (exact match)",
+                    v[1] > uniform[1],
+                    f"{100 * v[1]:.1f}% vs {100 * uniform[1]:.1f}%",
+                )
             )
     ab = {k: v for k, v in em.items() if k[2] == depth and k[0] != "uniform"}
     sched = [k[0] for k in ab if k[1] != top]
@@ -89,21 +160,27 @@ def mnist_claims(folder: Path) -> list[str]:
         series = [(w, em[(s, w, depth)][1]) for w in widths if (s, w, depth) in em]
         mono = all(a[1] <= b[1] for a, b in zip(series, series[1:], strict=False))
         out.append(
-            f"a weaker encoder degrades one-step ({s}): {'holds' if mono else 'does not hold'}: "
-            + ", ".join(f"width {w} {100 * v:.1f}%" for w, v in series)
+            Claim(
+                f"a weaker encoder degrades one-step ({s})",
+                mono,
+                ", ".join(f"width {w} {100 * v:.1f}%" for w, v in series),
+            )
         )
         deep = [k for k in em if k[0] == s and k[1] == widths[0] and k[2] > depth]
         if deep:
             d, best = em[deep[0]][1], em[(s, top, depth)][1]
             out.append(
-                f"a larger decoder does not compensate a weak encoder: "
-                f"{'holds' if d < best else 'does not hold'}: width {widths[0]} with depth "
-                f"{deep[0][2]} {100 * d:.1f}% vs width {top} {100 * best:.1f}% at fs=1"
+                Claim(
+                    "a larger decoder does not compensate a weak encoder",
+                    d < best,
+                    f"width {widths[0]} with depth {deep[0][2]} {100 * d:.1f}% vs width {top} "
+                    f"{100 * best:.1f}% at fs=1",
+                )
             )
-    return out or ["not testable: no exact-match rows"]
+    return out or [_untestable("no exact-match rows")]
 
 
-def class_to_image_claims(folder: Path) -> list[str]:
+def class_to_image_claims(folder: Path) -> list[Claim]:
     rows = _rows(folder)
     out = []
     for r in rows:
@@ -112,9 +189,11 @@ def class_to_image_claims(folder: Path) -> list[str]:
             k = min(range(len(v)), key=v.__getitem__)
             mid = 0.1 < t[k] < 0.9
             out.append(
-                f"the uniform profile is U-shaped with its minimum mid-path: "
-                f"{'holds' if mid else 'does not hold'}: minimum {v[k]:.1f} at t={t[k]:.2f}, "
-                f"{v[0]:.1f} at t=0, {v[-1]:.1f} at t=1"
+                Claim(
+                    "the uniform profile is U-shaped with its minimum mid-path",
+                    mid,
+                    f"minimum {v[k]:.1f} at t={t[k]:.2f}, {v[0]:.1f} at t=0, {v[-1]:.1f} at t=1",
+                )
             )
     acc = {
         (r["schedule"], r["fs"]): r["value"] for r in rows if r["metric"] == "classifier_accuracy"
@@ -123,7 +202,10 @@ def class_to_image_claims(folder: Path) -> list[str]:
     if len(fss) >= 2:
         a, b = acc[("uniform", fss[0])], acc[("uniform", fss[-1])]
         out.append(
-            f"under uniform, one step is worse than {fss[-1]} (class accuracy): "
-            f"{'holds' if a < b else 'does not hold'}: {100 * a:.1f}% vs {100 * b:.1f}%"
+            Claim(
+                f"under uniform, one step is worse than {fss[-1]} (class accuracy)",
+                a < b,
+                f"{100 * a:.1f}% vs {100 * b:.1f}%",
+            )
         )
-    return out or ["not testable: no uniform rows"]
+    return out or [_untestable("no uniform rows")]

@@ -12,10 +12,16 @@ paper's order with each experiment's claims. Compare OpenPI's ``_CONFIGS`` / ``g
 from __future__ import annotations
 
 import dataclasses
+import json
 from collections.abc import Callable
 from pathlib import Path
 
-from torchrl_flowvla.experiments.claims import class_to_image_claims, mnist_claims, toy_claims
+from torchrl_flowvla.experiments.claims import (
+    Claim,
+    class_to_image_claims,
+    mnist_claims,
+    toy_claims,
+)
 
 __all__ = ["EXPERIMENTS", "Experiment", "PAPER_ITEMS", "STEPS", "STUDIES", "get", "stages"]
 
@@ -46,8 +52,20 @@ class Experiment:
     section: str | None = None
     finding: str = ""
     kind: str = "train"
-    claims: Callable[[Path], list[str]] | None = None
+    claims: Callable[[Path], list[Claim]] | None = None
     paper_rank: int | None = None
+
+    def read_claims(self, folder: Path) -> list[Claim] | None:
+        """Its claims on the results in ``folder``: its checker's, or the sentences it wrote
+        to ``results.json["claims"]`` read back as :class:`Claim`; None when neither is
+        there (results written before experiments recorded their claims)."""
+        if self.claims is not None:
+            return self.claims(folder)
+        results = folder / "results.json"
+        data = json.loads(results.read_text()) if results.exists() else None
+        if isinstance(data, dict) and isinstance(data.get("claims"), list):
+            return [Claim.parse(c) for c in data["claims"]]
+        return None
 
     @property
     def runnable(self) -> bool:
