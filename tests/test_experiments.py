@@ -245,6 +245,8 @@ def test_claims_are_dataclasses_with_a_three_valued_verdict():
     assert Claim.parse("a: does not hold: -4.2 points").holds is False
     assert Claim.parse("the profiles rise toward data: hold. spatial 1.0").holds is True
     assert Claim.parse("no verdict here").holds is None
+    assert Claim.parse("pure noise is no worse: fails: fs=1 20% vs 40%").holds is False
+    assert Claim.parse("r=1 looks worse: holds for 3 of 5 (uniform ...)").holds is None
     assert str(Claim("a claim", True, "3 vs 2")) == "a claim: holds: 3 vs 2"
     seen = 0
     for experiment in registry.EXPERIMENTS:

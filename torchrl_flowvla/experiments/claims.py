@@ -14,7 +14,8 @@ __all__ = ["Claim", "class_to_image_claims", "mnist_claims", "toy_claims"]
 
 #: how a claim's sentence names its verdict, after ``TEXT: ``; the first that matches wins
 _VERDICTS = re.compile(
-    r": (?P<verdict>does not hold|do not hold|holds|hold|direction only|not testable)"
+    r": (?P<verdict>does not hold|do not hold|holds|hold|fails|partly|direction only|"
+    r"not testable)"
     r"(?P<rest>.*)$",
     re.S,
 )
@@ -46,9 +47,10 @@ class Claim:
 
     @classmethod
     def parse(cls, sentence: str) -> Claim:
-        """A claim from the sentence an experiment wrote (``TEXT: VERDICT[: WHY]``). A
-        verdict qualified "not significant", "direction only", "not testable", or no
-        verdict at all, is undecided (``holds=None``)."""
+        """A claim from the sentence an experiment wrote (``TEXT: VERDICT[: WHY]``):
+        "holds" is True, "does not hold" and "fails" False; "holds (not significant)",
+        a partial "holds for k of n", "partly", "direction only", "not testable" or no
+        verdict at all is undecided (``holds=None``)."""
         m = _VERDICTS.search(sentence)
         if m is None:
             return cls(sentence, None, sentence=sentence)
@@ -56,11 +58,10 @@ class Claim:
         qualifier = re.match(r" \([^)]*\)", rest)  # "holds (not significant): ..."
         if qualifier:
             verdict, rest = verdict + qualifier[0], rest[qualifier.end() :]
-        holds = {"holds": True, "hold": True, "does not hold": False, "do not hold": False}.get(
-            m["verdict"]
-        )
-        if "not significant" in verdict:
-            holds = None
+        holds = {"holds": True, "hold": True, "does not hold": False, "do not hold": False,
+                 "fails": False}.get(m["verdict"])  # fmt: skip
+        if "not significant" in verdict or re.match(r" (for|at) \d+ of \d+", rest):
+            holds = None  # a direction without significance, or a partial "holds for 3 of 5"
         why = re.sub(r"^[:.]?\s*", "", rest)
         return cls(sentence[: m.start()], holds, why, sentence)
 
