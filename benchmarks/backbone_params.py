@@ -16,18 +16,11 @@ from torchrl_flowvla.policies import FlowVLAConfig, FlowVLAPolicy
 from torchrl_flowvla.policies.config import VLMConfig
 
 HEAD = {"d_model": 768, "depth": 4, "heads": 12, "mlp_dim": 3072, "H": 10, "model_action_dim": 32}
+#: PaliGemma-3B's Gemma-2B sizes, sliced to the paper's first 4 layers
+GEMMA_2B = {"gemma_width": 2048, "gemma_mlp": 16384, "gemma_heads": 8, "gemma_head_dim": 256}
 MODELS = {
     "paper_tiny": VLMConfig(image_size=224),
-    "paper_full": VLMConfig(
-        siglip_layers=27,
-        gemma_layers=4,
-        gemma_width=2048,
-        gemma_mlp=16384,
-        gemma_heads=8,
-        gemma_kv_heads=1,
-        gemma_head_dim=256,
-        image_size=224,
-    ),  # fmt: skip
+    "paper_full": VLMConfig(siglip_layers=27, gemma_layers=4, image_size=224, **GEMMA_2B),
 }
 #: PaliGemma's tokenizer: its word embeddings replace the WordTokenizer's when it is used
 PALIGEMMA_VOCAB = 257_152

@@ -26,7 +26,6 @@ tabletop recipe train from it unchanged.
 from __future__ import annotations
 
 import json
-import shutil
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -40,6 +39,7 @@ from torchrl.data.datasets.lerobot import lerobot_columns_to_tensordict
 from torchrl_flowvla._checks import is_int
 from torchrl_flowvla.data.lerobot_v3 import (
     export_lerobot_v3,
+    export_target,
     read_episodes,
     read_tasks,
     video_columns,
@@ -119,14 +119,9 @@ def export_lerobot(demos: TabletopDemos, root: str | Path, *, fps: int = 10) -> 
     half-written dataset."""
     from datasets import Dataset, Features, Image, Sequence, Value
 
-    root = Path(root)
-    if root.exists():
-        raise FileExistsError(f"{root} exists; export into a new directory")
-    tmp = root.with_name(root.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
+    root, tmp, task_ids = export_target(demos, root)
     cfg = demos.manifest["config"]
     s, state_dim, action_dim = cfg["image_size"], cfg["state_dim"], cfg["action_dim"]
-    task_ids = sorted({row["task_id"] for row in demos.manifest["episodes"]})
     task_index = {tid: k for k, tid in enumerate(task_ids)}
     features = Features(
         {

@@ -26,7 +26,7 @@ import numpy as np
 from torchrl_flowvla.data.lerobot_video import DEFAULT_CODEC, decode_frames, encode_video
 from torchrl_flowvla.io import DatasetError, write_json
 
-__all__ = ["export_lerobot_v3", "read_tasks", "read_episodes", "video_columns"]
+__all__ = ["export_lerobot_v3", "export_target", "read_tasks", "read_episodes", "video_columns"]
 
 V3_DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 V3_VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
@@ -42,20 +42,27 @@ def _write_parquet(table: dict, path: Path) -> None:
     pq.write_table(pa.Table.from_pydict(table), str(path))
 
 
+def export_target(demos, root: str | Path) -> tuple[Path, Path, list[int]]:
+    """An export's destination (refused if it exists), the scratch folder beside it that
+    is renamed into place when the export is whole (emptied first), and the demos' task
+    ids in order (LeRobot's ``task_index`` is a task id's rank)."""
+    root = Path(root)
+    if root.exists():
+        raise FileExistsError(f"{root} exists; export into a new directory")
+    tmp = root.with_name(root.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    return root, tmp, sorted({row["task_id"] for row in demos.manifest["episodes"]})
+
+
 def export_lerobot_v3(demos, root: str | Path, *, fps: int = 10, codec: dict | None = None) -> Path:
     """Writes ``demos`` (a :class:`TabletopDemos`, or recorded episodes in its shape:
     :class:`~torchrl_flowvla.data.recording.RecordedDemos`) as a LeRobot v3.0 dataset at ``root``
     (refused if it exists; built beside it and renamed into place). One data file, one
     episodes file and one mp4 per camera; ``codec`` overrides :data:`DEFAULT_CODEC`."""
-    root = Path(root)
-    if root.exists():
-        raise FileExistsError(f"{root} exists; export into a new directory")
+    root, tmp, task_ids = export_target(demos, root)
     codec = {**DEFAULT_CODEC, **(codec or {})}
-    tmp = root.with_name(root.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
     cfg = demos.manifest["config"]
     s, state_dim, action_dim = cfg["image_size"], cfg["state_dim"], cfg["action_dim"]
-    task_ids = sorted({row["task_id"] for row in demos.manifest["episodes"]})
     task_index = {tid: k for k, tid in enumerate(task_ids)}
     frames = {name: [] for name in ("state", "actions", "timestamp", "frame_index",
                                     "episode_index", "index", "task_index", "next.done",
