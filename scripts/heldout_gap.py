@@ -1,6 +1,6 @@
 """The generalization gap of a trained tabletop policy, per suite: the fixed-time v-MSE of
-its EMA weights on its training episodes against its held-out ones (the same split the
-recipe made: holdout 0.1, split seed 0), at a few flow times. A diagnostic of issue 24.
+its EMA weights on its training episodes against its held-out ones (the split the recipe
+made, from the run's own config), at a few flow times. A diagnostic of issue 24.
 
     python scripts/heldout_gap.py RUN_DIR DATA [SUITE ...]
 
@@ -10,13 +10,17 @@ RUN_DIR holds ``policy.pt``; DATA is the demo set it was trained on.
 from __future__ import annotations
 
 import argparse
+import json
+from pathlib import Path
 
 import torch
+from omegaconf import OmegaConf
 
 from torchrl_flowvla.components import velocity_profile
 from torchrl_flowvla.data.chunk_loader import split_episodes
 from torchrl_flowvla.data.tabletop_dataset import TabletopDemos
 from torchrl_flowvla.envs import SUITES
+from torchrl_flowvla.experiments.tabletop import trained_tasks
 from torchrl_flowvla.policies.checkpoint import load_policy
 
 T_POINTS = (0.0, 0.5, 0.9)
@@ -35,8 +39,17 @@ def main() -> None:
     torch.set_num_threads(1)
     policy = load_policy(f"{args.run_dir}/policy.pt")
     demos = TabletopDemos(args.data)
-    trained = sorted({(r["suite"], r["task"]) for r in demos.manifest["episodes"]})
-    train, held = split_episodes(demos, 0.1, seed=0, tasks=trained)
+    run_dir = Path(args.run_dir)
+    config = run_dir.parents[1] / ".hydra" / "config.yaml"  # the recipe's composed config
+    if not config.exists():
+        parser.error(f"{config} is missing: RUN_DIR must be a tabletop_vla run (OUT/runs/KEY)")
+    cfg = OmegaConf.load(config)
+    train, held = split_episodes(
+        demos, float(cfg.data.holdout), seed=int(cfg.data.split_seed), tasks=trained_tasks(cfg)
+    )
+    results = json.loads((run_dir / "results.json").read_text())
+    if (len(train), len(held)) != (results["train_episodes"], results["heldout_episodes"]):
+        parser.error(f"DATA is not the set {run_dir} was trained on (its split differs)")
     suite_of = {r["episode"]: r["suite"] for r in demos.manifest["episodes"]}
     t = torch.tensor(T_POINTS)
     print(f"| suite | split | episodes | {' | '.join(f'v-MSE t={x}' for x in T_POINTS)} |")
