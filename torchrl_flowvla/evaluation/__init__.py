@@ -1,1 +1,42 @@
-"""torchrl_flowvla.evaluation."""
+"""Closed-loop evaluation: the :class:`Evaluator` and its config, cells on disk, actors,
+latency, the paired statistics, tables, figures and the lever / seed / curve reports.
+
+The names below are loaded on first use (PEP 562): importing this package imports no
+environment.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+#: public name -> the module that defines it
+_EXPORTS = {
+    "EvalConfig": "config",
+    "EvaluationError": "config",
+    "Evaluator": "closed_loop",
+    "make_eval_actor": "actors",
+    "make_eval_env": "actors",
+    "probe_observation": "latency",
+    "query_latency": "latency",
+    "torch_threads": "latency",
+    "wilson_interval": "statistics",
+    "mcnemar_exact": "statistics",
+    "paired_bootstrap": "statistics",
+    "success_rates": "tables",
+    "paired_comparison": "tables",
+    "schedule_table": "tables",
+    "lever_table": "levers",
+    "seed_table": "seeds",
+    "curve_points": "curve",
+}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
+
+
+def __dir__() -> list[str]:
+    return __all__
