@@ -8,7 +8,7 @@ optional dependency (``datasets``, ``av``) and no MuJoCo.
 
 from __future__ import annotations
 
-import importlib
+from torchrl_flowvla._lazy import lazy_exports
 
 #: public name -> the module that defines it
 _EXPORTS = {
@@ -30,14 +30,4 @@ _EXPORTS = {
     "RingToy": "toy",
     "MnistGrids": "mnist",
 }
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str):
-    if name not in _EXPORTS:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    return getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
-
-
-def __dir__() -> list[str]:
-    return __all__
+__all__, __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

@@ -45,7 +45,7 @@ from torchrl_flowvla.data.source import DemoSource
 from torchrl_flowvla.data.tabletop_dataset import TabletopDemos
 from torchrl_flowvla.data.tabletop_demos import write_demos
 from torchrl_flowvla.envs import get_task
-from torchrl_flowvla.envs.libero import check_libero_job
+from torchrl_flowvla.envs.libero import LIBERO_SUITES, check_libero_job
 from torchrl_flowvla.evaluation.closed_loop import (
     EvalConfig,
     Evaluator,
@@ -202,7 +202,7 @@ def validate(cfg: DictConfig) -> None:
             "(the trained tasks) or neither (null: every episode of the dataset)"
         )
     for suite, task in trained_tasks(cfg) or ():
-        if suite.startswith("libero"):  # a LeRobot LIBERO dataset's tasks (no env needed)
+        if suite in LIBERO_SUITES:  # a LeRobot LIBERO dataset's tasks (no env needed)
             check_libero_job(suite, task, 0)
         else:
             get_task(suite, task)
