@@ -23,8 +23,6 @@ import time
 import numpy as np
 import torch
 
-import torchrl_flowvla  # noqa: F401  (sets MUJOCO_GL before torchrl imports mujoco)
-
 WARMUP = 100
 
 

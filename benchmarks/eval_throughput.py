@@ -22,7 +22,6 @@ from functools import partial
 
 import torch
 
-import torchrl_flowvla  # noqa: F401  (sets MUJOCO_GL)
 from torchrl_flowvla.compat import shutdown_collector
 from torchrl_flowvla.envs.jobs import EpisodeQueue
 from torchrl_flowvla.evaluation.closed_loop import (

@@ -18,7 +18,6 @@ import time
 
 import torch
 
-import torchrl_flowvla  # noqa: F401  (sets MUJOCO_GL)
 from torchrl_flowvla.envs.libero import make_libero_env
 
 

@@ -27,7 +27,6 @@ import time
 import torch
 from tensordict import NonTensorStack, TensorDict
 
-import torchrl_flowvla  # noqa: F401  (sets MUJOCO_GL before torchrl imports mujoco)
 from torchrl_flowvla.components.encoders import WordTokenizer
 from torchrl_flowvla.envs import SUITES, suite_tasks
 from torchrl_flowvla.policies import FlowVLAConfig, FlowVLAPolicy

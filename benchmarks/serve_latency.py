@@ -24,7 +24,6 @@ import numpy as np
 import torch
 from tensordict import NonTensorData, TensorDict
 
-import torchrl_flowvla  # noqa: F401  (sets MUJOCO_GL)
 from torchrl_flowvla.components.encoders import WordTokenizer
 from torchrl_flowvla.envs import SUITES, suite_tasks
 from torchrl_flowvla.integrations.openpi import PolicyAdapter, serve_in_thread

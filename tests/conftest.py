@@ -1,9 +1,5 @@
-import os
-
-os.environ.setdefault("MUJOCO_GL", "egl")
-
-import pytest  # noqa: E402
-import torch  # noqa: E402
+import pytest
+import torch
 
 #: the served-policy tests' small policy: 32x32 images, H=6, 8 padded action dims
 SERVED = {"image_size": 32, "H": 6, "model_action_dim": 8}

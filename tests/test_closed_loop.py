@@ -10,7 +10,6 @@ import multiprocessing as mp
 import pytest
 import torch
 
-import torchrl_flowvla  # noqa: F401
 from torchrl_flowvla.components.encoders import WordTokenizer
 from torchrl_flowvla.envs import TabletopEnv, get_task
 from torchrl_flowvla.envs.jobs import EpisodeQueue

@@ -108,7 +108,7 @@ def test_every_committed_cell_finds_its_policy():
     """Each committed cell's eval_config.json names its policy by a digest of the config and
     weights; loading the cached policy.pt today gives one of the digests the Evaluator
     accepts for it, so rerunning any study reads its cells instead of refusing them."""
-    from torchrl_flowvla.evaluation.closed_loop import LEVER_BATCHES, Evaluator
+    from torchrl_flowvla.evaluation.store import LEVER_BATCHES, policy_digests
     from torchrl_flowvla.policies.checkpoint import load_policy
     from torchrl_flowvla.policies.config import LEVER_DEFAULTS
 
@@ -117,9 +117,8 @@ def test_every_committed_cell_finds_its_policy():
     assert len(cells) >= 71
     lost = []
     for path in cells:
-        evaluator = Evaluator.__new__(Evaluator)  # only its policy identity is asked
-        evaluator.policy = load_policy(path.parents[2] / "policy.pt", "cpu")
-        if json.loads(path.read_text())["policy"] not in evaluator._policy_digests():
+        policy = load_policy(path.parents[2] / "policy.pt", "cpu")
+        if json.loads(path.read_text())["policy"] not in policy_digests(policy):
             lost.append(str(path.relative_to(ROOT)))
     assert not lost, lost
 
@@ -183,7 +182,8 @@ def test_a_cell_of_another_policy_is_still_refused(tmp_path):
     own."""
     import shutil
 
-    from torchrl_flowvla.evaluation.closed_loop import EvalConfig, Evaluator
+    from torchrl_flowvla.evaluation.config import EvalConfig
+    from torchrl_flowvla.evaluation.store import CellStore, policy_digests
     from torchrl_flowvla.policies import load_policy
 
     runs = ROOT / "results" / "tabletop_schedules" / "cpu" / "train" / "runs"
@@ -194,10 +194,9 @@ def test_a_cell_of_another_policy_is_still_refused(tmp_path):
     shutil.copy(cell / "eval_config.json", tmp_path / "eval_config.json")
 
     def claim(run_key: str) -> None:
-        evaluator = Evaluator.__new__(Evaluator)  # only the claim of the folder is asked
-        evaluator.policy = load_policy(runs / run_key / "policy.pt")
-        evaluator.config, evaluator.label, evaluator.out_dir = config, stored["label"], tmp_path
-        evaluator._claim_out_dir(overwrite=False)
+        digest, *legacy = policy_digests(load_policy(runs / run_key / "policy.pt"))
+        identity = {"policy": digest, "label": stored["label"], **config.identity()}
+        CellStore(tmp_path, config).claim(identity, legacy=tuple(legacy))
 
     claim("e406ff50c234")  # its own policy, under the older digest form: accepted as written
     assert json.loads((tmp_path / "eval_config.json").read_text()) == stored

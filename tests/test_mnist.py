@@ -1,4 +1,5 @@
 import gzip
+import json
 import pickle
 import subprocess
 import sys
@@ -202,7 +203,6 @@ def test_ci_preset_runs_end_to_end(recipe, tmp_path):
         cwd=ROOT,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
-    import json
 
     rows = json.loads((tmp_path / "results.json").read_text())["rows"]
     assert rows and all({"fs", "r", "H", "schedule"} <= set(r) for r in rows)
@@ -246,3 +246,21 @@ def test_recipe_validation_runs_in_process(recipe, override, needle):
     with pytest.raises(ValueError) as err:
         load_recipe(recipe).validate(recipe_config(recipe, override))
     assert needle in str(err.value)
+
+
+def test_the_committed_cpu_runs_keep_their_cache_keys():
+    """The train section took TrainerConfig's key names (final_lr, clip_grad) and wrote out
+    betas and ema_decay; the run keys still hash it as it was, so every committed cpu run
+    is read from its cache, not retrained."""
+    from recipe_utils import load_recipe, recipe_config
+
+    recipe = load_recipe("mnist_image_to_text")
+    cfg = recipe_config("mnist_image_to_text", preset="cpu")
+    runs = ROOT / "results" / "mnist_image_to_text" / "cpu" / "runs"
+    planned = recipe.plan_runs(cfg)
+    assert len(planned) == len(list(runs.glob("*.json"))) == 6
+    for run in planned:
+        cached = json.loads((runs / f"{run['name']}.json").read_text())
+        assert cached["config_hash"] == recipe.config_hash(cfg, run), run["name"]
+    changed = recipe_config("mnist_image_to_text", "train.final_lr=1e-5", preset="cpu")
+    assert recipe.config_hash(changed, planned[0]) != recipe.config_hash(cfg, planned[0])

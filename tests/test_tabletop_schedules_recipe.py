@@ -13,7 +13,7 @@ from recipe_utils import load_recipe, recipe_config
 
 ROOT = Path(__file__).resolve().parents[1]
 RECIPE = ROOT / "recipes" / "tabletop_schedules" / "run.py"
-recipe = load_recipe("tabletop_schedules", "run.py")
+recipe = load_recipe("tabletop_schedules")
 
 
 def run(*overrides):
@@ -119,3 +119,38 @@ def test_first_bar_reports_a_weak_policy_as_not_met():
     strong = recipe.first_bar(_rows({"spatial": 0.8, "object": 0.2, "goal": 0.9, "long": 0.0}))
     assert "63.3%" in strong and ": met." in strong  # long does not count toward the bar
     assert recipe.first_bar([]).startswith("First bar: no uniform fs=10 cell")
+
+
+def _paired(rates: dict, n: int = 40) -> list[dict]:
+    """Episodes of each (schedule, fs) on the same n jobs, the first ``rate * n`` succeeding."""
+    return [
+        {"schedule": s, "fs": fs, "suite": "goal", "task": 0, "init_index": k, "seed": 0,
+         "success": k < round(rate * n)}
+        for (s, fs), rate in rates.items()
+        for k in range(n)
+    ]  # fmt: skip
+
+
+@pytest.mark.parametrize("strong", [True, False])
+def test_the_schedule_claims_are_decided_by_code_and_their_sentences_read_back(strong):
+    """Each claim's verdict comes from its paired test, not from its sentence; the sentence
+    that results.json keeps parses back to the same text and verdict."""
+    from torchrl_flowvla.experiments.claims import Claim
+
+    s4 = "shift(4.0, uniform)"
+    high, low = (0.9, 0.2) if strong else (0.2, 0.9)
+    rows = _paired(
+        {("uniform", 1): 0.5, ("uniform", 10): 0.5, (s4, 1): high, (s4, 10): low,
+         ("shift(8.0, uniform)", 1): 0.5, ("shift(8.0, uniform)", 10): 0.1,
+         ("pure_noise", 1): high}
+    )  # fmt: skip
+    made = recipe.claims(rows)
+    assert [c.text[:3] for c in made] == ["(1)", "(2)", "(3)", "(4)"]
+    # (1) holds for shift(4) only when strong, never for shift(8): "holds for k of 2" is
+    # undecided; (3) shift(8) loses most at fs=10 in both
+    assert [c.holds for c in made] == (
+        [None, True, True, True] if strong else [None, False, True, False]
+    )
+    for c in made:
+        back = Claim.parse(str(c))
+        assert (back.text, back.holds) == (c.text, c.holds), str(c)

@@ -43,7 +43,7 @@ def run_study(study: str, root: Path, *overrides: str) -> subprocess.CompletedPr
 def study_module():
     from recipe_utils import load_recipe
 
-    return load_recipe("tabletop_studies", "run.py")
+    return load_recipe("tabletop_studies")
 
 
 @pytest.fixture(scope="module")

@@ -253,3 +253,13 @@ def test_grad_accumulation_averages_the_micro_batches():
     ((loss(seen[0])["loss_flow"] + loss(seen[1])["loss_flow"]) / 2).backward()
     for name, p in head.named_parameters():
         assert torch.allclose(grads[name], p.grad, atol=1e-6), name
+
+
+def test_from_section_reads_the_field_names_and_leaves_the_rest():
+    section = {"lr": 2e-3, "final_lr": 0.0, "clip_grad": None, "betas": [0.9, 0.999],
+               "batch_size": 64, "epochs": 3}  # fmt: skip
+    cfg = TrainerConfig.from_section(section, steps=10, warmup_steps=0, seed=4)
+    assert (cfg.lr, cfg.final_lr, cfg.clip_grad, cfg.betas) == (2e-3, 0.0, None, (0.9, 0.999))
+    assert (cfg.steps, cfg.warmup_steps, cfg.seed, cfg.ema_decay) == (10, 0, 4, 0.99)
+    with pytest.raises(ValueError, match="final_lr must be >= 0, got final_lr=-1"):
+        TrainerConfig.from_section({"final_lr": -1}, steps=10)

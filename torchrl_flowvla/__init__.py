@@ -2,22 +2,9 @@
 
 Paper coordinate throughout: flow time ``t = 0`` is noise and ``t = 1`` is data.
 
-``MUJOCO_GL`` defaults to ``egl`` (headless rendering on CPU through Mesa). MuJoCo reads
-it when it is first imported, and importing torchrl imports MuJoCo, so import this
-package before torchrl (or export ``MUJOCO_GL=egl`` yourself).
+Importing the package changes nothing in the process's environment: the envs choose their
+OpenGL backend where they build a renderer (:mod:`torchrl_flowvla.envs.rendering`:
+``MUJOCO_GL`` when set, else headless EGL), whatever order torchrl and MuJoCo were imported in.
 """
-
-import os
-import sys
-
-if "MUJOCO_GL" not in os.environ and "mujoco" in sys.modules:
-    import warnings
-
-    warnings.warn(
-        "mujoco was imported before MUJOCO_GL was set, so offscreen rendering may fail "
-        "on a headless machine: export MUJOCO_GL=egl or import torchrl_flowvla before torchrl",
-        stacklevel=2,
-    )
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 __version__ = "0.1.0"

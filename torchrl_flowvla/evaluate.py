@@ -30,7 +30,6 @@ from pathlib import Path
 
 import torch
 
-import torchrl_flowvla  # noqa: F401  (sets MUJOCO_GL)
 from torchrl_flowvla.cli import parse_options
 from torchrl_flowvla.evaluation.closed_loop import EvalConfig, Evaluator
 from torchrl_flowvla.evaluation.tables import write_report

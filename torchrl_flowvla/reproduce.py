@@ -17,8 +17,9 @@ reproduction took 2 min 42 s so on this 2-core CPU, beside a one-thread training
 jobs=1); 1 otherwise, since the cpu studies already train two policies at once).
 
 Every step's wall time is recorded in ``<root>/reproduce_<preset>.json`` (atomically, as
-each finishes); cached steps cost seconds. The recipes live in the source checkout
-(``recipes/``), which this module runs from.
+each finishes); cached steps cost seconds. Each step runs its experiment module's Hydra main in its own
+process (``python -m torchrl_flowvla.experiments.<module>``, what ``recipes/<name>/`` runs):
+an installed package reproduces without a source checkout.
 """
 
 from __future__ import annotations
@@ -37,8 +38,6 @@ from torchrl_flowvla.experiments.registry import STEPS, get, stages
 from torchrl_flowvla.io import write_json
 from torchrl_flowvla.paper_report import write_paper
 
-ROOT = Path(__file__).resolve().parents[1]
-RECIPES = ROOT / "recipes"
 STAGES = tuple(tuple(e.name for e in stage) for stage in stages())
 PRESETS = ("ci", "cpu", "paper")
 OPTIONS = {
@@ -73,11 +72,6 @@ def parse(argv: list[str]) -> dict:
         jobs = opts["jobs"] = 2 if opts["preset"] == "ci" and (os.cpu_count() or 1) >= 2 else 1
     if not is_int(jobs) or jobs < 1:
         raise ValueError(f"jobs must be an integer >= 1, got {jobs!r}")
-    if not RECIPES.is_dir():
-        raise ValueError(
-            f"no recipes/ beside the package ({RECIPES}): reproduce runs from a source "
-            "checkout (git clone, then pip install -e .)"
-        )
     return opts
 
 
@@ -86,42 +80,22 @@ def out_dir(opts: dict, name: str) -> Path:
 
 
 def command(opts: dict, step: str) -> list[str]:
-    """The recipe invocation of ``step`` at the preset."""
-    p, root, py = opts["preset"], opts["root"], sys.executable
+    """The invocation of ``step`` at the preset: its experiment module's Hydra main
+    (``python -m torchrl_flowvla.experiments.<module>``; the same as ``recipes/<name>/``'s
+    script), which writes its results to ``results.json``. Nothing reads its output."""
+    p, root = opts["preset"], opts["root"]
     data = [] if p == "ci" else [f"data_path={opts['data_path']}"]
     device = f"device={opts['device']}"
     experiment = get(step)
+    main = [sys.executable, "-m", f"torchrl_flowvla.experiments.{experiment.module}"]
     if experiment.kind == "study":
-        study = experiment.study
-        return [
-            py,
-            str(RECIPES / "tabletop_studies" / "run.py"),
-            f"study={study}",
-            f"preset={p}",
-            f"root={root}",
-            device,
-            *data,
-        ]
+        return [*main, f"study={experiment.study}", f"preset={p}", f"root={root}", device, *data]
     if experiment.kind == "schedules":
-        return [
-            py,
-            str(RECIPES / step / "run.py"),
-            f"preset={p}",
-            f"out_dir={out_dir(opts, step)}",
-            device,
-            *data,
-        ]
+        return [*main, f"preset={p}", f"out_dir={out_dir(opts, step)}", device, *data]
     extra = []
     if step == "tabletop_vla" and p != "ci":
         extra = [f"data.path={opts['data_path']}"]
-    return [
-        py,
-        str(RECIPES / step / "train.py"),
-        f"preset={p}",
-        f"out_dir={out_dir(opts, step)}",
-        device,
-        *extra,
-    ]
+    return [*main, f"preset={p}", f"out_dir={out_dir(opts, step)}", device, *extra]
 
 
 def run_step(opts: dict, step: str) -> tuple[str, int, float]:

@@ -1,6 +1,7 @@
 """MuJoCo tabletop suites through dm_control: scenes, tasks, experts, perturbations.
 
-``MUJOCO_GL`` is set to ``egl`` by the package's ``__init__`` (see there).
+Renderers are built on an explicitly chosen OpenGL backend (``MUJOCO_GL`` when set, else
+headless EGL: :mod:`torchrl_flowvla.envs.rendering`); importing sets no environment variable.
 """
 
 from torchrl_flowvla.envs.perturbations import PERTURBATIONS

@@ -25,7 +25,6 @@ rebuilds its scene on every call).
 
 from __future__ import annotations
 
-import os
 import zlib
 from collections.abc import Sequence
 
@@ -45,6 +44,7 @@ from torchrl_flowvla.envs.perturbations import (
     make_variant,
     make_varied_variant,
 )
+from torchrl_flowvla.envs.rendering import make_renderer, release_gl_context
 
 CAMERAS = ("agentview", "wrist")
 INIT_STATE_MODES = ("cycle", "fixed", "random")
@@ -58,16 +58,6 @@ def task_id(suite: str, task: int) -> int:
 def expert_episode_seed(suite: str, task: int, init_index: int, expert_seed: int = 0) -> int:
     """The scripted expert's seed for one episode: stable across runs and processes."""
     return zlib.crc32(f"{suite}/{int(task)}/{int(init_index)}/{int(expert_seed)}".encode())
-
-
-def _release_egl_context() -> None:
-    """Makes no EGL context current in this thread (a no-op off EGL)."""
-    if os.environ.get("MUJOCO_GL") != "egl":
-        return
-    from mujoco import egl
-    from OpenGL import EGL
-
-    EGL.eglMakeCurrent(egl.EGL_DISPLAY, EGL.EGL_NO_SURFACE, EGL.EGL_NO_SURFACE, EGL.EGL_NO_CONTEXT)
 
 
 class TabletopEnv(EnvBase):
@@ -216,9 +206,7 @@ class TabletopEnv(EnvBase):
         self.dm_env = T.make_control_env(self.physics, self.dm_task)
         if self._renderer is not None:
             self._renderer.close()
-        self._renderer = mujoco.Renderer(
-            self.physics.model.ptr, height=self.image_size, width=self.image_size
-        )
+        self._renderer = make_renderer(self.physics.model.ptr, self.image_size, self.image_size)
         self.expert = ScriptedExpert(variant.spec, variant.goals) if self.expert_enabled else None
 
     def _make_specs(self) -> None:
@@ -270,7 +258,7 @@ class TabletopEnv(EnvBase):
         self._renderer.update_scene(self.physics.data.ptr, camera=camera)
         frame = self._renderer.render()
         if self.release_render_context:
-            _release_egl_context()
+            release_gl_context()
         return frame
 
     def _image(self, camera: str) -> torch.Tensor:

@@ -4,10 +4,17 @@ predicate (:class:`TabletopTask`), initial-state placement and the control env."
 from __future__ import annotations
 
 import collections
+import warnings
 
 import numpy as np
-from dm_control.rl import control
-from dm_control.suite import base
+
+with warnings.catch_warnings():
+    # with MUJOCO_GL unset, dm_control probes GLFW first when it is imported (a "DISPLAY is
+    # missing" GLFWError on a headless machine) and falls back; these envs never render
+    # through dm_control (envs/rendering.py builds their renderers)
+    warnings.filterwarnings("ignore", message=".*DISPLAY environment variable")
+    from dm_control.rl import control
+    from dm_control.suite import base
 from dm_env import specs
 
 from torchrl_flowvla.envs import scene as sc

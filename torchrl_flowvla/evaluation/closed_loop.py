@@ -15,24 +15,16 @@ Paper coordinate: ``t = 0`` is noise, ``t = 1`` is data (the policy integrates 0
 
 from __future__ import annotations
 
-import dataclasses
-import hashlib
-import json
-import os
 import tempfile
-import time
-import warnings
 from collections.abc import Callable
 from functools import partial
 from pathlib import Path
 
 import numpy as np
-import torch
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase, TransformedEnv
 from tqdm.auto import tqdm
 
-from torchrl_flowvla.compat import shutdown_collector
 from torchrl_flowvla.envs import task_id
 from torchrl_flowvla.envs.jobs import EpisodeQueue
 from torchrl_flowvla.envs.libero import (
@@ -47,6 +39,13 @@ from torchrl_flowvla.evaluation.actors import (
     make_eval_env,
     make_eval_workers,
 )
+from torchrl_flowvla.evaluation.backends import (
+    PassState,
+    frame,
+    run_batched,
+    run_collector,
+    video_jobs,
+)
 from torchrl_flowvla.evaluation.config import (
     EVAL_INIT_INDEX,
     EVAL_JOB,
@@ -56,12 +55,10 @@ from torchrl_flowvla.evaluation.config import (
     EvaluationError,
 )
 from torchrl_flowvla.evaluation.latency import probe_observation, query_latency, torch_threads
-from torchrl_flowvla.evaluation.store import IDENTITY, JSONL, quarantine, valid_row
-from torchrl_flowvla.io import atomic_write_text, write_json
+from torchrl_flowvla.evaluation.store import LEVER_BATCHES, CellStore, policy_digests
 from torchrl_flowvla.policies import FlowVLAPolicy
-from torchrl_flowvla.policies.config import LEVER_DEFAULTS
 
-# the evaluator's parts live in evaluation/{config,store,actors,latency}.py; their public
+# the evaluator's parts live in evaluation/{config,store,actors,backends,latency}.py; their public
 # names are re-exported here, where the callers have always found them
 __all__ = [
     "EVAL_TASK_ID",
@@ -80,9 +77,6 @@ __all__ = [
     "query_latency",
     "torch_threads",
 ]
-
-#: the FlowVLAConfig fields added after the first cells, in the order they were added
-LEVER_BATCHES = (("pooling", "film", "language_mode"), ("backbone", "vlm", "freeze_backbone"))
 
 
 # -- the evaluator ------------------------------------------------------------------------------
@@ -153,7 +147,7 @@ class Evaluator:
             backend = "collector" if config.workers > 1 and on_cpu else "batched"
         self.backend = backend
         self.jobs = config.jobs()
-        self._in_flight: list = []
+        self.store = CellStore(self.out_dir, config)
         self._check_env()
         self._claim_out_dir(overwrite)
 
@@ -180,99 +174,24 @@ class Evaluator:
                 env.close()
 
     def _claim_out_dir(self, overwrite: bool) -> None:
-        digest, *legacy = self._policy_digests()
+        digest, *legacy = policy_digests(self.policy)
         identity = {"policy": digest, "label": self.label, **self.config.identity()}
-        path = self.out_dir / IDENTITY
-        old = None
-        if path.exists():
-            try:
-                old = json.loads(path.read_text())
-            except (json.JSONDecodeError, UnicodeDecodeError):
-                quarantine(self.out_dir, f"{IDENTITY} is corrupt")
-        if old is not None and old.get("policy") in legacy:
-            identity["policy"] = old["policy"]  # the same policy, under an older digest
-        if old is not None:
-            if old != identity:
-                if not overwrite:
-                    diff = sorted(
-                        k for k in set(old) | set(identity) if old.get(k) != identity.get(k)
-                    )
-                    raise ValueError(
-                        f"{self.out_dir} holds results of a different evaluation (differing: "
-                        f"{diff}); choose another out_dir or pass overwrite=true"
-                    )
-                (self.out_dir / JSONL).unlink(missing_ok=True)
-        write_json(path, identity)
-
-    def _policy_digests(self) -> list[str]:
-        """The policy's identity in a cell: its config and weights. The first (written to new
-        cells) leaves out every config field added later while it is off, as run keys do, so
-        a cell evaluated before those fields existed still finds its policy; the others are
-        the forms that cells written while some of them were hashed have (each batch of
-        :data:`LEVER_BATCHES` kept in turn)."""
-        whole = self.policy.config.to_dict()
-        digests = []
-        for kept in range(len(LEVER_BATCHES) + 1):
-            dropped = {name for batch in LEVER_BATCHES[kept:] for name in batch}
-            config = {
-                k: v for k, v in whole.items() if not (k in dropped and LEVER_DEFAULTS[k] == v)
-            }
-            h = hashlib.sha256(json.dumps(config, sort_keys=True).encode())
-            for name, tensor in sorted(self.policy.state_dict().items()):
-                h.update(name.encode())
-                h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
-            digests.append(h.hexdigest()[:16])
-        return digests
+        self.store.claim(identity, legacy=tuple(legacy), overwrite=overwrite)
 
     # -- results ---------------------------------------------------------------------------------
     @property
     def jsonl(self) -> Path:
-        return self.out_dir / JSONL
+        return self.store.jsonl
 
     def finished(self) -> list[dict]:
-        """The rows already in ``episodes.jsonl``; a torn last line from a kill, or any row
-        that is not a well-formed episode of this evaluation, is skipped."""
-        if not self.jsonl.exists():
-            return []
-        rows = []
-        for line in self.jsonl.read_bytes().decode("utf-8", "replace").splitlines():
-            try:
-                row = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            if valid_row(row, self.config):
-                rows.append(row)
-        return rows
-
-    def _repair(self) -> None:
-        """Rewrites ``episodes.jsonl`` with its well-formed rows only: a torn last line (a
-        kill mid-write) or a corrupt row is refused, with a warning, and its episode runs
-        again."""
-        if not self.jsonl.exists():
-            return
-        raw = self.jsonl.read_bytes()
-        rows = self.finished()
-        n_lines = len([line for line in raw.splitlines() if line.strip()])
-        if len(rows) != n_lines or not raw.endswith(b"\n"):
-            bad = n_lines - len(rows)
-            if bad > 1 or raw.endswith(b"\n"):
-                warnings.warn(
-                    f"{self.jsonl}: {bad} corrupt episode rows refused; they are rerun",
-                    stacklevel=2,
-                )
-            atomic_write_text(self.jsonl, "".join(json.dumps(r) + "\n" for r in rows))
-
-    def _append(self, row: dict) -> None:
-        with open(self.jsonl, "a") as f:
-            f.write(json.dumps(row) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
+        """The well-formed rows of this evaluation already in ``episodes.jsonl``."""
+        return self.store.finished()
 
     # -- running -----------------------------------------------------------------------------------
     def run(self) -> list[dict]:
         """Runs every pending episode (every fs, every job) and returns all rows, resumed
         ones included, in job order."""
-        self._repair()
+        self.store.repair()
         done = {(r["fs"], r["suite"], r["task"], r["init_index"]) for r in self.finished()}
         pending = {fs: [j for j in self.jobs if (fs, *j) not in done] for fs in self.config.fs}
         total = len(self.jobs) * len(self.config.fs)
@@ -307,29 +226,26 @@ class Evaluator:
             queue = RayEpisodeQueue(str(self.out_dir / "queue"), first)
         else:
             queue = EpisodeQueue(self.out_dir / "queue", first)
-        batched = self.backend == "batched"
-        env = self._make_env(queue) if batched else None
+        env = self._make_env(queue) if self.backend == "batched" else None
         bar = tqdm(total=total, initial=already, desc="episodes", disable=not self.progress)
         successes = [r["success"] for r in self.finished()]
         fs_before, masked_before = self.policy.fs, self.policy.encoder.masked
         self.policy.mask_components(self.config.mask)
+        state = None
         try:
             for fs, jobs in pending.items():
                 if not jobs:
                     continue
                 queue.load(jobs)
                 self.policy.fs = fs
-                state = _PassState(fs, jobs, _video_jobs(jobs, self.config.videos), bar, successes)
-                if batched:
-                    self._run_pass_batched(env, state)
-                else:
-                    self._run_pass_collector(queue, state)
+                state = PassState(fs, jobs, video_jobs(jobs, self.config.videos), bar, successes)
+                self._run_pass(queue, env, state)
         except EvaluationError:
             raise
         except Exception as err:
             raise EvaluationError(
                 f"the evaluation failed ({type(err).__name__}: {err}) while running jobs "
-                f"{self._in_flight}; {len(self.finished())} finished episodes "
+                f"{state.in_flight if state else []}; {len(self.finished())} finished episodes "
                 f"are kept in {self.jsonl}: run it again to resume"
             ) from err
         finally:
@@ -344,36 +260,12 @@ class Evaluator:
                 except Exception:  # noqa: BLE001 - a crashed worker may refuse a clean close
                     pass
 
-    def _run_pass_batched(self, env, state: _PassState) -> None:
-        """Lockstep workers, the policy in this process batched across them."""
+    def _run_pass(self, queue: EpisodeQueue, env, state: PassState) -> None:
         actor = make_eval_actor(self.policy, self.config.replan, seed=self.config.seed)
-        td = env.reset()
-        started = [time.perf_counter()] * env.batch_size[0]
-        while state.n_done < len(state.jobs):
-            running = td.get(EVAL_JOB).reshape(-1).tolist()
-            self._in_flight = [state.jobs[j] for j in running if j >= 0]
-            for w, j in enumerate(running):
-                if j in state.video_jobs:
-                    state.frames.setdefault(j, []).append(_frame(td[w]))
-            td = actor(td)
-            step, td = env.step_and_maybe_reset(td)
-            nxt = step.get("next")
-            finished = nxt.get("done").reshape(-1).tolist()
-            now = time.perf_counter()
-            for w, (j, is_done) in enumerate(zip(running, finished, strict=True)):
-                if is_done:
-                    if j >= 0:
-                        self._record(state, j, nxt[w], now - started[w])
-                    started[w] = now
-        self._in_flight = []
-
-    def _run_pass_collector(self, queue: EpisodeQueue, state: _PassState) -> None:
-        """``MultiSyncCollector`` (or ``RayCollector``): each worker runs its env and its own
-        copy of the policy (no per-step inter-process traffic); batches of ``[workers, T]``
-        steps come back."""
-        from torchrl.collectors import Collector, MultiSyncCollector
-
-        cfg, W, T_batch = self.config, self.config.workers, 100
+        if self.backend == "batched":
+            run_batched(env, actor, state, self._record)
+            return
+        ray = self.backend == "ray"
         factory = partial(
             collector_env,
             self.env_factory,
@@ -381,67 +273,11 @@ class Evaluator:
             self.policy.config.H,
             self.policy.config.action_dim,
             **self._env_kwargs(),
-            **({"release_render_context": True} if self.backend == "ray" else {}),
+            **({"release_render_context": True} if ray else {}),
         )
-        actor = make_eval_actor(self.policy, cfg.replan, seed=cfg.seed)
-        if self.backend == "ray":
-            from torchrl.collectors.distributed import RayCollector
+        run_collector(factory, actor, queue, self.config.workers, state, self._record, ray=ray)
 
-            collector = RayCollector(
-                [factory] * W,
-                actor,
-                collector_class=Collector,
-                num_collectors=W,
-                sync=True,
-                frames_per_batch=W * T_batch,
-                total_frames=2**62,
-                remote_configs={"num_cpus": 1},
-            )
-        else:
-            collector = MultiSyncCollector(
-                [factory] * W, actor, frames_per_batch=W * T_batch, total_frames=-1
-            )
-        frames: dict[int, list] = {}
-        try:
-            self._run_collector_batches(collector, state, frames)
-        except Exception:
-            claimed = state.jobs[: queue.claimed()]  # claimed by a worker, never recorded
-            self._in_flight = [j for j in claimed if (state.fs, *j) not in state.recorded]
-            raise
-        finally:
-            shutdown_collector(collector)
-        self._in_flight = []
-
-    def _run_collector_batches(self, collector, state: _PassState, frames: dict) -> None:
-        """Records the episodes that end in each ``[workers, T]`` batch until the pass is done."""
-        W = self.config.workers
-        start = time.perf_counter()
-        for batch in collector:
-            batch = batch.reshape(W, -1)
-            per_step = (time.perf_counter() - start) / batch.shape[1]
-            start = time.perf_counter()
-            for w in range(W):
-                row = batch[w]
-                jobs_now = row.get(EVAL_JOB).reshape(-1).tolist()
-                done = row.get(("next", "done")).reshape(-1).tolist()
-                for t, (j, is_done) in enumerate(zip(jobs_now, done, strict=True)):
-                    if j in state.video_jobs:
-                        frames.setdefault(j, []).append(_frame(row[t]))
-                    if is_done and j >= 0:
-                        if j in state.video_jobs:  # only recorded jobs get a video
-                            state.frames[j] = frames.pop(j, [])
-                        nxt = row[t].get("next")
-                        self._record(state, j, nxt, per_step * int(nxt.get(STEP_COUNT).item()))
-            last = batch.get(EVAL_JOB)[:, -1].reshape(-1).tolist()  # each worker's job now
-            self._in_flight = [
-                state.jobs[j]
-                for j in last
-                if j >= 0 and (state.fs, *state.jobs[j]) not in state.recorded
-            ]
-            if state.n_done >= len(state.jobs):
-                break
-
-    def _record(self, state: _PassState, j: int, nxt: TensorDictBase, wall: float) -> None:
+    def _record(self, state: PassState, j: int, nxt: TensorDictBase, wall: float) -> None:
         """Appends the row of the finished episode of job ``j`` (``nxt``: its last step)."""
         cfg = self.config
         suite, task, init = state.jobs[j]
@@ -461,14 +297,14 @@ class Evaluator:
             "wall_s": round(wall, 3),
             "final_state": [round(v, 5) for v in nxt.get(("observation", "state")).tolist()],
         }
-        self._append(row)
+        self.store.append(row)
         state.recorded.add((state.fs, suite, task, init))
         state.successes.append(success)
         state.n_done += 1
         state.bar.update(1)
         state.bar.set_postfix(fs=state.fs, success=f"{np.mean(state.successes):.0%}")
         if j in state.frames:
-            state.frames[j].append(_frame(nxt))
+            state.frames[j].append(frame(nxt))
             self._write_video(state.frames.pop(j), row, str(nxt["language_instruction"]))
 
     def _write_video(self, frames: list, row: dict, instruction: str) -> None:
@@ -481,38 +317,3 @@ class Evaluator:
             instruction=instruction,
             success=row["success"],
         )
-
-
-@dataclasses.dataclass
-class _PassState:
-    """One fs pass over its jobs: progress, running success, frames of recorded videos."""
-
-    fs: int
-    jobs: list
-    video_jobs: set
-    bar: object
-    successes: list
-    n_done: int = 0
-    frames: dict = dataclasses.field(default_factory=dict)
-    recorded: set = dataclasses.field(default_factory=set)
-
-
-def _video_jobs(jobs: list, k: int) -> set[int]:
-    """Indices of the first ``k`` jobs of each (suite, task)."""
-    seen: dict[tuple, int] = {}
-    out = set()
-    for index, (suite, task, _) in enumerate(jobs):
-        n = seen.get((suite, task), 0)
-        if n < k:
-            out.add(index)
-        seen[(suite, task)] = n + 1
-    return out
-
-
-def _frame(td: TensorDictBase) -> np.ndarray:
-    """``[S, 2S, 3]`` uint8: agentview and (when present) wrist, side by side."""
-    obs = td.get("observation")
-    views = [obs.get("image")]
-    if "wrist_image" in obs.keys():
-        views.append(obs.get("wrist_image"))
-    return torch.cat([v.permute(1, 2, 0) for v in views], 1).cpu().numpy()

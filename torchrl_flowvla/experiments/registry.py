@@ -39,8 +39,8 @@ class Experiment:
         depends: the experiments whose results (policies, cells) it reads.
         section: the paper's table or figure it rebuilds; None for a step no section shows.
         finding: what the paper found there.
-        kind: how it runs: ``train`` (``recipes/<name>/train.py``), ``schedules``
-            (``recipes/tabletop_schedules/run.py``), ``study`` (a mode of
+        kind: how it runs: ``train`` (its own experiment module, ``recipes/<name>/train.py``),
+            ``schedules`` (``recipes/tabletop_schedules/run.py``), ``study`` (a mode of
             ``recipes/tabletop_studies/run.py``), or ``none`` (not runnable here).
         claims: reads the step's folder and returns its claims; None: the claims the
             experiment wrote itself (``results.json["claims"]``, else its summary's claims).
@@ -70,6 +70,16 @@ class Experiment:
     @property
     def runnable(self) -> bool:
         return self.kind != "none"
+
+    @property
+    def module(self) -> str | None:
+        """Its module under :mod:`torchrl_flowvla.experiments`, whose ``main`` (Hydra) runs
+        it: ``python -m torchrl_flowvla.experiments.<module>``."""
+        if not self.runnable:
+            return None
+        if self.kind == "train" and self.name == "tabletop_vla":
+            return "tabletop_main"
+        return "tabletop_studies" if self.kind == "study" else self.name
 
     @property
     def study(self) -> str | None:

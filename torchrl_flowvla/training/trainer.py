@@ -135,25 +135,17 @@ class TrainerConfig:
             raise ValueError(f"TrainerConfig.amp must be one of {AMP_MODES}, got {self.amp!r}")
 
     @classmethod
-    def for_recipe(
-        cls, train: Mapping, *, steps: int, warmup_steps: int, amp: bool, seed: int
-    ) -> TrainerConfig:
-        """From a recipe's ``train`` section: ``lr``, ``weight_decay``, ``log_every`` and the
-        optional ``min_lr`` (final LR, default 0), ``grad_clip`` (default none), ``betas``
-        (default AdamW's (0.9, 0.999)) and ``ema_decay`` (default none)."""
-        return cls(
-            steps=int(steps),
-            lr=float(train["lr"]),
-            final_lr=float(train.get("min_lr", 0.0)),
-            warmup_steps=int(warmup_steps),
-            betas=tuple(train.get("betas", (0.9, 0.999))),
-            weight_decay=float(train["weight_decay"]),
-            clip_grad=None if train.get("grad_clip") is None else float(train["grad_clip"]),
-            ema_decay=train.get("ema_decay"),
-            amp="bf16" if amp else None,
-            log_every=int(train["log_every"]),
-            seed=int(seed),
-        )
+    def from_section(cls, section: Mapping, **fields) -> TrainerConfig:
+        """From a recipe's ``train`` section, whose keys are this dataclass's field names
+        (every recipe uses the same ones): the fields it names, then ``fields`` over them;
+        the section's other keys (its batch size, epochs, seeds) are the recipe's own. A
+        field neither names takes its default here."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        values = {k: v for k, v in dict(section).items() if k in names}
+        values.update(fields)
+        if "betas" in values:
+            values["betas"] = tuple(values["betas"])
+        return cls(**values)
 
     def to_dict(self) -> dict:
         out = dataclasses.asdict(self)

@@ -29,9 +29,10 @@ train:
   steps: 3000
   batch_size: 512
   lr: 1.0e-3          # cosine decay to 0, no warmup (the Trainer's warmup-cosine)
+  final_lr: 0.0
   weight_decay: 0.0
   betas: [0.9, 0.999]
-  grad_clip: null      # this recipe's own choice: no clipping, no EMA
+  clip_grad: null      # this recipe's own choice: no clipping, no EMA
   ema_decay: null
   log_every: 100
 

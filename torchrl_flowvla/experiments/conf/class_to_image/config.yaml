@@ -30,9 +30,11 @@ train:
   warmup_steps: 200
   batch_size: 128
   lr: 1.0e-3
-  min_lr: 1.0e-5
+  final_lr: 1.0e-5
   weight_decay: 0.0
-  grad_clip: 1.0
+  clip_grad: 1.0
+  betas: [0.9, 0.999]  # AdamW's own (the VLA's TrainerConfig default is (0.9, 0.95))
+  ema_decay: null
   log_every: 50
 
 schedules: [uniform, pure_noise]

@@ -36,9 +36,11 @@ train:
   warmup_epochs: 5
   batch_size: 128
   lr: 1.0e-3
-  min_lr: 1.0e-6
+  final_lr: 1.0e-6
   weight_decay: 0.01
-  grad_clip: 1.0
+  clip_grad: 1.0
+  betas: [0.9, 0.999]  # AdamW's own (the VLA's TrainerConfig default is (0.9, 0.95))
+  ema_decay: null
   log_every: 20
   ce_weight: 2.0      # lambda in L = L_FM + lambda * CE(x1_hat)
 

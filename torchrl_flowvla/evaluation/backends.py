@@ -1,0 +1,168 @@
+"""The evaluator's three ways to run one fs pass over its jobs. Results do not depend on
+which (same jobs, same init states, same decoding noise); only the wall time does.
+
+- :func:`run_batched`: lockstep ``ParallelEnv`` workers (one in-process env for one
+  worker), the policy in this process batched across them;
+- :func:`run_collector`: a ``MultiSyncCollector``, each worker running its env and its own
+  copy of the policy (no per-step inter-process traffic), batches of ``[workers, T]``
+  steps coming back;
+- the same with TorchRL's ``RayCollector`` (``ray=True``), one Ray actor per worker.
+
+Each calls ``record(state, job, next_td, wall_s)`` once per finished episode.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+
+from torchrl_flowvla.compat import shutdown_collector
+from torchrl_flowvla.envs.jobs import EpisodeQueue
+from torchrl_flowvla.evaluation.config import EVAL_JOB, STEP_COUNT
+
+__all__ = ["PassState", "frame", "run_batched", "run_collector", "video_jobs"]
+
+#: steps per worker in one collector batch
+COLLECTOR_T = 100
+
+
+@dataclasses.dataclass
+class PassState:
+    """One fs pass over its jobs: progress, running success, frames of recorded videos, and
+    the jobs in flight (named when a pass fails)."""
+
+    fs: int
+    jobs: list
+    video_jobs: set
+    bar: object
+    successes: list
+    n_done: int = 0
+    frames: dict = dataclasses.field(default_factory=dict)
+    recorded: set = dataclasses.field(default_factory=set)
+    in_flight: list = dataclasses.field(default_factory=list)
+
+    def unrecorded(self, indices) -> list:
+        """The jobs among ``indices`` that have no row yet."""
+        return [
+            self.jobs[j]
+            for j in indices
+            if j >= 0 and (self.fs, *self.jobs[j]) not in self.recorded
+        ]
+
+
+Record = Callable[[PassState, int, TensorDictBase, float], None]
+
+
+def video_jobs(jobs: list, k: int) -> set[int]:
+    """Indices of the first ``k`` jobs of each (suite, task)."""
+    seen: dict[tuple, int] = {}
+    out = set()
+    for index, (suite, task, _) in enumerate(jobs):
+        n = seen.get((suite, task), 0)
+        if n < k:
+            out.add(index)
+        seen[(suite, task)] = n + 1
+    return out
+
+
+def frame(td: TensorDictBase) -> np.ndarray:
+    """``[S, 2S, 3]`` uint8: agentview and (when present) wrist, side by side."""
+    obs = td.get("observation")
+    views = [obs.get("image")]
+    if "wrist_image" in obs.keys():
+        views.append(obs.get("wrist_image"))
+    return torch.cat([v.permute(1, 2, 0) for v in views], 1).cpu().numpy()
+
+
+def run_batched(env, actor, state: PassState, record: Record) -> None:
+    """Lockstep workers, ``actor`` in this process batched across them."""
+    td = env.reset()
+    started = [time.perf_counter()] * env.batch_size[0]
+    while state.n_done < len(state.jobs):
+        running = td.get(EVAL_JOB).reshape(-1).tolist()
+        state.in_flight = [state.jobs[j] for j in running if j >= 0]
+        for w, j in enumerate(running):
+            if j in state.video_jobs:
+                state.frames.setdefault(j, []).append(frame(td[w]))
+        td = actor(td)
+        step, td = env.step_and_maybe_reset(td)
+        nxt = step.get("next")
+        finished = nxt.get("done").reshape(-1).tolist()
+        now = time.perf_counter()
+        for w, (j, is_done) in enumerate(zip(running, finished, strict=True)):
+            if is_done:
+                if j >= 0:
+                    record(state, j, nxt[w], now - started[w])
+                started[w] = now
+    state.in_flight = []
+
+
+def run_collector(
+    env_factory: Callable,
+    actor,
+    queue: EpisodeQueue,
+    workers: int,
+    state: PassState,
+    record: Record,
+    *,
+    ray: bool = False,
+) -> None:
+    """``workers`` collector workers, each building its env with ``env_factory()`` and
+    running its own copy of ``actor``; episodes are recorded as their batches come back."""
+    from torchrl.collectors import Collector, MultiSyncCollector
+
+    if ray:
+        from torchrl.collectors.distributed import RayCollector
+
+        collector = RayCollector(
+            [env_factory] * workers,
+            actor,
+            collector_class=Collector,
+            num_collectors=workers,
+            sync=True,
+            frames_per_batch=workers * COLLECTOR_T,
+            total_frames=2**62,
+            remote_configs={"num_cpus": 1},
+        )
+    else:
+        collector = MultiSyncCollector(
+            [env_factory] * workers, actor, frames_per_batch=workers * COLLECTOR_T, total_frames=-1
+        )
+    try:
+        _record_batches(collector, workers, state, record)
+    except Exception:
+        state.in_flight = state.unrecorded(range(queue.claimed()))  # claimed, never recorded
+        raise
+    finally:
+        shutdown_collector(collector)
+    state.in_flight = []
+
+
+def _record_batches(collector, workers: int, state: PassState, record: Record) -> None:
+    """Records the episodes that end in each ``[workers, T]`` batch until the pass is done."""
+    frames: dict[int, list] = {}
+    start = time.perf_counter()
+    for batch in collector:
+        batch = batch.reshape(workers, -1)
+        per_step = (time.perf_counter() - start) / batch.shape[1]
+        start = time.perf_counter()
+        for w in range(workers):
+            row = batch[w]
+            jobs_now = row.get(EVAL_JOB).reshape(-1).tolist()
+            done = row.get(("next", "done")).reshape(-1).tolist()
+            for t, (j, is_done) in enumerate(zip(jobs_now, done, strict=True)):
+                if j in state.video_jobs:
+                    frames.setdefault(j, []).append(frame(row[t]))
+                if is_done and j >= 0:
+                    if j in state.video_jobs:  # only recorded jobs get a video
+                        state.frames[j] = frames.pop(j, [])
+                    nxt = row[t].get("next")
+                    record(state, j, nxt, per_step * int(nxt.get(STEP_COUNT).item()))
+        state.in_flight = state.unrecorded(batch.get(EVAL_JOB)[:, -1].reshape(-1).tolist())
+        if state.n_done >= len(state.jobs):
+            break

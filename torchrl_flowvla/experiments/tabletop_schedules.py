@@ -1,0 +1,299 @@
+"""The paper's H10 time-schedule table on the tabletop suites (its Table of time-schedule
+controls), with paired one-step against ten-step comparisons.
+
+  1. one policy per time schedule (uniform, shift(3), shift(4), shift(8), pure noise), each
+     a ``tabletop_vla`` run: trained once, cached by its config hash, resumed if killed;
+  2. each evaluated closed-loop at fs=1 and fs=10 (pure noise at fs=1 only, as in the
+     paper) with r = H = 10 on the same init states and decoding noise; every cell is cached
+     and resumable per episode;
+  3. the table (recipe x fs rows, suite columns, Wilson intervals) beside the paper's, the
+     paired fs comparisons (exact McNemar), the suite-wise figure, and the paper's four
+     claims checked with paired tests.
+
+Paper coordinate: ``t = 0`` is noise, ``t = 1`` is data.
+
+    python recipes/tabletop_schedules/run.py preset=ci|cpu|paper data_path=... out_dir=...
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+
+from torchrl_flowvla.components import make_time_sampler
+from torchrl_flowvla.envs import SUITES
+from torchrl_flowvla.evaluation.closed_loop import EvalConfig
+from torchrl_flowvla.evaluation.tables import (
+    paired_comparison,
+    paired_table,
+    plot_suite_trends,
+    rate_cell,
+    result_rows,
+    schedule_table,
+    success_rates,
+)
+from torchrl_flowvla.experiments import tabletop
+from torchrl_flowvla.experiments.claims import Claim
+from torchrl_flowvla.io import atomic_write_text
+from torchrl_flowvla.training.recipe import start_run, training_seconds
+
+# The paper's H10 time-schedule table (standard LIBERO, success %), for comparison only.
+PAPER = {
+    ("uniform", 1): (88.8, 92.8, 90.2, 70.2),
+    ("uniform", 10): (96.6, 96.2, 93.2, 80.8),
+    ("shift(3.0, uniform)", 1): (95.8, 97.0, 94.4, 78.0),
+    ("shift(3.0, uniform)", 10): (91.6, 96.2, 82.2, 52.4),
+    ("shift(4.0, uniform)", 1): (96.4, 99.6, 96.8, 85.2),
+    ("shift(4.0, uniform)", 10): (93.4, 96.8, 91.4, 63.4),
+    ("shift(8.0, uniform)", 1): (95.6, 99.0, 94.0, 78.0),
+    ("shift(8.0, uniform)", 10): (78.4, 40.0, 56.6, 22.6),
+    ("pure_noise", 1): (96.0, 97.8, 96.2, 72.8),
+}
+
+
+def eval_fields(cfg: DictConfig, schedule: str) -> dict:
+    fs = [1] if schedule in {make_time_sampler(s).spec for s in cfg.one_step_only} else cfg.fs
+    c = OmegaConf.to_container(cfg.closed_loop, resolve=True)
+    return {**c, "fs": [int(f) for f in fs]}
+
+
+def validate(cfg: DictConfig) -> None:
+    """Every schedule and the evaluation are checked before any training starts."""
+    if not cfg.schedules:
+        raise ValueError("schedules is empty")
+    if (
+        isinstance(cfg.parallel_runs, bool)
+        or not isinstance(cfg.parallel_runs, int)
+        or cfg.parallel_runs < 1
+    ):
+        raise ValueError(f"parallel_runs must be an integer >= 1, got {cfg.parallel_runs!r}")
+    specs = [make_time_sampler(s).spec for s in cfg.schedules]
+    if len(set(specs)) != len(specs):
+        raise ValueError(f"schedules lists one schedule twice: {specs}")
+    for schedule in specs:
+        fields = eval_fields(cfg, schedule)
+        EvalConfig(**{k: v for k, v in fields.items() if k != "videos"}, videos=0)
+    for override in cfg.train_overrides:
+        if "=" not in str(override):
+            raise ValueError(f"train_overrides entries are key=value, got {override!r}")
+
+
+def run_config(cfg: DictConfig, schedule: str, out_dir: Path) -> DictConfig:
+    """The ``tabletop_vla`` config of one schedule's policy and its closed-loop cell."""
+    return tabletop.compose_config(
+        str(cfg.train_preset),
+        [str(o) for o in cfg.train_overrides],
+        {
+            "schedule": schedule,
+            "out_dir": str(out_dir / "train"),
+            "data.path": str(cfg.data_path),
+            "device": str(cfg.device),
+            "threads": cfg.threads,
+            "logger": "none",
+            "closed_loop": eval_fields(cfg, schedule),
+        },
+    )
+
+
+def read_episodes(ev_dir: Path) -> list[dict]:
+    return [json.loads(line) for line in (ev_dir / "episodes.jsonl").read_text().splitlines()]
+
+
+def paper_table(suites: list[str]) -> str:
+    cols = [SUITES.index(s) for s in suites]
+    lines = ["| schedule | fs | " + " | ".join(suites) + " |", "|---|---|" + "---|" * len(suites)]
+    for (schedule, fs), values in PAPER.items():
+        lines.append(
+            f"| {schedule} | {fs} | " + " | ".join(f"{values[c]:.1f}" for c in cols) + " |"
+        )
+    return "\n".join(lines)
+
+
+def first_bar(rows: list[dict], bar: float = 0.6) -> str:
+    """The issue's first bar: uniform at fs=10 must reach ``bar`` mean success over spatial,
+    object and goal (the mean of the suite rates) before the table counts as a result."""
+    rates = success_rates(
+        [r for r in rows if r["schedule"] == "uniform" and r["fs"] == 10], lambda r: r["suite"]
+    )
+    suites = [s for s in ("spatial", "object", "goal") if s in rates]
+    if not suites:
+        return "First bar: no uniform fs=10 cell on spatial, object or goal yet."
+    mean = sum(rates[s]["rate"] for s in suites) / len(suites)
+    verdict = "met" if mean >= bar else "NOT met: the table below is not yet a result"
+    detail = ", ".join(f"{s} {100 * rates[s]['rate']:.1f}" for s in suites)
+    return (
+        f"First bar (uniform, fs=10, mean over {', '.join(suites)} >= {100 * bar:.0f}%): "
+        f"{100 * mean:.1f}% ({detail}): {verdict}."
+    )
+
+
+def claims(rows: list[dict]) -> list[Claim]:
+    """The paper's four claims, each decided on our episodes with a paired test (its
+    sentence, ``str(claim)``, is what ``results.json`` and the summary hold)."""
+    by = {}
+    for r in rows:
+        by.setdefault((r["schedule"], r["fs"]), []).append(r)
+    out = []
+    uniform1, uniform10 = by.get(("uniform", 1)), by.get(("uniform", 10))
+
+    def cmp(a, b):
+        c = paired_comparison(a, b)  # b - a
+        return c, (
+            f"{100 * c['rate_b']:.1f}% vs {100 * c['rate_a']:.1f}% "
+            f"(diff {100 * c['diff']:+.1f} [{100 * c['diff_low']:+.1f}, {100 * c['diff_high']:+.1f}], "
+            f"McNemar p={c['p_value']:.3g}, n={c['n']})"
+        )
+
+    def claim(text: str, holds: bool | None, verdict: str, why: str, sep: str = ": ") -> Claim:
+        return Claim(text, holds, why, sentence=f"{text}: {verdict}{sep}{why}")
+
+    shifts = [s for s, fs in by if s.startswith("shift(") and fs == 1]
+    if uniform1 and shifts:
+        parts, better = [], 0
+        for s in shifts:
+            c, text = cmp(uniform1, by[(s, 1)])
+            better += c["diff"] > 0 and c["p_value"] < 0.05
+            parts.append(f"{s}: {text}")
+        every = better == len(shifts)
+        out.append(
+            claim(
+                "(1) high-noise training improves fs=1 over uniform fs=1",
+                True if every else None,  # "holds for k of n": undecided
+                "holds" if every else f"holds for {better} of {len(shifts)}",
+                "(significant at p<0.05). " + "; ".join(parts),
+                sep=" ",
+            )
+        )
+    s4 = "shift(4.0, uniform)"
+    if (s4, 1) in by and (s4, 10) in by:
+        c, text = cmp(by[(s4, 10)], by[(s4, 1)])
+        holds = bool(c["diff"] >= 0 or c["p_value"] >= 0.05)
+        out.append(
+            claim(
+                "(2) under shift(4), fs=1 matches or beats fs=10",
+                holds,
+                "holds" if holds else "fails",
+                f"fs=1 {text}",
+            )
+        )
+    drops = {}
+    for s in shifts:
+        if (s, 10) in by and uniform10:
+            c, _ = cmp(uniform10, by[(s, 10)])
+            drops[s] = c["diff"]
+    if drops and any(s.startswith("shift(8") for s in drops):
+        worst = min(drops, key=drops.get)
+        detail = ", ".join(f"{s}: {100 * d:+.1f}" for s, d in drops.items())
+        holds = worst.startswith("shift(8")
+        out.append(
+            claim(
+                "(3) shift(8) hurts fs=10 most",
+                holds,
+                "holds" if holds else "fails",
+                f"(fs=10 change against uniform fs=10: {detail})",
+                sep=" ",
+            )
+        )
+    if ("pure_noise", 1) in by and uniform1:
+        c, text = cmp(uniform1, by[("pure_noise", 1)])
+        holds = bool(c["diff"] >= 0 or c["p_value"] >= 0.05)
+        out.append(
+            claim(
+                "(4) pure noise is competitive at one step (not significantly below uniform fs=1)",
+                holds,
+                "holds" if holds else "fails",
+                f"pure noise {text}",
+            )
+        )
+    return out
+
+
+@hydra.main(
+    config_path="pkg://torchrl_flowvla.experiments.conf.tabletop_schedules",
+    config_name="config",
+    version_base="1.3",
+)
+def main(cfg: DictConfig) -> None:
+    run = start_run(cfg, "tabletop_schedules", validate)
+    out_dir = run.out_dir
+
+    # 1-2. one policy per schedule and its closed-loop cells (each cached and resumable)
+    specs = [make_time_sampler(s).spec for s in cfg.schedules]
+    cfgs = [run_config(cfg, spec, out_dir) for spec in specs]
+    done = []
+    if not (Path(cfg.data_path) / "manifest.json").exists():  # the first run writes the demos,
+        done = tabletop.train_many(cfgs[:1], evaluate=True)  # alone (no two writers)
+    done += tabletop.train_many(cfgs[len(done) :], int(cfg.parallel_runs), evaluate=True)
+    ev_dirs = [ev_dir for _, ev_dir in done]
+    rows = []
+    for schedule, ev_dir in zip(specs, ev_dirs, strict=True):
+        rows += read_episodes(ev_dir)
+        print(f"[tabletop_schedules] {schedule}: {len(read_episodes(ev_dir))} episodes ({ev_dir})")
+
+    # 3. tables, figure, the paper's numbers and its claims
+    suites = [s for s in SUITES if s in {r["suite"] for r in rows}]
+    fss = sorted({r["fs"] for r in rows})
+    policies = [ev_dir.parent.parent for ev_dir in ev_dirs]  # runs/<key>/closed_loop/<cell>
+    training_s = sum(
+        training_seconds(json.loads((p / "results.json").read_text())) for p in policies
+    )
+    episodes_s = sum(float(r.get("wall_s", 0.0)) for r in rows) / int(cfg.closed_loop.workers)
+    run.write_results(
+        result_rows(rows, experiment="tabletop_schedules"),
+        claims=[str(c) for c in claims(rows)],  # what PAPER.md lists (Claim.parse reads them)
+        policies=[str(p) for p in policies],
+        training_s=round(training_s, 1),
+        episodes_s=round(episodes_s, 1),
+        compute_s=round(training_s + episodes_s, 1),
+    )
+    plot_suite_trends(
+        rows,
+        out_dir / "figure_schedules.png",
+        title=f"tabletop time-schedule controls ({run.preset})",
+    )
+    overall = success_rates(rows, lambda r: (r["schedule"], r["fs"]))
+    n_jobs = len({(r["suite"], r["task"], r["init_index"]) for r in rows})
+    lines = [
+        f"# tabletop_schedules: the H10 time-schedule table, preset `{run.preset}`",
+        "",
+        f"{n_jobs} episodes per cell ({', '.join(suites)}; init states "
+        f"0..{cfg.closed_loop.init_states - 1} per task, never a demo's), r={rows[0]['r']}, "
+        f"H={rows[0]['H']}, paired: every cell runs the same init states and noise seeds. "
+        f"Policies from tabletop_vla preset `{cfg.train_preset}`. Compute, cached work "
+        f"included: {training_s:.0f} s of training ({len(policies)} policies) and "
+        f"{episodes_s:.0f} s of episodes; this invocation {run.elapsed:.0f} s.",
+        "",
+        first_bar(rows),
+        "",
+        "## Ours: success (%), Wilson 95% half-width",
+        "",
+        schedule_table(rows),
+        "",
+        "## The paper (standard LIBERO, its H10 time-schedule table)",
+        "",
+        paper_table(suites),
+        "",
+        f"## Paired fs={fss[0]} against fs={fss[-1]}",
+        "",
+        paired_table([r for r in rows if (r["schedule"], fss[-1]) in overall], fss[0], fss[-1]),
+        "",
+        "## The paper's claims at this scale",
+        "",
+        *[f"- {c}" for c in claims(rows)],
+        "",
+        "Mean over suites at fs=1: "
+        + ", ".join(
+            f"{s}: {rate_cell(overall.get((s, 1)))}"
+            for s in dict.fromkeys(r["schedule"] for r in rows)
+        ),
+        "",
+    ]
+    atomic_write_text(out_dir / "summary.md", "\n".join(lines))
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
