@@ -22,7 +22,13 @@ def table_lines(path: Path, root: Path) -> list[str]:
 
 def result_rows(path: Path) -> tuple[list, object]:
     results = json.loads(path.read_text())
-    rows = [r for r in results.get("rows", []) if r.get("metric") != "query_latency_ms"]
+    if isinstance(results, list):  # a file of rows only (a training run's results)
+        results = {"rows": results}
+    rows = [
+        r
+        for r in results.get("rows", [])
+        if not (isinstance(r, dict) and r.get("metric") == "query_latency_ms")
+    ]
     return rows, results.get("claims")
 
 

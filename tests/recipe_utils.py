@@ -22,3 +22,17 @@ def recipe_config(name: str, *overrides: str, preset: str = "ci"):
     conf = conf_dir(name)  # every recipe's config lives in the package
     with initialize_config_dir(str(conf), version_base="1.3"):
         return compose("config", overrides=[f"preset={preset}", "out_dir=/tmp/unused", *overrides])
+
+
+def run_recipe(script: str, *overrides: str, cwd=ROOT, timeout: int = 900):
+    """``python recipes/<script> OVERRIDES`` as a user runs it (the CLI end to end)."""
+    import subprocess
+    import sys
+
+    return subprocess.run(
+        [sys.executable, str(ROOT / "recipes" / script), *overrides],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )

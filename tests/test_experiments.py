@@ -261,3 +261,15 @@ def test_claims_are_dataclasses_with_a_three_valued_verdict():
             assert all(isinstance(c, Claim) and c.holds in (True, False, None) for c in claims)
             seen += len(claims)
     assert seen >= 20
+
+
+def test_a_judged_claim_must_read_back_as_decided():
+    from torchrl_flowvla.experiments.claims import Claim
+
+    c = Claim.judged("shift(4) beats uniform", False, "does not hold", "40% vs 60%")
+    assert str(c) == "shift(4) beats uniform: does not hold: 40% vs 60%"
+    assert (Claim.parse(str(c)).text, Claim.parse(str(c)).holds) == (c.text, False)
+    partial = Claim.judged("a beats b at each H", None, "holds at 2 of 3", "(...)", sep=" ")
+    assert Claim.parse(str(partial)).holds is None
+    with pytest.raises(ValueError, match="reads back as holds=None"):
+        Claim.judged("a beats b at each H", True, "holds at 2 of 3", "(...)", sep=" ")

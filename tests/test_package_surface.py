@@ -76,3 +76,20 @@ def test_a_bad_mujoco_gl_is_refused_by_name(monkeypatch):
         gl_backend()
     monkeypatch.delenv("MUJOCO_GL")
     assert gl_backend() == "egl"
+
+
+def test_the_integrations_surface_loads_each_bridge_on_first_use():
+    code = (
+        "import sys, torchrl_flowvla.integrations as i\n"
+        "print(sorted(m for m in ('websockets', 'msgpack', 'vla_eval') if m in sys.modules))\n"
+        "print(' '.join(i.__all__))"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    loaded, names = done.stdout.splitlines()
+    assert loaded == "[]" and {"PolicyServer", "FlowVLAModelServer"} <= set(names.split())
+    pytest.importorskip("msgpack")
+    pytest.importorskip("websockets")
+    import torchrl_flowvla.integrations as integrations
+
+    assert integrations.PolicyAdapter.__module__ == "torchrl_flowvla.integrations.openpi"

@@ -4,12 +4,10 @@ the table beside the paper's, and config errors before any training."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
-from recipe_utils import load_recipe, recipe_config
+from recipe_utils import load_recipe, recipe_config, run_recipe
 
 ROOT = Path(__file__).resolve().parents[1]
 RECIPE = ROOT / "recipes" / "tabletop_schedules" / "run.py"
@@ -17,13 +15,7 @@ recipe = load_recipe("tabletop_schedules")
 
 
 def run(*overrides):
-    return subprocess.run(
-        [sys.executable, str(RECIPE), *overrides],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=900,
-    )
+    return run_recipe("tabletop_schedules/run.py", *overrides)
 
 
 @pytest.fixture(scope="module")

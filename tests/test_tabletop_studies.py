@@ -278,10 +278,12 @@ def test_condition_claims_come_out_badly_when_the_rows_say_so():
 
     full = rows("full", [True] * 20)
     dead = check_claims(full + rows("no state (drop)", [False] * 20), ["spatial", "goal"], 1)
-    assert any(c.startswith("no state is catastrophic") and ": holds:" in c for c in dead)
+    [state] = [c for c in dead if c.text.startswith("no state is catastrophic")]
+    assert state.holds is True and ": holds:" in str(state)
     alive = check_claims(full + rows("no state (drop)", [True] * 20), ["spatial", "goal"], 1)
-    assert any(c.startswith("no state is catastrophic") and "does not hold" in c for c in alive)
-    assert any("0 of 1 degrade" in c for c in alive)  # removing it did not hurt
+    [state] = [c for c in alive if c.text.startswith("no state is catastrophic")]
+    assert state.holds is False and "does not hold" in str(state)
+    assert any("0 of 1 degrade" in str(c) for c in alive)  # removing it did not hurt
 
 
 def test_padded_claims_follow_the_papers_sign_per_cell():
@@ -308,8 +310,10 @@ def test_padded_claims_follow_the_papers_sign_per_cell():
     cells = rows(s3, 1, "Mask4", 18) + rows(s3, 1, "Full32", 2)
     cells += rows(s3, 10, "Mask4", 12) + rows(s3, 10, "Full32", 8)
     fs1, fs10 = check_claims(cells)
-    assert fs1.startswith(f"{s3}, fs=1: Mask beats Full32") and "holds (significant)" in fs1
-    assert fs10.startswith(f"{s3}, fs=10: Full32 beats Mask") and "does not hold" in fs10
+    assert fs1.text.startswith(f"{s3}, fs=1: Mask beats Full32") and fs1.holds is True
+    assert "holds (significant)" in str(fs1)
+    assert fs10.text.startswith(f"{s3}, fs=10: Full32 beats Mask") and fs10.holds is False
+    assert "does not hold" in str(fs10)
 
 
 def test_paper_md_marks_a_step_partial_from_its_results_not_a_later_killed_run(tmp_path):

@@ -1,23 +1,15 @@
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
-from recipe_utils import load_recipe, recipe_config
+from recipe_utils import load_recipe, recipe_config, run_recipe
 
 ROOT = Path(__file__).resolve().parents[1]
 RECIPE = ROOT / "recipes" / "toy_ring" / "train.py"
 
 
 def run(*overrides, cwd=ROOT):
-    return subprocess.run(
-        [sys.executable, str(RECIPE), *overrides],
-        cwd=cwd,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
+    return run_recipe("toy_ring/train.py", *overrides, cwd=cwd, timeout=600)
 
 
 @pytest.fixture(scope="module")

@@ -1,13 +1,4 @@
-"""Class-to-image (paper Section 4): the sparse-condition contrast, a U-shaped v-MSE profile.
-
-The experiment is :mod:`torchrl_flowvla.experiments.class_to_image` (its config and presets:
-``torchrl_flowvla/experiments/conf/class_to_image/``); this script is its Hydra main.
-
-    python recipes/class_to_image/train.py preset=ci|cpu|paper ...
-    python -m torchrl_flowvla.experiments.class_to_image preset=ci|cpu|paper ...   # the same
-"""
-
-from __future__ import annotations
+"""Class-to-image, the sparse-condition contrast (paper Section 4): :mod:`torchrl_flowvla.experiments.class_to_image` (usage there)."""
 
 from torchrl_flowvla.experiments.class_to_image import main
 

@@ -10,7 +10,7 @@ import json
 import re
 from pathlib import Path
 
-__all__ = ["Claim", "class_to_image_claims", "mnist_claims", "toy_claims"]
+__all__ = ["Claim", "class_to_image_claims", "mnist_claims", "toy_claims", "untestable"]
 
 #: how a claim's sentence names its verdict, after ``TEXT: ``; the first that matches wins
 _VERDICTS = re.compile(
@@ -46,6 +46,23 @@ class Claim:
         return f"{self.text}: {verdict}: {self.why}" if self.why else f"{self.text}: {verdict}"
 
     @classmethod
+    def judged(
+        cls, text: str, holds: bool | None, verdict: str, why: str = "", *, sep: str = ": "
+    ) -> Claim:
+        """A claim decided by code (``holds``), written as ``TEXT: VERDICT<sep>WHY``. The
+        sentence must read back (:meth:`parse`) as the same text and verdict, so what
+        ``results.json`` keeps is never judged differently from what the code decided."""
+        sentence = f"{text}: {verdict}{sep}{why}" if why else f"{text}: {verdict}"
+        claim = cls(text, holds, why, sentence=sentence)
+        back = cls.parse(sentence)
+        if (back.text, back.holds) != (text, holds):
+            raise ValueError(
+                f"the claim {sentence!r} reads back as holds={back.holds!r} (text "
+                f"{back.text!r}), not as decided (holds={holds!r})"
+            )
+        return claim
+
+    @classmethod
     def parse(cls, sentence: str) -> Claim:
         """A claim from the sentence an experiment wrote (``TEXT: VERDICT[: WHY]``):
         "holds" is True, "does not hold" and "fails" False; "holds (not significant)",
@@ -66,7 +83,8 @@ class Claim:
         return cls(sentence[: m.start()], holds, why, sentence)
 
 
-def _untestable(why: str) -> Claim:
+def untestable(why: str) -> Claim:
+    """The claim a result cannot decide: ``not testable: WHY``."""
     return Claim("not testable", None, why, sentence=f"not testable: {why}")
 
 
@@ -130,7 +148,7 @@ def toy_claims(folder: Path) -> list[Claim]:
                     ", ".join(f"{c} {g:.3f}" for c, g in zip(order, gaps, strict=False)),
                 )
             )
-    return out or [_untestable("the toy's results hold fewer than two conditions")]
+    return out or [untestable("the toy's results hold fewer than two conditions")]
 
 
 def mnist_claims(folder: Path) -> list[Claim]:
@@ -178,7 +196,7 @@ def mnist_claims(folder: Path) -> list[Claim]:
                     f"{100 * best:.1f}% at fs=1",
                 )
             )
-    return out or [_untestable("no exact-match rows")]
+    return out or [untestable("no exact-match rows")]
 
 
 def class_to_image_claims(folder: Path) -> list[Claim]:
@@ -209,4 +227,4 @@ def class_to_image_claims(folder: Path) -> list[Claim]:
                 f"{100 * a:.1f}% vs {100 * b:.1f}%",
             )
         )
-    return out or [_untestable("no uniform rows")]
+    return out or [untestable("no uniform rows")]

@@ -11,6 +11,7 @@ with a uniform schedule and with pure noise (t = 0 only). Reported on held-out d
 Paper coordinate: t = 0 is noise, t = 1 is data. r and H do not apply (null in results.json).
 
     python recipes/class_to_image/train.py preset=ci|cpu|paper out_dir=... [cifar_dir=...]
+    python -m torchrl_flowvla.experiments.class_to_image preset=ci|cpu|paper out_dir=... [cifar_dir=...]   # the same
 """
 
 from __future__ import annotations

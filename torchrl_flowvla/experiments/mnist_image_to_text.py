@@ -14,6 +14,7 @@ Paper coordinate: t = 0 is noise, t = 1 is data. The target is one sequence per 
 execution knobs r and H of the VLA tables do not apply (null in results.json).
 
     python recipes/mnist_image_to_text/train.py preset=ci|cpu|paper out_dir=...
+    python -m torchrl_flowvla.experiments.mnist_image_to_text preset=ci|cpu|paper out_dir=...   # the same
 """
 
 from __future__ import annotations

@@ -13,6 +13,7 @@ controls), with paired one-step against ten-step comparisons.
 Paper coordinate: ``t = 0`` is noise, ``t = 1`` is data.
 
     python recipes/tabletop_schedules/run.py preset=ci|cpu|paper data_path=... out_dir=...
+    python -m torchrl_flowvla.experiments.tabletop_schedules preset=ci|cpu|paper data_path=... out_dir=...   # the same
 """
 
 from __future__ import annotations
@@ -147,9 +148,6 @@ def claims(rows: list[dict]) -> list[Claim]:
             f"McNemar p={c['p_value']:.3g}, n={c['n']})"
         )
 
-    def claim(text: str, holds: bool | None, verdict: str, why: str, sep: str = ": ") -> Claim:
-        return Claim(text, holds, why, sentence=f"{text}: {verdict}{sep}{why}")
-
     shifts = [s for s, fs in by if s.startswith("shift(") and fs == 1]
     if uniform1 and shifts:
         parts, better = [], 0
@@ -159,7 +157,7 @@ def claims(rows: list[dict]) -> list[Claim]:
             parts.append(f"{s}: {text}")
         every = better == len(shifts)
         out.append(
-            claim(
+            Claim.judged(
                 "(1) high-noise training improves fs=1 over uniform fs=1",
                 True if every else None,  # "holds for k of n": undecided
                 "holds" if every else f"holds for {better} of {len(shifts)}",
@@ -172,7 +170,7 @@ def claims(rows: list[dict]) -> list[Claim]:
         c, text = cmp(by[(s4, 10)], by[(s4, 1)])
         holds = bool(c["diff"] >= 0 or c["p_value"] >= 0.05)
         out.append(
-            claim(
+            Claim.judged(
                 "(2) under shift(4), fs=1 matches or beats fs=10",
                 holds,
                 "holds" if holds else "fails",
@@ -189,7 +187,7 @@ def claims(rows: list[dict]) -> list[Claim]:
         detail = ", ".join(f"{s}: {100 * d:+.1f}" for s, d in drops.items())
         holds = worst.startswith("shift(8")
         out.append(
-            claim(
+            Claim.judged(
                 "(3) shift(8) hurts fs=10 most",
                 holds,
                 "holds" if holds else "fails",
@@ -201,7 +199,7 @@ def claims(rows: list[dict]) -> list[Claim]:
         c, text = cmp(uniform1, by[("pure_noise", 1)])
         holds = bool(c["diff"] >= 0 or c["p_value"] >= 0.05)
         out.append(
-            claim(
+            Claim.judged(
                 "(4) pure noise is competitive at one step (not significantly below uniform fs=1)",
                 holds,
                 "holds" if holds else "fails",

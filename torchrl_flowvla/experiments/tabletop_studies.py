@@ -16,6 +16,7 @@ the paper's, the claims checked with paired tests) and the paper's figure.
 
     python recipes/tabletop_studies/run.py study=conditions preset=ci|cpu|paper \\
         data_path=... root=results
+    python -m torchrl_flowvla.experiments.tabletop_studies study=conditions ...   # the same
 
 Paper coordinate: ``t = 0`` is noise, ``t = 1`` is data.
 """
@@ -56,6 +57,7 @@ def main(cfg: DictConfig) -> None:
     run = start_run(cfg, f"tabletop_{cfg.study}", validate)
     ledger = Ledger()
     report = STUDIES[cfg.study].run(cfg, run, ledger)
+    report["claims"] = [str(c) for c in report["claims"]]  # each Claim's sentence
     sizes = [r["n"] for r in report["rows"] if r.get("n") is not None and r.get("suite") != "all"]
     if sizes and min(sizes) < MIN_CELL:  # the ci preset: the pipeline, not a result
         report["claims"] = [

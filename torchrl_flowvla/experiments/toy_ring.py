@@ -10,6 +10,7 @@ Paper coordinate: t = 0 is noise, t = 1 is data. Toy targets are single 2-D poin
 execution knobs r and H do not apply (written as null in results.json).
 
     python recipes/toy_ring/train.py preset=ci|cpu|paper out_dir=...
+    python -m torchrl_flowvla.experiments.toy_ring preset=ci|cpu|paper out_dir=...   # the same
 """
 
 from __future__ import annotations

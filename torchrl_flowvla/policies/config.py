@@ -13,6 +13,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from torchrl_flowvla._checks import is_int
+from torchrl_flowvla._fields import DictFields
 from torchrl_flowvla.components.encoders import POOLINGS
 from torchrl_flowvla.components.time_samplers import make_time_sampler
 
@@ -117,7 +118,7 @@ def _int(name: str, value: Any, low: int) -> int:
 
 
 @dataclasses.dataclass(frozen=True)
-class FlowVLAConfig:
+class FlowVLAConfig(DictFields):
     """The policy's configuration. Paper coordinate for the schedule (``t = 0`` noise).
 
     Attributes:
@@ -155,6 +156,8 @@ class FlowVLAConfig:
             means the paper's tiny sizes.
         freeze_backbone: the SigLIP, projector and Gemma weights are not trained.
     """
+
+    LIST_FIELDS = ("cameras", "drop", "vocab")  # to_dict's lists (not a field)
 
     H: int = 10
     action_dim: int = 4
@@ -315,20 +318,6 @@ class FlowVLAConfig:
         return tuple(c for c in self.cameras if CAMERA_COMPONENT[c] not in self.drop)
 
     # -- dict round trip -------------------------------------------------------------------
-    def to_dict(self) -> dict:
-        out = dataclasses.asdict(self)  # vlm: a nested dict (or None)
-        for name in ("cameras", "drop", "vocab"):
-            out[name] = list(out[name])
-        return out
-
-    @classmethod
-    def from_dict(cls, data: Mapping) -> FlowVLAConfig:
-        data = dict(data)
-        unknown = sorted(set(data) - {f.name for f in dataclasses.fields(cls)})
-        if unknown:
-            raise ValueError(f"FlowVLAConfig got unknown fields {unknown}")
-        return cls(**data)
-
     def replace(self, **changes) -> FlowVLAConfig:
         return dataclasses.replace(self, **changes)
 

@@ -39,6 +39,7 @@ from torch import nn
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 from tqdm.auto import tqdm
 
+from torchrl_flowvla._fields import DictFields
 from torchrl_flowvla.training.schedules import warmup_cosine
 
 __all__ = [
@@ -76,13 +77,15 @@ def _positive(name, value, *, integer=False, allow_zero=False):
 
 
 @dataclasses.dataclass(frozen=True)
-class TrainerConfig:
+class TrainerConfig(DictFields):
     """Optimization, schedule and bookkeeping. Defaults are the paper's VLA values.
 
     ``lr`` is the peak learning rate; a group's rate is ``lr * lr_mult`` (the encoders use
     ``backbone_lr_mult``). ``warmup_steps`` linear warmup, then cosine to ``final_lr``
     (scaled by the same multiplier). ``ema_decay`` None disables the EMA.
     """
+
+    LIST_FIELDS = ("betas",)  # to_dict's lists (not a field)
 
     steps: int
     lr: float = 1e-4
@@ -148,21 +151,10 @@ class TrainerConfig:
         return cls(**values)
 
     def to_dict(self) -> dict:
-        out = dataclasses.asdict(self)
-        out["betas"] = list(out["betas"])
+        out = super().to_dict()
         if out["keep_every"] is None:  # absent while unset: earlier checkpoints still resume
             out.pop("keep_every")
         return out
-
-    @classmethod
-    def from_dict(cls, data: Mapping) -> TrainerConfig:
-        data = dict(data)
-        unknown = sorted(set(data) - {f.name for f in dataclasses.fields(cls)})
-        if unknown:
-            raise ValueError(f"TrainerConfig got unknown fields {unknown}")
-        if "betas" in data:
-            data["betas"] = tuple(data["betas"])
-        return cls(**data)
 
 
 # -------------------------------------------------------------------------- RNG states

@@ -26,6 +26,7 @@ from torchrl_flowvla.envs import SUITES
 from torchrl_flowvla.evaluation.closed_loop import EvalConfig, Evaluator
 from torchrl_flowvla.evaluation.tables import EPISODE, paired_comparison, result_rows, success_rates
 from torchrl_flowvla.experiments import tabletop
+from torchrl_flowvla.experiments.claims import Claim
 from torchrl_flowvla.policies import FlowVLAPolicy
 from torchrl_flowvla.policies.checkpoint import load_policy
 from torchrl_flowvla.policies.modules import SchemaError
@@ -219,7 +220,7 @@ def evaluate(
 def study_report(
     experiment: str,
     rows: Sequence[dict],
-    claims: Sequence[str],
+    claims: Sequence[Claim | str],
     summary: Sequence[str],
     *,
     recipe_key: str = "recipe",
@@ -229,7 +230,7 @@ def study_report(
     claims, and its summary lines ending in the claims section."""
     return {
         "rows": result_rows(rows, experiment=experiment, recipe_key=recipe_key),
-        "claims": list(claims),
+        "claims": [str(c) for c in claims],  # each Claim's sentence
         "summary": [
             *summary,
             "## The paper's claims at this scale",

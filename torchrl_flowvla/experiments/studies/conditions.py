@@ -15,6 +15,7 @@ from torchrl_flowvla.evaluation.tables import (
     schedule_table,
     success_rates,
 )
+from torchrl_flowvla.experiments.claims import Claim
 from torchrl_flowvla.experiments.studies.common import (
     Ledger,
     PolicySpec,
@@ -136,7 +137,7 @@ def run(cfg: DictConfig, run, ledger: Ledger) -> dict:
     )
 
 
-def check_claims(rows: list[dict], suites: list[str], fs: int) -> list[str]:
+def check_claims(rows: list[dict], suites: list[str], fs: int) -> list[Claim]:
     """No-state near zero; no-image non-trivial; no-prompt hurts goal most (each way)."""
     at = [r for r in rows if r["fs"] == fs]
     by = {}
@@ -145,22 +146,24 @@ def check_claims(rows: list[dict], suites: list[str], fs: int) -> list[str]:
     out = []
     full = by.get("full", [])
     for way in WAYS:
-        state = by.get(f"no state ({way})")
-        if state:
-            s = success_rates(state, lambda r: "all")["all"]
-            verdict = "holds" if s["high"] <= 0.15 else "does not hold"
-            out.append(
-                f"no state is catastrophic (near zero; Wilson upper bound <= 15%), {way}: "
-                f"{verdict}: {100 * s['rate']:.1f}% [{100 * s['low']:.1f}, {100 * s['high']:.1f}]"
-            )
-        image = by.get(f"no image ({way})")
-        if image:
-            s = success_rates(image, lambda r: "all")["all"]
-            verdict = "holds" if s["low"] > 0.05 else "does not hold"
-            out.append(
-                f"no image keeps non-trivial success (Wilson lower bound > 5%), {way}: "
-                f"{verdict}: {100 * s['rate']:.1f}% [{100 * s['low']:.1f}, {100 * s['high']:.1f}]"
-            )
+        for component, text, decide in (
+            ("state", "no state is catastrophic (near zero; Wilson upper bound <= 15%)",
+             lambda s: s["high"] <= 0.15),
+            ("image", "no image keeps non-trivial success (Wilson lower bound > 5%)",
+             lambda s: s["low"] > 0.05),
+        ):  # fmt: skip
+            ablated = by.get(f"no {component} ({way})")
+            if ablated:
+                s = success_rates(ablated, lambda r: "all")["all"]
+                holds = decide(s)
+                out.append(
+                    Claim.judged(
+                        f"{text}, {way}",
+                        holds,
+                        "holds" if holds else "does not hold",
+                        f"{100 * s['rate']:.1f}% [{100 * s['low']:.1f}, {100 * s['high']:.1f}]",
+                    )
+                )
         prompt = by.get(f"no prompt ({way})")
         if prompt and full and len(suites) > 1:
             drops = {}
@@ -172,17 +175,29 @@ def check_claims(rows: list[dict], suites: list[str], fs: int) -> list[str]:
             worst = min(drops, key=lambda s: drops[s][0]["diff"])
             verdict = "holds" if worst == "goal" else f"does not hold (worst: {worst})"
             detail = "; ".join(f"{s}: {t}" for s, (_, t) in drops.items())
-            out.append(f"no prompt hurts the goal suite most, {way}: {verdict}. {detail}")
+            out.append(
+                Claim.judged(
+                    f"no prompt hurts the goal suite most, {way}",
+                    worst == "goal",
+                    verdict,
+                    detail,
+                    sep=". ",
+                )
+            )
     for way in WAYS:
         names = [n for n in by if n.endswith(f"({way})")]
         if names and full:
             base = mean_over_suites(full)
             worse = sum(mean_over_suites(by[n]) < base for n in names)
-            out.append(
-                f"removing any component degrades success, {way}: "
-                f"{'holds' if worse == len(names) else f'{worse} of {len(names)} degrade'} "
+            why = (
                 f"(full {100 * base:.1f}%: "
                 + ", ".join(f"{n} {100 * mean_over_suites(by[n]):.1f}%" for n in names)
                 + ")"
             )
+            text = f"removing any component degrades success, {way}"
+            if worse == len(names):
+                out.append(Claim.judged(text, True, "holds", why, sep=" "))
+            else:  # the sentence names no verdict: undecided, as it has always been read
+                sentence = f"{text}: {worse} of {len(names)} degrade {why}"
+                out.append(Claim(sentence, None, sentence=sentence))
     return out

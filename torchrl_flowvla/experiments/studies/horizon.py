@@ -12,19 +12,8 @@ from torchrl_flowvla.evaluation.tables import (
     paired_table,
     schedule_table,
 )
-from torchrl_flowvla.experiments.studies.common import (
-    Ledger,
-    check_eval,
-    check_horizons,
-    evaluate,
-    load,
-    long_cell,
-    long_policy,
-    paired_text,
-    plot_rate_lines,
-    study_report,
-    train_all,
-)
+from torchrl_flowvla.experiments.claims import Claim, untestable
+from torchrl_flowvla.experiments.studies import common
 
 # The paper's horizon trend is a figure without numbers; its text: "As the horizon grows ...
 # the one-step advantage shrinks. Under uniform ... multi-step decoding gradually
@@ -37,11 +26,11 @@ def validate(cfg: DictConfig) -> None:
     Hs = [int(x) for x in h.H]
     if not Hs or len(set(Hs)) != len(Hs):
         raise ValueError(f"horizon.H must list distinct horizons, got {list(h.H)}")
-    check_horizons(cfg, Hs)
+    common.check_horizons(cfg, Hs)
     for s in h.schedules:
         make_time_sampler(s)
     for H in Hs:
-        check_eval(cfg, H, **long_cell(cfg, H))
+        common.check_eval(cfg, H, **common.long_cell(cfg, H))
 
 
 def cells(cfg: DictConfig) -> list[tuple[int, str]]:
@@ -50,16 +39,18 @@ def cells(cfg: DictConfig) -> list[tuple[int, str]]:
     ]
 
 
-def run(cfg: DictConfig, run, ledger: Ledger) -> dict:
+def run(cfg: DictConfig, run, ledger: common.Ledger) -> dict:
     grid = cells(cfg)
-    specs = [long_policy(cfg, s, H) for H, s in grid]
-    run_dirs = train_all(cfg, ledger, specs)
+    specs = [common.long_policy(cfg, s, H) for H, s in grid]
+    run_dirs = common.train_all(cfg, ledger, specs)
     rows = []
     for (H, s), spec, d in zip(grid, specs, run_dirs, strict=True):
         label = {"recipe": f"H{H} {s}", "schedule": s}
-        rows += evaluate(cfg, ledger, load(cfg, spec, d), d, label, **long_cell(cfg, H))
+        rows += common.evaluate(
+            cfg, ledger, common.load(cfg, spec, d), d, label, **common.long_cell(cfg, H)
+        )
     claims = check_claims(rows, cfg)
-    plot_rate_lines(
+    common.plot_rate_lines(
         rows,
         "H",
         Path(cfg.out_dir) / "figure_horizon.png",
@@ -89,47 +80,61 @@ def run(cfg: DictConfig, run, ledger: Ledger) -> dict:
         "outperforms one-step; high noise still improves one-step over uniform at each H.",
         "",
     ]
-    return study_report("tabletop_horizon", rows, claims, summary)
+    return common.study_report("tabletop_horizon", rows, claims, summary)
 
 
 def _pick(rows, H, schedule, fs):
     return [r for r in rows if r["H"] == H and r["schedule"] == schedule and r["fs"] == fs]
 
 
-def check_claims(rows: list[dict], cfg: DictConfig) -> list[str]:
+def check_claims(rows: list[dict], cfg: DictConfig) -> list[Claim]:
     Hs = sorted({r["H"] for r in rows})
     schedules = list(dict.fromkeys(r["schedule"] for r in rows))
     fss = sorted({r["fs"] for r in rows})
     out = []
     if len(fss) < 2 or len(Hs) < 2:
-        return ["not testable: needs two fs and two horizons"]
+        return [untestable("needs two fs and two horizons")]
     lo, hi = fss[0], fss[-1]
     for s in schedules:
-        adv = {H: paired_text(_pick(rows, H, s, hi), _pick(rows, H, s, lo)) for H in Hs}
+        adv = {H: common.paired_text(_pick(rows, H, s, hi), _pick(rows, H, s, lo)) for H in Hs}
         first, last = adv[Hs[0]][0]["diff"], adv[Hs[-1]][0]["diff"]
         out.append(
-            f"{s}: the one-step advantage (fs={lo} - fs={hi}) shrinks from H{Hs[0]} to "
-            f"H{Hs[-1]}: {'holds' if last < first else 'does not hold'} ("
-            + "; ".join(f"H{H}: {t}" for H, (_, t) in adv.items())
-            + ")"
+            Claim.judged(
+                f"{s}: the one-step advantage (fs={lo} - fs={hi}) shrinks from H{Hs[0]} to "
+                f"H{Hs[-1]}",
+                last < first,
+                "holds" if last < first else "does not hold",
+                "(" + "; ".join(f"H{H}: {t}" for H, (_, t) in adv.items()) + ")",
+                sep=" ",
+            )
         )
     uniform = make_time_sampler("uniform").spec
     if uniform in schedules:
-        c, text = paired_text(_pick(rows, Hs[-1], uniform, hi), _pick(rows, Hs[-1], uniform, lo))
+        c, text = common.paired_text(
+            _pick(rows, Hs[-1], uniform, hi), _pick(rows, Hs[-1], uniform, lo)
+        )
         out.append(
-            f"under uniform, fs={hi} outperforms fs={lo} at H{Hs[-1]}: "
-            f"{'holds' if c['diff'] < 0 else 'does not hold'}: fs={lo} {text}"
+            Claim.judged(
+                f"under uniform, fs={hi} outperforms fs={lo} at H{Hs[-1]}",
+                c["diff"] < 0,
+                "holds" if c["diff"] < 0 else "does not hold",
+                f"fs={lo} {text}",
+            )
         )
     for s in [x for x in schedules if x != uniform and uniform in schedules]:
         wins, parts = 0, []
         for H in Hs:
-            c, text = paired_text(_pick(rows, H, uniform, lo), _pick(rows, H, s, lo))
+            c, text = common.paired_text(_pick(rows, H, uniform, lo), _pick(rows, H, s, lo))
             wins += c["diff"] >= 0
             parts.append(f"H{H}: {text}")
+        every = wins == len(Hs)
         out.append(
-            f"{s} beats uniform at fs={lo} at each H: "
-            f"{'holds' if wins == len(Hs) else f'holds at {wins} of {len(Hs)}'} ("
-            + "; ".join(parts)
-            + ")"
+            Claim.judged(
+                f"{s} beats uniform at fs={lo} at each H",
+                True if every else None,  # "holds at k of n": undecided
+                "holds" if every else f"holds at {wins} of {len(Hs)}",
+                "(" + "; ".join(parts) + ")",
+                sep=" ",
+            )
         )
     return out

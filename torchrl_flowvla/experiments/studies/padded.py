@@ -15,19 +15,8 @@ from torchrl_flowvla.evaluation.tables import (
     rate_cell,
     success_rates,
 )
-from torchrl_flowvla.experiments.studies.common import (
-    Ledger,
-    check_eval,
-    check_horizons,
-    evaluate,
-    load,
-    long_cell,
-    long_policy,
-    paired_text,
-    paper_rows,
-    study_report,
-    train_all,
-)
+from torchrl_flowvla.experiments.claims import Claim
+from torchrl_flowvla.experiments.studies import common
 
 # The paper's table (LIBERO-Long, success %): recipe -> fs=1 Mask7, Full32, fs=10 Mask7, Full32.
 PAPER = {
@@ -39,21 +28,23 @@ SUPERVISION = {False: "Mask4", True: "Full32"}
 
 def validate(cfg: DictConfig) -> None:
     H = int(cfg.padded.H)
-    check_horizons(cfg, [H])
+    common.check_horizons(cfg, [H])
     for s in cfg.padded.schedules:
         make_time_sampler(s)
-    check_eval(cfg, H, **long_cell(cfg, H))
+    common.check_eval(cfg, H, **common.long_cell(cfg, H))
 
 
-def run(cfg: DictConfig, run, ledger: Ledger) -> dict:
+def run(cfg: DictConfig, run, ledger: common.Ledger) -> dict:
     H = int(cfg.padded.H)
     grid = [(make_time_sampler(s).spec, p) for s in cfg.padded.schedules for p in (False, True)]
-    specs = [long_policy(cfg, s, H, padded=p) for s, p in grid]
-    run_dirs = train_all(cfg, ledger, specs)
+    specs = [common.long_policy(cfg, s, H, padded=p) for s, p in grid]
+    run_dirs = common.train_all(cfg, ledger, specs)
     rows = []
     for (s, p), spec, d in zip(grid, specs, run_dirs, strict=True):
         label = {"schedule": s, "supervision": SUPERVISION[p], "recipe": f"{s} {SUPERVISION[p]}"}
-        rows += evaluate(cfg, ledger, load(cfg, spec, d), d, label, **long_cell(cfg, H))
+        rows += common.evaluate(
+            cfg, ledger, common.load(cfg, spec, d), d, label, **common.long_cell(cfg, H)
+        )
     fss = sorted({r["fs"] for r in rows})
     cells = success_rates(rows, lambda r: (r["schedule"], r["fs"], r["supervision"]))
     head = [f"fs={fs} {sup}" for fs in fss for sup in SUPERVISION.values()]
@@ -90,16 +81,16 @@ def run(cfg: DictConfig, run, ledger: Ledger) -> dict:
         "",
         "## The paper (LIBERO-Long, its padded-action control; Mask7 there)",
         "",
-        paper_rows(
+        common.paper_rows(
             ["schedule", "fs=1 Mask7", "fs=1 Full32", "fs=10 Mask7", "fs=10 Full32"],
             [(s, *v) for s, v in PAPER.items()],
         ),
         "",
     ]
-    return study_report("tabletop_padded", rows, claims, summary)
+    return common.study_report("tabletop_padded", rows, claims, summary)
 
 
-def check_claims(rows: list[dict]) -> list[str]:
+def check_claims(rows: list[dict]) -> list[Claim]:
     """Mask4 against Full32 per schedule and fs, beside the paper's sign for that cell.
 
     The paper masks because Mask7 beats Full32 at fs=1 for both recipes; at fs=10 it does
@@ -121,12 +112,16 @@ def check_claims(rows: list[dict]) -> list[str]:
             ]
             if not (mask and full):
                 continue
-            c, text = paired_text(full, mask)
+            c, text = common.paired_text(full, mask)
             paper = PAPER.get(s)
             if paper is None or fs not in (1, 10):
                 out.append(
-                    f"{s}, fs={fs}: Mask4 against Full32: not testable (no paper cell): "
-                    f"Mask4 {text}"
+                    Claim.judged(
+                        f"{s}, fs={fs}: Mask4 against Full32",
+                        None,
+                        "not testable (no paper cell)",
+                        f"Mask4 {text}",
+                    )
                 )
                 continue
             m, f = paper[0:2] if fs == 1 else paper[2:4]
@@ -134,7 +129,13 @@ def check_claims(rows: list[dict]) -> list[str]:
             ours = c["diff"] > 0 if m > f else c["diff"] < 0
             sig = "significant" if c["p_value"] < 0.05 else "not significant"
             verdict = f"holds ({sig})" if ours else "does not hold"
+            holds = (True if c["p_value"] < 0.05 else None) if ours else False
             out.append(
-                f"{s}, fs={fs}: {paper_says} (the paper: {m} vs {f}): {verdict}: Mask4 {text}"
+                Claim.judged(
+                    f"{s}, fs={fs}: {paper_says} (the paper: {m} vs {f})",
+                    holds,  # "holds (not significant)": a direction, undecided
+                    verdict,
+                    f"Mask4 {text}",
+                )
             )
     return out

@@ -11,6 +11,7 @@ from omegaconf import DictConfig
 from torchrl_flowvla._checks import is_int
 from torchrl_flowvla.components import make_time_sampler
 from torchrl_flowvla.evaluation.tables import paired_table, rate_cell, result_rows, success_rates
+from torchrl_flowvla.experiments.claims import Claim, untestable
 from torchrl_flowvla.experiments.studies.common import (
     Ledger,
     check_eval,
@@ -150,11 +151,11 @@ def paired_sections(rows: list[dict], rs: list[int]) -> list[str]:
     return out
 
 
-def check_claims(rows: list[dict], rs: list[int]) -> list[str]:
+def check_claims(rows: list[dict], rs: list[int]) -> list[Claim]:
     """An unfavorable interval (r=1) looks substantially worse than r=H, paired."""
     lo, hi = min(rs), max(rs)
     if lo == hi:
-        return ["not testable: needs two replanning intervals"]
+        return [untestable("needs two replanning intervals")]
     worse, parts, n = 0, [], 0
     for s in dict.fromkeys(r["schedule"] for r in rows):
         for fs in sorted({r["fs"] for r in rows if r["schedule"] == s}):
@@ -166,6 +167,11 @@ def check_claims(rows: list[dict], rs: list[int]) -> list[str]:
                 worse += c["diff"] < 0
                 parts.append(f"{s} fs={fs}: r={lo} {text}")
     return [
-        f"a checkpoint looks worse under r={lo} than under r={hi} (the paper: every recipe): "
-        f"{'holds' if worse == n else f'holds for {worse} of {n}'} (" + "; ".join(parts) + ")"
+        Claim.judged(
+            f"a checkpoint looks worse under r={lo} than under r={hi} (the paper: every recipe)",
+            True if worse == n else None,  # "holds for k of n": undecided
+            "holds" if worse == n else f"holds for {worse} of {n}",
+            "(" + "; ".join(parts) + ")",
+            sep=" ",
+        )
     ]

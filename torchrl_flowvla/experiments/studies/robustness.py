@@ -12,6 +12,7 @@ from omegaconf import DictConfig
 from torchrl_flowvla.envs import PERTURBATIONS, get_task
 from torchrl_flowvla.envs.perturbations import check_perturbation
 from torchrl_flowvla.evaluation.tables import EPISODE, success_rates
+from torchrl_flowvla.experiments.claims import Claim
 from torchrl_flowvla.experiments.studies.common import (
     Ledger,
     check_eval,
@@ -109,7 +110,7 @@ def run(cfg: DictConfig, run, ledger: Ledger) -> dict:
     return study_report("tabletop_robustness", rows, claims, summary, recipe_key="probe")
 
 
-def check_claims(rows: list[dict], suites: list[str]) -> tuple[list[str], list[str]]:
+def check_claims(rows: list[dict], suites: list[str]) -> tuple[list[Claim], list[str]]:
     fss = sorted({r["fs"] for r in rows})
     lo, hi = fss[0], fss[-1]
     probes = list(dict.fromkeys(r["probe"] for r in rows))
@@ -141,11 +142,15 @@ def check_claims(rows: list[dict], suites: list[str]) -> tuple[list[str], list[s
     claims = []
     if n:
         c, text = paired_text(rows_hi, rows_lo, keys=("probe", *EPISODE))  # pooled cells
+        holds = bool(c["diff"] >= 0 or c["p_value"] >= 0.05)
         claims.append(
-            "one-step is not more brittle (criterion: fs=1 not significantly below fs=10 over "
-            "all cells, paired; the paper: 15 of 16 cells within 5 points): "
-            f"{'holds' if c['diff'] >= 0 or c['p_value'] >= 0.05 else 'does not hold'}: "
-            f"{within} of {n} cells within 5 points; over all cells fs={lo} {text}"
+            Claim.judged(
+                "one-step is not more brittle (criterion: fs=1 not significantly below fs=10 "
+                "over all cells, paired; the paper: 15 of 16 cells within 5 points)",
+                holds,
+                "holds" if holds else "does not hold",
+                f"{within} of {n} cells within 5 points; over all cells fs={lo} {text}",
+            )
         )
     return claims, [*one, "", *diff]
 

@@ -13,6 +13,7 @@ from omegaconf import DictConfig
 
 from torchrl_flowvla.components import make_time_sampler
 from torchrl_flowvla.evaluation.tables import schedule_table
+from torchrl_flowvla.experiments.claims import Claim, untestable
 from torchrl_flowvla.experiments.studies.common import (
     Ledger,
     check_eval,
@@ -118,16 +119,25 @@ def scatter_points(rows: list[dict]) -> tuple[list[dict], list[str]]:
             }
         )
     if not points:
-        return points, ["not testable: no recipe with both fs"]
+        return points, [untestable("no recipe with both fs")]
     above = sum(p["y"] >= p["x"] for p in points)
     margin = sum(p["y"] - p["x"] for p in points) / len(points)
     below = [p["recipe"] for p in points if p["y"] < p["x"] and p["p"] < 0.05]
+    every = above == len(points)
     return points, [
-        f"every recipe on or above the diagonal (fs={lo} >= fs={hi}; the paper: 18 of 18): "
-        f"{'holds' if above == len(points) else 'does not hold'}: {above} of {len(points)}; "
-        f"significantly below it (McNemar p < 0.05): {', '.join(below) if below else 'none'}",
-        f"the mean one-step margin is positive (the paper: +5.4 points): "
-        f"{'holds' if margin > 0 else 'does not hold'}: {100 * margin:+.1f} points",
+        Claim.judged(
+            f"every recipe on or above the diagonal (fs={lo} >= fs={hi}; the paper: 18 of 18)",
+            every,
+            "holds" if every else "does not hold",
+            f"{above} of {len(points)}; significantly below it (McNemar p < 0.05): "
+            f"{', '.join(below) if below else 'none'}",
+        ),
+        Claim.judged(
+            "the mean one-step margin is positive (the paper: +5.4 points)",
+            margin > 0,
+            "holds" if margin > 0 else "does not hold",
+            f"{100 * margin:+.1f} points",
+        ),
     ]
 
 
