@@ -8,7 +8,8 @@ which (same jobs, same init states, same decoding noise); only the wall time doe
   steps coming back;
 - the same with TorchRL's ``RayCollector`` (``ray=True``), one Ray actor per worker.
 
-Each calls ``record(state, job, next_td, wall_s)`` once per finished episode.
+Each calls ``record(state, job, next_td, wall_s)`` once per finished episode
+(:class:`EpisodeRecorder`: the row and its video).
 """
 
 from __future__ import annotations
@@ -22,10 +23,13 @@ import torch
 from tensordict import TensorDictBase
 
 from torchrl_flowvla.compat import shutdown_collector
+from torchrl_flowvla.envs import task_id
 from torchrl_flowvla.envs.jobs import EpisodeQueue
+from torchrl_flowvla.envs.libero import LIBERO_SUITES, libero_task_id
 from torchrl_flowvla.evaluation.config import EVAL_JOB, STEP_COUNT
+from torchrl_flowvla.evaluation.store import CellStore
 
-__all__ = ["PassState", "frame", "run_batched", "run_collector", "video_jobs"]
+__all__ = ["EpisodeRecorder", "PassState", "frame", "run_batched", "run_collector", "video_jobs"]
 
 #: steps per worker in one collector batch
 COLLECTOR_T = 100
@@ -56,6 +60,57 @@ class PassState:
 
 
 Record = Callable[[PassState, int, TensorDictBase, float], None]
+
+
+@dataclasses.dataclass
+class EpisodeRecorder:
+    """The ``record`` of a pass: appends each finished episode's row to the cell's store
+    (and its video, for a recorded job), and moves the pass's progress on."""
+
+    store: CellStore
+    horizon: int
+    label: dict
+
+    def __call__(self, state: PassState, j: int, nxt: TensorDictBase, wall: float) -> None:
+        """The row of the finished episode of job ``j`` (``nxt``: its last step)."""
+        cfg = self.store.config
+        suite, task, init = state.jobs[j]
+        success = bool(nxt.get("success").item())
+        row = {
+            "suite": suite,
+            "task": task,
+            "task_id": (libero_task_id if suite in LIBERO_SUITES else task_id)(suite, task),
+            "init_index": init,
+            "fs": state.fs,
+            "r": cfg.replan,
+            "H": self.horizon,
+            "seed": cfg.seed,
+            **self.label,
+            "success": success,
+            "steps": int(nxt.get(STEP_COUNT).item()),
+            "wall_s": round(wall, 3),
+            "final_state": [round(v, 5) for v in nxt.get(("observation", "state")).tolist()],
+        }
+        self.store.append(row)
+        state.recorded.add((state.fs, suite, task, init))
+        state.successes.append(success)
+        state.n_done += 1
+        state.bar.update(1)
+        state.bar.set_postfix(fs=state.fs, success=f"{np.mean(state.successes):.0%}")
+        if j in state.frames:
+            state.frames[j].append(frame(nxt))
+            self._write_video(state.frames.pop(j), row, str(nxt["language_instruction"]))
+
+    def _write_video(self, frames: list, row: dict, instruction: str) -> None:
+        from torchrl_flowvla.evaluation.videos import write_episode_video
+
+        name = f"{row['suite']}_t{row['task']}_i{row['init_index']}_fs{row['fs']}.mp4"
+        write_episode_video(
+            self.store.out_dir / "videos" / name,
+            frames,
+            instruction=instruction,
+            success=row["success"],
+        )
 
 
 def video_jobs(jobs: list, k: int) -> set[int]:

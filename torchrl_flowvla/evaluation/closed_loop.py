@@ -20,16 +20,11 @@ from collections.abc import Callable
 from functools import partial
 from pathlib import Path
 
-import numpy as np
-from tensordict import TensorDictBase
 from torchrl.envs import EnvBase, TransformedEnv
 from tqdm.auto import tqdm
 
-from torchrl_flowvla.envs import task_id
 from torchrl_flowvla.envs.jobs import EpisodeQueue
 from torchrl_flowvla.envs.libero import (
-    LIBERO_SUITES,
-    libero_task_id,
     make_libero_eval_env,
 )
 from torchrl_flowvla.evaluation.actors import (
@@ -40,8 +35,8 @@ from torchrl_flowvla.evaluation.actors import (
     make_eval_workers,
 )
 from torchrl_flowvla.evaluation.backends import (
+    EpisodeRecorder,
     PassState,
-    frame,
     run_batched,
     run_collector,
     video_jobs,
@@ -50,7 +45,6 @@ from torchrl_flowvla.evaluation.config import (
     EVAL_INIT_INDEX,
     EVAL_JOB,
     EVAL_TASK_ID,
-    STEP_COUNT,
     EvalConfig,
     EvaluationError,
 )
@@ -148,6 +142,7 @@ class Evaluator:
         self.backend = backend
         self.jobs = config.jobs()
         self.store = CellStore(self.out_dir, config)
+        self.recorder = EpisodeRecorder(self.store, policy.config.H, self.label)
         self._check_env()
         self._claim_out_dir(overwrite)
 
@@ -263,7 +258,7 @@ class Evaluator:
     def _run_pass(self, queue: EpisodeQueue, env, state: PassState) -> None:
         actor = make_eval_actor(self.policy, self.config.replan, seed=self.config.seed)
         if self.backend == "batched":
-            run_batched(env, actor, state, self._record)
+            run_batched(env, actor, state, self.recorder)
             return
         ray = self.backend == "ray"
         factory = partial(
@@ -275,45 +270,4 @@ class Evaluator:
             **self._env_kwargs(),
             **({"release_render_context": True} if ray else {}),
         )
-        run_collector(factory, actor, queue, self.config.workers, state, self._record, ray=ray)
-
-    def _record(self, state: PassState, j: int, nxt: TensorDictBase, wall: float) -> None:
-        """Appends the row of the finished episode of job ``j`` (``nxt``: its last step)."""
-        cfg = self.config
-        suite, task, init = state.jobs[j]
-        success = bool(nxt.get("success").item())
-        row = {
-            "suite": suite,
-            "task": task,
-            "task_id": (libero_task_id if suite in LIBERO_SUITES else task_id)(suite, task),
-            "init_index": init,
-            "fs": state.fs,
-            "r": cfg.replan,
-            "H": self.policy.config.H,
-            "seed": cfg.seed,
-            **self.label,
-            "success": success,
-            "steps": int(nxt.get(STEP_COUNT).item()),
-            "wall_s": round(wall, 3),
-            "final_state": [round(v, 5) for v in nxt.get(("observation", "state")).tolist()],
-        }
-        self.store.append(row)
-        state.recorded.add((state.fs, suite, task, init))
-        state.successes.append(success)
-        state.n_done += 1
-        state.bar.update(1)
-        state.bar.set_postfix(fs=state.fs, success=f"{np.mean(state.successes):.0%}")
-        if j in state.frames:
-            state.frames[j].append(frame(nxt))
-            self._write_video(state.frames.pop(j), row, str(nxt["language_instruction"]))
-
-    def _write_video(self, frames: list, row: dict, instruction: str) -> None:
-        from torchrl_flowvla.evaluation.videos import write_episode_video
-
-        name = f"{row['suite']}_t{row['task']}_i{row['init_index']}_fs{row['fs']}.mp4"
-        write_episode_video(
-            self.out_dir / "videos" / name,
-            frames,
-            instruction=instruction,
-            success=row["success"],
-        )
+        run_collector(factory, actor, queue, self.config.workers, state, self.recorder, ray=ray)
