@@ -30,6 +30,7 @@ row_overrides() {
         film) echo "policy.film=true" ;;
         ssm) echo "policy.pooling=spatial_softmax" ;;
         task) echo "policy.language_mode=task" ;;
+        nostate) echo "policy.drop=[state]" ;;  # a diagnostic: the state as a copycat shortcut
         combo) echo "data.random_shift=4 data.color_jitter=0.1 policy.film=true policy.pooling=spatial_softmax" ;;
         film_ssm) echo "policy.film=true policy.pooling=spatial_softmax" ;;
         tok64) echo "policy.tokens_per_camera=64" ;;
