@@ -22,6 +22,7 @@ from pathlib import Path
 from omegaconf import DictConfig
 
 from torchrl_flowvla.components import make_time_sampler
+from torchrl_flowvla.experiments.claims import Claim
 from torchrl_flowvla.experiments.studies.common import (
     Ledger,
     cached_run,
@@ -252,13 +253,20 @@ def run(cfg: DictConfig, run, ledger: Ledger) -> dict:
         f"[{min(x['t_min'] for x in ps):.2f}, {max(x['t_min'] for x in ps):.2f}]"
         for f, ps in families.items()
     )
-    claims = [
-        "the tabletop (VLA) profiles rise toward data with their minimum at the noise end, "
-        "the class-to-image one is lowest mid-path (the paper's figure): "
-        + profile_claim(families),
+    readiness_claim = (
         f"ours: one-step readiness predicts the one-step gap: {verdict}; the profile's rise "
-        f"v(0)/v(1) (secondary): {contrast_verdict}",
-        "ours, across every recipe with a gap (each in its own metric): " + across(profiles),
+        f"v(0)/v(1) (secondary): {contrast_verdict}"
+    )
+    claims = [
+        Claim.judged(
+            "the tabletop (VLA) profiles rise toward data with their minimum at the noise end, "
+            "the class-to-image one is lowest mid-path (the paper's figure)",
+            *profile_claim(families),
+        ),
+        Claim.parse(readiness_claim),  # Spearman's rho described, no threshold: undecided
+        Claim.judged(
+            "ours, across every recipe with a gap (each in its own metric)", *across(profiles)
+        ),
     ]
     summary = [
         f"# tabletop_profiles: velocity profiles and one-step readiness, preset `{run.preset}`",
@@ -296,36 +304,41 @@ def run(cfg: DictConfig, run, ledger: Ledger) -> dict:
     return {"rows": rows, "claims": claims, "summary": summary}
 
 
-def across(profiles: list[dict], threshold: float = 1.05) -> str:
+def across(profiles: list[dict], threshold: float = 1.05) -> tuple[bool | None, str, str]:
     """Whether R above ``threshold`` (the minimum away from the noise end) goes with a
-    one-step deficit (fs=1 below the many-step decoder) across all recipes."""
+    one-step deficit (fs=1 below the many-step decoder) across all recipes:
+    ``(holds, verdict, why)``."""
     with_gap = [p for p in profiles if p["gap"] is not None]
     high = [p for p in with_gap if p["R"] > threshold]
     low = [p for p in with_gap if p["R"] <= threshold]
     if not high or not low:
-        return f"not testable: every recipe has R {'>' if high else '<='} {threshold}"
+        return None, "not testable", f"every recipe has R {'>' if high else '<='} {threshold}"
     deficit_high = sum(p["gap"] < 0 for p in high)
     deficit_low = sum(p["gap"] < 0 for p in low)
     holds = deficit_high == len(high) and deficit_low < len(low)
     return (
-        f"{'holds' if holds else 'does not hold'}: R > {threshold} goes with a one-step deficit in "
-        f"{deficit_high} of {len(high)} recipes ("
+        holds,
+        "holds" if holds else "does not hold",
+        f"R > {threshold} goes with a one-step deficit in {deficit_high} of {len(high)} recipes ("
         + ", ".join(f"{p['recipe']} {100 * p['gap']:+.1f}" for p in high)
-        + f"); R <= {threshold} in {deficit_low} of {len(low)}"
+        + f"); R <= {threshold} in {deficit_low} of {len(low)}",
     )
 
 
-def profile_claim(families: dict) -> str:
+def profile_claim(families: dict) -> tuple[bool | None, str, str]:
+    """The paper's figure: ``(holds, verdict, why)``; "partly" is undecided."""
     tab = families.get("tabletop", [])
     c2i = [p for p in families.get("class_to_image", []) if "schedule=uniform" in p["recipe"]]
     if not tab or not c2i:
-        return "not testable: " + ("no class-to-image profile" if tab else "no tabletop profile")
+        return None, "not testable", "no class-to-image profile" if tab else "no tabletop profile"
     tab_ok = sum(p["t_min"] <= 0.1 for p in tab)
     c2i_mid = sum(0.1 < p["t_min"] < 0.9 for p in c2i)  # under uniform (pure noise sees t=0 only)
     holds = tab_ok == len(tab) and c2i_mid == len(c2i)
     return (
-        f"{'holds' if holds else 'partly'}: {tab_ok} of {len(tab)} tabletop minima at t <= 0.1; "
-        f"{c2i_mid} of {len(c2i)} class-to-image minima mid-path"
+        True if holds else None,
+        "holds" if holds else "partly",
+        f"{tab_ok} of {len(tab)} tabletop minima at t <= 0.1; "
+        f"{c2i_mid} of {len(c2i)} class-to-image minima mid-path",
     )
 
 
