@@ -31,6 +31,7 @@ row_overrides() {
         ssm) echo "policy.pooling=spatial_softmax" ;;
         task) echo "policy.language_mode=task" ;;
         nostate) echo "policy.drop=[state]" ;;  # a diagnostic: the state as a copycat shortcut
+        nostate_demos100) echo "policy.drop=[state] data.n_per_task=100" ;;  # both, DATA: 100 demos
         combo) echo "data.random_shift=4 data.color_jitter=0.1 policy.film=true policy.pooling=spatial_softmax" ;;
         film_ssm) echo "policy.film=true policy.pooling=spatial_softmax" ;;
         tok64) echo "policy.tokens_per_camera=64" ;;
