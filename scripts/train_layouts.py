@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -82,7 +81,7 @@ def main() -> None:
             out = run_dir / "train_layouts" / f"{suite}_t{task}_fs{args.fs}"
             rows += Evaluator(
                 load_policy(run_dir / "policy.pt"), ev, out,
-                env_factory=partial(demo_env), backend="batched", progress=False,
+                env_factory=demo_env, backend="batched", progress=False,
             ).run()  # fmt: skip
     wins = [r["success"] for r in rows]
     lo, hi = wilson_interval(sum(wins), len(wins))
