@@ -92,6 +92,45 @@ def test_loader_without_augmentation_draws_what_it_drew_before(tmp_path):
         demos.chunk_loader(4, 6, color_jitter=1.5)
 
 
+def test_decision_step_weighting_draws_the_first_steps_more_often(tmp_path):
+    """``early_steps``/``early_weight``: off, the same batches as a plain loader (bit for
+    bit); on, the first steps of each episode come ``w`` times as often, the draws are
+    seeded and a restored generator state replays them."""
+    pytest.importorskip("dm_control")
+    from torchrl_flowvla.data.tabletop_demos import TabletopDemos, write_demos
+
+    write_demos(
+        tmp_path / "d", suites=["goal"], tasks=[0], n_per_task=2, num_workers=1, progress=False
+    )
+    demos = TabletopDemos(tmp_path / "d")
+    n_episodes, total = len(demos.manifest["episodes"]), len(demos)
+    plain = demos.chunk_loader(4, 512, seed=3).sample()
+    for off in ({"early_steps": 0, "early_weight": 4.0}, {"early_steps": 5, "early_weight": 1}):
+        same = demos.chunk_loader(4, 512, seed=3, **off).sample()
+        for key in ["step", ("vla_action", "chunk"), ("observation", "image")]:
+            assert torch.equal(plain[key], same[key]), (off, key)
+    k, w = 5, 8.0
+    loader = demos.chunk_loader(4, 4096, seed=3, early_steps=k, early_weight=w)
+    batch = loader.sample()
+    assert batch["vla_action", "chunk"].shape == (4096, 4, 4)
+    in_episode = batch["step"].reshape(-1)  # the step's index in its episode
+    early = (in_episode < k).double().mean().item()
+    n_early = k * n_episodes
+    expected = w * n_early / (w * n_early + total - n_early)
+    base = n_early / total
+    assert abs(early - expected) < 0.04 and early > 3 * base, (early, expected, base)
+    again = demos.chunk_loader(4, 4096, seed=3, early_steps=k, early_weight=w).sample()
+    assert torch.equal(batch["step"], again["step"])  # seeded
+    state = loader.state_dict()
+    nxt = loader.sample()
+    loader.load_state_dict(state)
+    assert torch.equal(nxt["step"], loader.sample()["step"])  # a checkpoint resumes it
+    with pytest.raises(ValueError, match="need sampling='steps', got 'episodes'"):
+        demos.chunk_loader(4, 6, sampling="episodes", early_steps=5, early_weight=2.0)
+    with pytest.raises(ValueError, match="early_weight must be a finite number >= 1, got inf"):
+        demos.chunk_loader(4, 6, early_steps=5, early_weight=float("inf"))
+
+
 # ---------------------------------------------------------------------------- augmentation
 def test_random_shift_is_a_crop_of_the_edge_padded_image():
     g = torch.Generator().manual_seed(0)
@@ -223,11 +262,37 @@ def test_run_keys_do_not_see_the_levers_while_they_are_off():
     cfg = recipe_config("tabletop_vla", preset="quick")
     OmegaConf.set_struct(cfg, False)
     assert train.run_key(cfg, dataset) == "44289da5efe3"
-    for lever in ("policy.film=true", "data.random_shift=4", "policy.pooling=spatial_softmax"):
-        on = recipe_config("tabletop_vla", lever, preset="quick")
+    for lever in (
+        "policy.film=true",
+        "data.random_shift=4",
+        "policy.pooling=spatial_softmax",
+        "data.early_steps=10 data.early_weight=4",
+    ):
+        on = recipe_config("tabletop_vla", *lever.split(), preset="quick")
         assert train.run_key(on, dataset) != "44289da5efe3", lever
     kept = recipe_config("tabletop_vla", "train.keep_every=500", preset="quick")
     assert train.run_key(kept, dataset) == "44289da5efe3"  # which checkpoints stay on disk
+    for off in ("data.early_steps=10", "data.early_weight=4"):  # one alone is still off
+        assert train.run_key(recipe_config("tabletop_vla", off, preset="quick"), dataset) == (
+            "44289da5efe3"
+        ), off
+
+
+def test_a_bad_loader_option_is_refused_before_any_data_is_opened():
+    from recipe_utils import recipe_config
+
+    from torchrl_flowvla.experiments import tabletop as train
+
+    for override, message in (
+        ("data.early_weight=0.5", "data.early_weight must be a finite number >= 1, got 0.5"),
+        ("data.early_steps=-2", "data.early_steps must be an integer >= 0, got -2"),
+        ("data.random_shift=-1", "data.random_shift must be an integer >= 0, got -1"),
+    ):
+        cfg = recipe_config(
+            "tabletop_vla", override, "data.path=/nonexistent/never-opened", preset="quick"
+        )
+        with pytest.raises(ValueError, match=message.replace(".", "\\.")):
+            train.validate(cfg)
 
 
 def test_a_100_demo_set_extends_the_50_demo_set():

@@ -27,6 +27,37 @@ SAMPLING_MODES = ("steps", "episodes")
 CAMERA_STORAGE_KEYS = (("observation", "image"), ("observation", "wrist_image"))
 
 
+def check_loader_options(
+    *,
+    sampling: str = "steps",
+    random_shift: int = 0,
+    color_jitter: float = 0.0,
+    early_steps: int = 0,
+    early_weight: float = 1.0,
+) -> None:
+    """Raises ``ValueError`` naming the first bad :class:`ChunkLoader` option (the recipe
+    calls it on its config before any data is opened)."""
+    if sampling not in SAMPLING_MODES:
+        raise ValueError(f"sampling must be one of {SAMPLING_MODES}, got {sampling!r}")
+    if not is_int(random_shift) or random_shift < 0:
+        raise ValueError(f"random_shift must be an integer >= 0, got {random_shift!r}")
+    if not _is_real(color_jitter) or not 0.0 <= color_jitter < 1.0:
+        raise ValueError(f"color_jitter must be a number in [0, 1), got {color_jitter!r}")
+    if not is_int(early_steps) or early_steps < 0:
+        raise ValueError(f"early_steps must be an integer >= 0, got {early_steps!r}")
+    if not _is_real(early_weight) or not 1.0 <= early_weight < float("inf"):
+        raise ValueError(f"early_weight must be a finite number >= 1, got {early_weight!r}")
+    if early_steps > 0 and early_weight != 1.0 and sampling != "steps":
+        raise ValueError(
+            f"early_steps={early_steps}, early_weight={early_weight} need sampling='steps', "
+            f"got {sampling!r}"
+        )
+
+
+def _is_real(value) -> bool:
+    return not isinstance(value, bool) and isinstance(value, numbers.Real)
+
+
 def augment_images(
     images: torch.Tensor, shift: int, jitter: float, generator: torch.Generator
 ) -> torch.Tensor:
@@ -80,6 +111,13 @@ class ChunkLoader:
       ``U(1 - j, 1 + j)``.
 
     The held-out and evaluation paths build their own loaders without them.
+
+    Decision-step weighting (off by default; ``sampling="steps"`` only): with
+    ``early_steps=k`` and ``early_weight=w``, each of the first ``k`` steps of every episode
+    is drawn ``w`` times as often as a later step. In closed loop the first chunks are
+    decided from the images alone (nothing has moved yet), while every later step's chunk
+    can be read from the gripper's progress; this puts more of the gradient on the former.
+    Off (``k == 0`` or ``w == 1``) the loader draws exactly what it drew before the option.
     """
 
     def __init__(
@@ -93,22 +131,22 @@ class ChunkLoader:
         episodes: Sequence[int] | None = None,
         random_shift: int = 0,
         color_jitter: float = 0.0,
+        early_steps: int = 0,
+        early_weight: float = 1.0,
     ):
         if not is_int(horizon) or not is_int(batch_size) or horizon < 1 or batch_size < 1:
             raise ValueError(
                 f"horizon and batch_size must be integers >= 1, got {horizon!r}, {batch_size!r}"
             )
-        if not is_int(random_shift) or random_shift < 0:
-            raise ValueError(f"random_shift must be an integer >= 0, got {random_shift!r}")
-        if (
-            isinstance(color_jitter, bool)
-            or not isinstance(color_jitter, numbers.Real)
-            or not 0.0 <= color_jitter < 1.0
-        ):
-            raise ValueError(f"color_jitter must be a number in [0, 1), got {color_jitter!r}")
+        check_loader_options(
+            sampling=sampling,
+            random_shift=random_shift,
+            color_jitter=color_jitter,
+            early_steps=early_steps,
+            early_weight=early_weight,
+        )
         self.random_shift, self.color_jitter = int(random_shift), float(color_jitter)
-        if sampling not in SAMPLING_MODES:
-            raise ValueError(f"sampling must be one of {SAMPLING_MODES}, got {sampling!r}")
+        weighted = early_steps > 0 and early_weight != 1.0
         self.horizon, self.batch_size, self.sampling = int(horizon), int(batch_size), sampling
         self.generator = torch.Generator()
         if seed is not None:
@@ -137,6 +175,12 @@ class ChunkLoader:
             self._steps = torch.cat(
                 [torch.arange(r["start"], r["start"] + r["length"]) for r in rows]
             )
+            self._weights = None  # uniform over steps: torch.randint, as before the option
+            if weighted:
+                in_episode = torch.cat([torch.arange(r["length"]) for r in rows])
+                self._weights = torch.where(
+                    in_episode < int(early_steps), float(early_weight), 1.0
+                ).double()
         else:
             self.buffer = TensorDictReplayBuffer(
                 storage=demos.storage,
@@ -174,7 +218,12 @@ class ChunkLoader:
         return batch
 
     def _sample_steps(self) -> TensorDict:
-        pick = torch.randint(len(self._steps), (self.batch_size,), generator=self.generator)
+        if self._weights is None:
+            pick = torch.randint(len(self._steps), (self.batch_size,), generator=self.generator)
+        else:
+            pick = torch.multinomial(
+                self._weights, self.batch_size, replacement=True, generator=self.generator
+            )
         index = self._steps[pick]
         batch = self.storage[index]
         offsets = index.unsqueeze(-1) + torch.arange(self.horizon)  # [B, H]

@@ -55,5 +55,5 @@ class DemoSourceMixin:
     def chunk_loader(self, horizon: int, batch_size: int, **options) -> ChunkLoader:
         """A :class:`ChunkLoader` of ``horizon``-step action chunks, ``batch_size`` a batch;
         ``options`` are its keyword arguments (``seed``, ``sampling``, ``episodes``,
-        ``random_shift``, ``color_jitter``)."""
+        ``random_shift``, ``color_jitter``, ``early_steps``, ``early_weight``)."""
         return ChunkLoader(self, horizon, batch_size, **options)

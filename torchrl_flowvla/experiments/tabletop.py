@@ -39,7 +39,7 @@ from torchrl_flowvla._checks import is_int
 from torchrl_flowvla.components import make_time_sampler, velocity_profile
 from torchrl_flowvla.components.backbones import check_vlm_paths
 from torchrl_flowvla.components.encoders import TaskTokenizer, WordTokenizer
-from torchrl_flowvla.data.chunk_loader import split_episodes
+from torchrl_flowvla.data.chunk_loader import check_loader_options, split_episodes
 from torchrl_flowvla.data.lerobot_format import LeRobotDemos, is_lerobot_dataset
 from torchrl_flowvla.data.source import DemoSource
 from torchrl_flowvla.data.tabletop_dataset import TabletopDemos
@@ -95,7 +95,15 @@ __all__ = [
 #: the package holding the recipes' Hydra configs (``<recipe>/config.yaml``, ``preset/*.yaml``)
 CONF_MODULE = "torchrl_flowvla.experiments.conf"
 #: the loader's augmentation fields (``data.*``) and their off values
-LOADER_DEFAULTS = {"random_shift": 0, "color_jitter": 0.0, "resize": False}
+LOADER_DEFAULTS = {
+    "random_shift": 0,
+    "color_jitter": 0.0,
+    "resize": False,
+    "early_steps": 0,
+    "early_weight": 1.0,
+}
+#: the ``data`` keys that are :class:`ChunkLoader` options (checked by ``validate``)
+LOADER_OPTIONS = ("random_shift", "color_jitter", "early_steps", "early_weight")
 #: the ``train`` keys that are the Trainer's (the others are the batch and the loader's)
 TRAINER_FIELDS = tuple(f.name for f in dataclasses.fields(TrainerConfig))
 NAME = "tabletop_vla"
@@ -212,6 +220,10 @@ def validate(cfg: DictConfig) -> None:
         )
     if int(cfg.train.batch_size) < 1:
         raise ValueError(f"train.batch_size must be >= 1, got {cfg.train.batch_size!r}")
+    try:
+        check_loader_options(**{k: cfg.data.get(k, LOADER_DEFAULTS[k]) for k in LOADER_OPTIONS})
+    except ValueError as err:
+        raise ValueError(f"data.{err}") from None
     if int(cfg.eval.t_points) < 2 or int(cfg.eval.heldout_samples) < 1:
         raise ValueError("eval.t_points must be >= 2 and eval.heldout_samples >= 1")
     if not 0.0 < float(cfg.data.holdout) < 1.0:
@@ -317,6 +329,9 @@ def run_key(cfg: DictConfig, dataset: Mapping) -> str:
     keep["train"].pop("stop_after")
     keep["train"].pop("keep_every", None)  # which checkpoints stay on disk, not the weights
     # levers added later hash only when on, so every earlier run keeps its key
+    if keep["data"].get("early_steps", 0) == 0 or keep["data"].get("early_weight", 1) == 1:
+        keep["data"].pop("early_steps", None)  # either one at its off value: weighting off
+        keep["data"].pop("early_weight", None)
     for section, defaults in (("policy", LEVER_DEFAULTS), ("data", LOADER_DEFAULTS)):
         for name, off in defaults.items():
             if keep[section].get(name, off) == off:
@@ -444,8 +459,7 @@ def _train_and_profile(cfg, run: Run, demos, policy, policy_cfg, key, run_dir, t
         int(cfg.train.batch_size),
         seed=int(cfg.train.seed),
         episodes=train_eps,
-        random_shift=int(cfg.data.get("random_shift", 0)),
-        color_jitter=float(cfg.data.get("color_jitter", 0.0)),
+        **{k: cfg.data.get(k, LOADER_DEFAULTS[k]) for k in LOADER_OPTIONS},
     )
     trainer = Trainer(
         policy.loss_module(),

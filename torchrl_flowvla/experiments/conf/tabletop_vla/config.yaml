@@ -28,6 +28,8 @@ data:
   split_seed: 0
   random_shift: 0      # training-time DrQ random shift, pixels (0: off); never at evaluation
   color_jitter: 0.0    # training-time brightness/contrast jitter, U(1-j, 1+j) (0: off)
+  early_steps: 0       # decision-step weighting: each episode's first early_steps steps are
+  early_weight: 1.0    # drawn early_weight times as often (0 or 1: off)
 
 schedule: "shift(4)"   # any time schedule: uniform, "shift(3)", "shift(8)", pure_noise, ...
 
