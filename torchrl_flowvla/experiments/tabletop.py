@@ -32,6 +32,7 @@ from concurrent.futures import ProcessPoolExecutor
 from importlib import resources
 from pathlib import Path
 
+import omegaconf
 import torch
 from omegaconf import DictConfig, OmegaConf
 
@@ -59,6 +60,7 @@ from torchrl_flowvla.evaluation.tables import (
     schedule_table,
     write_report,
 )
+from torchrl_flowvla.experiments.schema import ClosedLoopSection, TabletopRunConfig
 from torchrl_flowvla.io import (
     DatasetError,
     atomic_write_bytes,
@@ -68,7 +70,6 @@ from torchrl_flowvla.io import (
     write_json,
 )
 from torchrl_flowvla.policies import FlowVLAConfig, FlowVLAPolicy
-from torchrl_flowvla.policies.config import LEVER_DEFAULTS
 from torchrl_flowvla.policies.modules import SchemaError
 from torchrl_flowvla.training.recipe import Run, environment_record, start_run
 from torchrl_flowvla.training.trainer import Trainer, TrainerConfig
@@ -94,14 +95,20 @@ __all__ = [
 
 #: the package holding the recipes' Hydra configs (``<recipe>/config.yaml``, ``preset/*.yaml``)
 CONF_MODULE = "torchrl_flowvla.experiments.conf"
-#: the loader's augmentation fields (``data.*``) and their off values
-LOADER_DEFAULTS = {
-    "random_shift": 0,
-    "color_jitter": 0.0,
-    "resize": False,
-    "early_steps": 0,
-    "early_weight": 1.0,
-}
+#: the keys of each hashed section when the first runs were cached: they always hash
+HASHED_SINCE_THE_FIRST_RUNS = {
+    "policy": (
+        "H", "model_action_dim", "supervise_padded", "cameras", "encoder_width",
+        "tokens_per_camera", "language_layers", "d_model", "depth", "heads", "mlp_dim",
+        "dropout", "fs", "normalization", "drop",
+    ),
+    "train": (
+        "steps", "batch_size", "lr", "final_lr", "warmup_steps", "backbone_lr_mult",
+        "weight_decay", "clip_grad", "ema_decay", "grad_accum", "amp", "compile", "log_every",
+        "checkpoint_every", "keep_last", "seed", "prefetch",
+    ),
+    "data": ("suites", "tasks", "n_per_task", "holdout", "split_seed"),
+}  # fmt: skip
 #: the ``data`` keys that are :class:`ChunkLoader` options (checked by ``validate``)
 LOADER_OPTIONS = ("random_shift", "color_jitter", "early_steps", "early_weight")
 #: the ``train`` keys that are the Trainer's (the others are the batch and the loader's)
@@ -138,15 +145,19 @@ def compose_config(
     if not path.exists():
         known = sorted(p.stem for p in path.parent.glob("*.yaml"))
         raise ValueError(f"tabletop_vla has no preset {preset!r}; its presets: {known}")
-    base = OmegaConf.load(root / "config.yaml")
-    base.pop("defaults", None)
-    base.pop("hydra", None)
-    cfg = OmegaConf.merge(base, OmegaConf.load(path))
-    OmegaConf.set_struct(cfg, False)
+    recipe = OmegaConf.load(root / "config.yaml")
+    recipe.pop("defaults", None)
+    recipe.pop("hydra", None)
+    del recipe["out_dir"]  # ${hydra:runtime.choices.preset}, which this sets below
+    cfg = OmegaConf.merge(OmegaConf.structured(TabletopRunConfig), recipe)
+    cfg.out_dir = f"runs/{NAME}/{preset}"
+    cfg = OmegaConf.merge(cfg, OmegaConf.load(path))
+    OmegaConf.set_struct(cfg, True)  # a key outside the schema is refused, as Hydra does
     for key, value in (values or {}).items():
-        OmegaConf.update(cfg, key, value, force_add=True)
+        OmegaConf.update(cfg, key, value)
     for override in OverridesParser.create().parse_overrides([str(o) for o in overrides]):
-        OmegaConf.update(cfg, override.key_or_group, override.value(), force_add=True)
+        OmegaConf.update(cfg, override.key_or_group, override.value())
+    OmegaConf.set_struct(cfg, False)
     cfg._preset = preset
     return cfg
 
@@ -172,7 +183,10 @@ def policy_config(
 def eval_config(cfg: DictConfig) -> EvalConfig:
     """The closed-loop evaluation: the trained suites and tasks unless ``closed_loop`` names
     others."""
-    c = cfg.closed_loop
+    try:  # the section's keys and types checked against its schema, its defaults filled in
+        c = OmegaConf.merge(OmegaConf.structured(ClosedLoopSection), cfg.closed_loop)
+    except omegaconf.errors.OmegaConfBaseException as err:
+        raise ValueError(f"closed_loop: {str(err).splitlines()[0]}") from None
     suites = c.suites if c.suites is not None else cfg.data.suites
     tasks = c.tasks if c.tasks is not None else cfg.data.tasks
     if suites is None or tasks is None:
@@ -221,7 +235,7 @@ def validate(cfg: DictConfig) -> None:
     if int(cfg.train.batch_size) < 1:
         raise ValueError(f"train.batch_size must be >= 1, got {cfg.train.batch_size!r}")
     try:
-        check_loader_options(**{k: cfg.data.get(k, LOADER_DEFAULTS[k]) for k in LOADER_OPTIONS})
+        check_loader_options(**{k: cfg.data[k] for k in LOADER_OPTIONS})
     except ValueError as err:
         raise ValueError(f"data.{err}") from None
     if int(cfg.eval.t_points) < 2 or int(cfg.eval.heldout_samples) < 1:
@@ -324,18 +338,18 @@ def run_key(cfg: DictConfig, dataset: Mapping) -> str:
     keep["schedule"] = make_time_sampler(cfg.schedule).spec
     for name in ("path", "write_if_missing", "image_size", "action_dim"):
         keep["data"].pop(name)
-    if keep["data"].get("key_map") is None:  # absent or null: hashes as before it existed
-        keep["data"].pop("key_map", None)
     keep["train"].pop("stop_after")
     keep["train"].pop("keep_every", None)  # which checkpoints stay on disk, not the weights
-    # levers added later hash only when on, so every earlier run keeps its key
     if keep["data"].get("early_steps", 0) == 0 or keep["data"].get("early_weight", 1) == 1:
         keep["data"].pop("early_steps", None)  # either one at its off value: weighting off
         keep["data"].pop("early_weight", None)
-    for section, defaults in (("policy", LEVER_DEFAULTS), ("data", LOADER_DEFAULTS)):
-        for name, off in defaults.items():
-            if keep[section].get(name, off) == off:
-                keep[section].pop(name, None)
+    # a key added after the first runs hashes only off its schema default, so every earlier
+    # run keeps its key (the levers, the loader's options, TrainerConfig's betas and eps)
+    defaults = OmegaConf.to_container(OmegaConf.structured(TabletopRunConfig))
+    for section, first in HASHED_SINCE_THE_FIRST_RUNS.items():
+        for name in [n for n in keep[section] if n not in first]:
+            if keep[section][name] == defaults[section][name]:
+                keep[section].pop(name)
     keep["dataset"] = dict(dataset)
     return digest(keep)
 
@@ -459,7 +473,7 @@ def _train_and_profile(cfg, run: Run, demos, policy, policy_cfg, key, run_dir, t
         int(cfg.train.batch_size),
         seed=int(cfg.train.seed),
         episodes=train_eps,
-        **{k: cfg.data.get(k, LOADER_DEFAULTS[k]) for k in LOADER_OPTIONS},
+        **{k: cfg.data[k] for k in LOADER_OPTIONS},
     )
     trainer = Trainer(
         policy.loss_module(),

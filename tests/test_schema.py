@@ -1,0 +1,92 @@
+"""The tabletop recipe's config schema (``experiments/schema.py``): the dataclasses are the
+one place its fields and defaults live; the YAML picks a preset and the presets override."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+from hydra.core.config_store import ConfigStore
+from omegaconf import OmegaConf
+
+from torchrl_flowvla.evaluation.config import EvalConfig
+from torchrl_flowvla.experiments import schema, tabletop
+from torchrl_flowvla.policies import FlowVLAConfig
+from torchrl_flowvla.training.trainer import TrainerConfig
+
+
+def _defaults(cls) -> dict:
+    out = {}
+    for f in dataclasses.fields(cls):
+        if f.default is not dataclasses.MISSING:
+            out[f.name] = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            out[f.name] = f.default_factory()
+    return out
+
+
+def _plain(value):
+    return list(value) if isinstance(value, tuple) else value
+
+
+def test_the_sections_are_the_library_configs_fields_with_their_defaults():
+    run = OmegaConf.to_container(OmegaConf.structured(schema.TabletopRunConfig))
+    policy = _defaults(FlowVLAConfig)
+    assert set(run["policy"]) == set(policy) - set(schema.POLICY_FROM_RUN)
+    assert all(run["policy"][k] == _plain(policy[k]) for k in run["policy"])
+    trainer = {f.name for f in dataclasses.fields(TrainerConfig)}
+    assert trainer <= set(run["train"])
+    assert set(run["train"]) - trainer == {"batch_size", "prefetch", "stop_after"}
+    recipe_own = {"steps", "lr", "final_lr", "warmup_steps", "backbone_lr_mult", "checkpoint_every"}
+    same = _defaults(TrainerConfig)
+    assert all(run["train"][k] == _plain(v) for k, v in same.items() if k not in recipe_own)
+    evaluation = {f.name for f in dataclasses.fields(EvalConfig)} - {"perturbation", "mask"}
+    assert set(OmegaConf.to_container(OmegaConf.structured(schema.ClosedLoopSection))) == (
+        evaluation
+    )
+    # and the store holds it under the name config.yaml picks
+    assert ConfigStore.instance().repo[f"{schema.SCHEMA_NAME}.yaml"].node is not None
+
+
+def test_the_yaml_only_picks_the_schema_and_a_preset():
+    conf = OmegaConf.load(tabletop.conf_dir() / "config.yaml")
+    assert set(conf) == {"defaults", "out_dir", "hydra"}
+    assert list(conf.defaults)[0] == schema.SCHEMA_NAME
+
+
+@pytest.mark.parametrize(
+    "override, key",
+    [("policy.d_modle=32", "d_modle"), ("data.sutes=[goal]", "sutes"), ("train.lrr=1", "lrr")],
+)
+def test_a_misspelt_key_is_refused_at_composition(override, key):
+    with pytest.raises(Exception, match=f"Key '{key}' not in"):
+        tabletop.compose_config("cpu", [override])
+
+
+def test_a_mistyped_value_is_refused_at_composition():
+    with pytest.raises(Exception, match="'many' of type 'str' could not be converted to Integer"):
+        tabletop.compose_config("cpu", ["train.steps=many"])
+
+
+def test_a_bad_closed_loop_key_is_refused_before_any_work():
+    cfg = tabletop.compose_config(
+        "cpu", ["closed_loop={suites:null,tasks:null,init_sates:3,fs:[1]}"]
+    )
+    with pytest.raises(
+        ValueError, match="closed_loop: Key 'init_sates' not in 'ClosedLoopSection'"
+    ):
+        tabletop.eval_config(cfg)
+    cfg = tabletop.compose_config("cpu", ["closed_loop={init_states:3,fs:[1]}"])
+    got = tabletop.eval_config(cfg)  # the unset keys take the section's defaults
+    assert got.init_states == 3 and list(got.fs) == [1] and got.replan == 10
+    assert list(got.suites) == list(cfg.data.suites)  # null: the trained suites
+
+
+@pytest.mark.parametrize(
+    "preset", sorted(p.stem for p in (tabletop.conf_dir() / "preset").glob("*.yaml"))
+)
+def test_every_preset_composes_against_the_schema(preset):
+    cfg = tabletop.compose_config(preset, ["data.path=/tmp/unused"])
+    assert cfg.train.steps >= 1
+    if cfg.closed_loop is not None:
+        tabletop.eval_config(cfg)

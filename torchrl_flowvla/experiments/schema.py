@@ -1,0 +1,236 @@
+"""The tabletop recipe's config schema: :class:`TabletopRunConfig`, registered in Hydra's
+``ConfigStore`` as ``tabletop_vla_schema`` (as TorchRL's
+``torchrl/trainers/algorithms/configs`` registers its dataclasses).
+
+Each section is a dataclass, and the sections that configure a library object are derived
+from that object's own dataclass, so their fields and defaults live once:
+
+- ``policy``: :class:`~torchrl_flowvla.policies.FlowVLAConfig`'s fields, but the five that
+  come from the data (``action_dim``, ``state_dim``, ``image_size``, ``vocab``) and the
+  schedule (the run's top-level ``schedule``);
+- ``train``: :class:`~torchrl_flowvla.training.TrainerConfig`'s fields, plus the batch and
+  the loader's draw thread, with the recipe's own defaults (a smaller model trains at a
+  higher learning rate than the paper's);
+- ``closed_loop``: :class:`~torchrl_flowvla.evaluation.EvalConfig`'s fields that a run's
+  evaluation takes (``suites``/``tasks`` null: the trained ones), or null for none.
+
+The recipe's ``config.yaml`` only picks the schema and a preset; every preset only
+overrides. A key that is not in the schema is refused at composition (Hydra's
+"Key 'x' not in 'TabletopRunConfig'"), so a misspelt override fails before any work.
+
+The dataclasses are mirrors: OmegaConf needs mutable nodes and ``Optional``/``List``
+types, while the library's configs are frozen and checked in ``__post_init__``; the
+section is turned into the library's config (and checked) when the run starts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any, Optional
+
+from hydra.core.config_store import ConfigStore
+
+from torchrl_flowvla.evaluation.config import EvalConfig
+from torchrl_flowvla.policies.config import FlowVLAConfig, VLMConfig
+from torchrl_flowvla.training.trainer import TrainerConfig
+
+__all__ = [
+    "SCHEMA_NAME",
+    "ClosedLoopSection",
+    "DataSection",
+    "HeldoutSection",
+    "PolicySection",
+    "TabletopRunConfig",
+    "TrainSection",
+    "VLMSection",
+    "mirror",
+    "register_configs",
+]
+
+#: the ConfigStore name of :class:`TabletopRunConfig` (``defaults: [tabletop_vla_schema]``)
+SCHEMA_NAME = "tabletop_vla_schema"
+#: FlowVLAConfig fields the recipe fills from the dataset and the run's schedule
+POLICY_FROM_RUN = ("action_dim", "state_dim", "image_size", "vocab", "schedule")
+
+
+def _omegaconf_type(hint: Any, mirrors: Mapping[type, type]) -> Any:
+    """A type hint as OmegaConf takes it: ``X | None`` -> ``Optional[X]``, a tuple or a
+    sequence -> ``List``, a (frozen) config dataclass -> its mirror."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        rest = [a for a in args if a is not type(None)]
+        if len(rest) != 1:
+            raise TypeError(f"cannot mirror the union {hint!r}")
+        return Optional[_omegaconf_type(rest[0], mirrors)]  # noqa: UP045 (OmegaConf's form)
+    if origin in (tuple, list, Sequence) or hint in (tuple, list):
+        item = args[0] if args else Any
+        return list[_omegaconf_type(item, mirrors)]
+    return mirrors.get(hint, hint)
+
+
+def mirror(
+    cls: type,
+    name: str,
+    *,
+    exclude: Sequence[str] = (),
+    defaults: Mapping[str, Any] | None = None,
+    hints: Mapping[str, Any] | None = None,
+    extra: Sequence[tuple[str, Any, Any]] = (),
+    mirrors: Mapping[type, type] | None = None,
+    doc: str | None = None,
+) -> type:
+    """A mutable dataclass with ``cls``'s fields (minus ``exclude``) and defaults (but
+    ``defaults``; ``hints`` replaces a field's type), then the ``extra`` ``(name, type,
+    default)`` fields: a Hydra schema node for a frozen library config."""
+    defaults, hints, mirrors = dict(defaults or {}), dict(hints or {}), dict(mirrors or {})
+    resolved = typing.get_type_hints(cls)
+    unknown = sorted((set(defaults) | set(hints) | set(exclude)) - set(resolved))
+    if unknown:
+        raise ValueError(f"{cls.__name__} has no fields {unknown}")
+    fields = []
+    for f in dataclasses.fields(cls):
+        if f.name in exclude:
+            continue
+        hint = hints.get(f.name, _omegaconf_type(resolved[f.name], mirrors))
+        if f.name in defaults:
+            value = defaults[f.name]
+        elif f.default is not dataclasses.MISSING:
+            value = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            value = f.default_factory()
+        else:
+            value = "???"  # required: OmegaConf's MISSING
+        fields.append((f.name, hint, _field(value)))
+    fields += [(n, t, _field(v)) for n, t, v in extra]
+    made = dataclasses.make_dataclass(name, fields)
+    made.__module__ = __name__
+    made.__doc__ = doc or f"The Hydra schema of :class:`{cls.__qualname__}` ({cls.__module__})."
+    return made
+
+
+def _field(value: Any) -> dataclasses.Field:
+    if isinstance(value, tuple | list | dict):
+        copy: Callable[[], Any] = (lambda v: lambda: type(v)(v))(value)
+        if isinstance(value, tuple):
+            copy = (lambda v: lambda: list(v))(value)
+        return dataclasses.field(default_factory=copy)
+    if dataclasses.is_dataclass(value):
+        return dataclasses.field(default_factory=(lambda v: lambda: v)(value))
+    return dataclasses.field(default=value)
+
+
+VLMSection = mirror(VLMConfig, "VLMSection")
+PolicySection = mirror(
+    FlowVLAConfig,
+    "PolicySection",
+    exclude=POLICY_FROM_RUN,
+    mirrors={VLMConfig: VLMSection},
+    doc="The recipe's ``policy``: FlowVLAConfig's fields, but those the data and the "
+    "run's ``schedule`` fill in.",
+)
+TrainSection = mirror(
+    TrainerConfig,
+    "TrainSection",
+    defaults={  # the recipe's 0.28M-parameter policy (the paper's VLA values: TrainerConfig)
+        "steps": 6000,
+        "lr": 3.0e-4,
+        "final_lr": 3.0e-5,
+        "warmup_steps": 300,
+        "backbone_lr_mult": 1.0,
+        "checkpoint_every": 500,
+    },
+    extra=[
+        ("batch_size", int, 64),
+        # a background draw thread: measured slower on 2 cores (benchmarks/README.md)
+        ("prefetch", bool, False),
+        ("stop_after", Optional[int], None),  # noqa: UP045  stop after this many steps (tests)
+    ],
+    doc="The recipe's ``train``: TrainerConfig's fields (``keep_every``, which checkpoints "
+    "stay on disk, is not part of the run's hash), plus the batch size, the loader's draw "
+    "thread and ``stop_after`` (an interruption, for tests).",
+)
+ClosedLoopSection = mirror(
+    EvalConfig,
+    "ClosedLoopSection",
+    exclude=("perturbation", "mask"),
+    hints={"suites": Optional[list[str]]},  # noqa: UP045
+    defaults={"suites": None, "init_states": 10, "fs": (1, 10)},
+    doc="The run's closed-loop evaluation: EvalConfig's fields; ``suites``/``tasks`` null "
+    "evaluate the trained ones.",
+)
+
+
+@dataclasses.dataclass
+class DataSection:
+    """The recipe's ``data``: which demos, how they are split and how they are drawn."""
+
+    #: the demo dataset (``python -m torchrl_flowvla.data.tabletop_demos``), or a
+    #: LeRobot-format root (``meta/info.json``; :mod:`torchrl_flowvla.data.lerobot_format`)
+    path: Optional[str] = "data/tabletop"  # noqa: UP045
+    #: LeRobot column -> canonical key, or a name (``ours`` | ``openpi_libero`` |
+    #: ``lerobot``); null: physical-intelligence/libero's names
+    key_map: Any = None
+    write_if_missing: bool = True  # write the tabletop demos when the path holds none
+    #: the trained tasks; both null: every episode of the dataset
+    suites: Optional[list[str]] = dataclasses.field(  # noqa: UP045
+        default_factory=lambda: ["spatial", "object", "goal", "long"]
+    )
+    tasks: Optional[list[int]] = dataclasses.field(default_factory=lambda: list(range(10)))  # noqa: UP045
+    n_per_task: int = 50
+    image_size: int = 64  # what the policy is built for: a dataset of another size is refused
+    #: a LeRobot dataset's cameras resized to ``image_size`` at load (OpenPI's LIBERO
+    #: transform: its 256x256 frames to the model's size)
+    resize: bool = False
+    action_dim: int = 4
+    holdout: float = 0.1  # fraction of each task's episodes held out (whole episodes)
+    split_seed: int = 0
+    #: training-time DrQ random shift, pixels (0: off); never at evaluation
+    random_shift: int = 0
+    #: training-time brightness/contrast jitter, ``U(1 - j, 1 + j)`` (0: off)
+    color_jitter: float = 0.0
+    #: decision-step weighting: each episode's first ``early_steps`` steps are drawn
+    #: ``early_weight`` times as often (0 or 1: off)
+    early_steps: int = 0
+    early_weight: float = 1.0
+
+
+@dataclasses.dataclass
+class HeldoutSection:
+    """The recipe's ``eval``: the held-out fixed-time v-MSE profile."""
+
+    t_points: int = 21  # on ``linspace(0, 1, t_points)``
+    heldout_samples: int = 512
+
+
+@dataclasses.dataclass
+class TabletopRunConfig:
+    """One tabletop run: data, schedule, policy, training, and an optional closed-loop
+    evaluation (paper coordinate: ``t = 0`` noise, ``t = 1`` data)."""
+
+    out_dir: str = "runs/tabletop_vla"
+    device: str = "cpu"
+    logger: str = "csv"  # csv | wandb (offline) | none
+    #: torch threads; 1 when other jobs share the CPU (2 threads beside a busy process ran
+    #: ~10x slower on 2 cores). Not part of the run's hash.
+    threads: Optional[int] = None  # noqa: UP045
+    resume: bool = True  # continue a cached run of the same config from its last checkpoint
+    data: DataSection = dataclasses.field(default_factory=DataSection)
+    schedule: str = "shift(4)"  # any time schedule: uniform, "shift(3)", pure_noise, ...
+    policy: PolicySection = dataclasses.field(default_factory=PolicySection)  # type: ignore[valid-type]
+    train: TrainSection = dataclasses.field(default_factory=TrainSection)  # type: ignore[valid-type]
+    #: a ClosedLoopSection (checked against it when the run reads it: a None node cannot
+    #: take a dict override in OmegaConf, so the field itself is untyped), or null: none
+    closed_loop: Any = None
+    eval: HeldoutSection = dataclasses.field(default_factory=HeldoutSection)
+
+
+def register_configs() -> None:
+    """Stores :class:`TabletopRunConfig` in Hydra's ConfigStore as ``tabletop_vla_schema``
+    (idempotent; the recipe's Hydra main calls it on import)."""
+    ConfigStore.instance().store(name=SCHEMA_NAME, node=TabletopRunConfig)
+
+
+register_configs()  # on import, as TorchRL's config modules do: Hydra finds the schema
