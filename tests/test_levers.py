@@ -12,6 +12,7 @@ from tensordict import NonTensorStack, TensorDict
 from torchrl_flowvla.components.encoders import (
     CameraEncoder,
     FiLM,
+    LanguageKeypoints,
     SpatialSoftmax,
     TaskTokenizer,
     WordTokenizer,
@@ -55,7 +56,7 @@ def test_levers_off_build_the_same_parameters_and_outputs_as_before():
     """Off, the config has the same parameters in the same init order: a default policy and
     one with every lever at its off value are the same network, bit for bit."""
     a = make()
-    b = make(pooling="avg", film=False, language_mode="words")
+    b = make(pooling="avg", film=False, language_mode="words", language_keypoints=0)
     sa, sb = a.state_dict(), b.state_dict()
     assert sa.keys() == sb.keys()
     assert all(torch.equal(sa[k], sb[k]) for k in sa)
@@ -212,6 +213,46 @@ def test_spatial_softmax_camera_gives_tokens_per_camera_keypoints():
         FlowVLAConfig(**SMALL, vocab=("a",), pooling="max")
 
 
+# ------------------------------------------------------------------ language keypoints
+def test_language_keypoints_go_where_the_query_matches_the_keys():
+    kp = LanguageKeypoints(2, 3, 1, key_dim=1)
+    with torch.no_grad():
+        kp.keys.weight.zero_()
+        kp.keys.weight[0, 0] = 1.0  # the key is channel 0
+        kp.keys.bias.zero_()
+        kp.queries.weight.zero_()
+        kp.queries.weight[0, 0] = 60.0  # the query is 60 * the condition's first entry
+        kp.queries.bias.zero_()
+    x = torch.zeros(2, 2, 5, 5)
+    x[:, 0, 4, 0] = 1.0  # channel 0 lights up at the bottom-left corner: x = -1, y = 1
+    x[:, 1] = 7.0
+    on, off = torch.tensor([[1.0, 0, 0]]), torch.tensor([[0.0, 0, 0]])
+    out = kp(x[:1], on)
+    assert out.shape == (1, 1, 2 + 2)
+    assert torch.allclose(out[0, 0, 2:], torch.tensor([-1.0, 1.0]), atol=1e-3)
+    assert torch.allclose(out[0, 0, 1], torch.tensor(7.0))
+    # a query of zero attends uniformly: the map's centre
+    assert torch.allclose(kp(x[:1], off)[0, 0, 2:], torch.zeros(2), atol=1e-6)
+
+
+def test_language_keypoint_tokens_follow_the_instruction_and_the_grid_tokens_do_not():
+    p = make(language_keypoints=2)
+    td = obs(B=2)
+    tokens = p.encoder(td.clone())["vla_prefix", "tokens"]
+    plain = make().encoder(td.clone())["vla_prefix", "tokens"]
+    assert tokens.shape[1] == plain.shape[1] + 2 * 2  # two more tokens on each camera
+    td2 = td.clone()
+    td2["language_instruction"] = NonTensorStack(*INSTRUCTIONS[2:4])
+    other = p.encoder(td2)["vla_prefix", "tokens"]
+    assert torch.equal(tokens[:, :16], other[:, :16])  # the grid does not read the words
+    assert not torch.allclose(tokens[:, 16:18], other[:, 16:18])  # the keypoints do
+    assert chunk(p, td).shape == (2, 4, 4)
+    with pytest.raises(ValueError, match="language_keypoints=2 needs the language component"):
+        FlowVLAConfig(**SMALL, vocab=("a",), language_keypoints=2, drop=["language"])
+    with pytest.raises(ValueError, match="language_keypoints must be an integer >= 0, got"):
+        FlowVLAConfig(**SMALL, vocab=("a",), language_keypoints=-1)
+
+
 # ------------------------------------------------------------------------- task tokens
 def test_task_tokenizer_gives_one_token_per_instruction():
     vocab = TaskTokenizer.build_vocab(INSTRUCTIONS + INSTRUCTIONS[:2])
@@ -228,7 +269,13 @@ def test_task_tokenizer_gives_one_token_per_instruction():
 
 # --------------------------------------------------------------- determinism, round trip
 @pytest.mark.parametrize(
-    "lever", [{"film": True}, {"pooling": "spatial_softmax"}, {"language_mode": "task"}]
+    "lever",
+    [
+        {"film": True},
+        {"pooling": "spatial_softmax"},
+        {"language_mode": "task"},
+        {"language_keypoints": 2},
+    ],
 )
 def test_each_lever_is_seeded_and_round_trips_a_checkpoint(lever, tmp_path):
     a, b = make(seed=5, **lever), make(seed=5, **lever)

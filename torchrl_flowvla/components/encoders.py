@@ -13,6 +13,7 @@ __all__ = [
     "ConvImageEncoder",
     "CameraEncoder",
     "SpatialSoftmax",
+    "LanguageKeypoints",
     "FiLM",
     "WordTokenizer",
     "TaskTokenizer",
@@ -109,6 +110,37 @@ class SpatialSoftmax(nn.Module):
         return torch.cat([feats, coords], -1)
 
 
+class LanguageKeypoints(nn.Module):
+    """Keypoints that an instruction chooses: ``keypoints`` queries from a condition vector
+    ``[B, query_dim]`` attend over a feature map ``[B, C, h, w]`` (dot products with a 1x1
+    key projection, softmaxed over the positions); each keypoint is its expected ``(x, y)``
+    in ``[-1, 1]`` and the features it attends to, ``[B, keypoints, C + 2]``. Spatial
+    softmax whose attention maps the instruction picks: "where is the red block" becomes
+    two coordinates the action head can read."""
+
+    def __init__(self, channels: int, query_dim: int, keypoints: int, key_dim: int = 32):
+        super().__init__()
+        if keypoints < 1 or key_dim < 1:
+            raise ValueError(f"keypoints and key_dim must be >= 1, got {keypoints}, {key_dim}")
+        self.keypoints, self.key_dim = int(keypoints), int(key_dim)
+        self.keys = nn.Conv2d(channels, key_dim, 1)
+        self.queries = nn.Linear(query_dim, keypoints * key_dim)
+
+    def forward(self, x: torch.Tensor, query: torch.Tensor) -> torch.Tensor:
+        b, c, h, w = x.shape
+        keys = self.keys(x).flatten(2)  # [B, d_k, hw]
+        q = self.queries(query).view(b, self.keypoints, self.key_dim)
+        attn = (q @ keys / math.sqrt(self.key_dim)).softmax(-1)  # [B, K, hw]
+        ys, xs = torch.meshgrid(
+            torch.linspace(-1, 1, h, device=x.device, dtype=attn.dtype),
+            torch.linspace(-1, 1, w, device=x.device, dtype=attn.dtype),
+            indexing="ij",
+        )
+        grid = torch.stack([xs.flatten(), ys.flatten()], -1)  # [hw, 2]
+        feats = attn @ x.flatten(2).transpose(1, 2).to(attn.dtype)  # [B, K, C]
+        return torch.cat([feats, attn @ grid], -1)
+
+
 class CameraEncoder(nn.Module):
     """One camera: uint8 image ``[B, 3, S, S]`` -> ``tokens`` condition tokens ``[B, N, D]``.
 
@@ -123,6 +155,10 @@ class CameraEncoder(nn.Module):
             ``tokens`` keypoint tokens.
         film_dim: when set, a :class:`FiLM` layer after each stage modulates the feature
             map by the condition vector passed to :meth:`forward` (``film=``), ``[B, film_dim]``.
+        keypoints, query_dim: when ``keypoints > 0``, :class:`LanguageKeypoints` over the
+            feature map of the last stage at least 8 pixels on a side (or the first stage)
+            add ``keypoints`` tokens, chosen by the condition vector passed as ``query=``
+            ``[B, query_dim]``: ``[B, tokens + keypoints, D]``.
     """
 
     def __init__(
@@ -134,8 +170,12 @@ class CameraEncoder(nn.Module):
         tokens: int = 16,
         pooling: str = "avg",
         film_dim: int | None = None,
+        keypoints: int = 0,
+        query_dim: int | None = None,
     ):
         super().__init__()
+        if keypoints and query_dim is None:
+            raise ValueError(f"keypoints={keypoints} needs query_dim (the condition's width)")
         side = math.isqrt(tokens)
         if tokens < 1 or side * side != tokens:
             raise ValueError(f"tokens must be a perfect square >= 1, got tokens={tokens}")
@@ -146,13 +186,14 @@ class CameraEncoder(nn.Module):
         if pooling not in POOLINGS:
             raise ValueError(f"pooling must be one of {POOLINGS}, got {pooling!r}")
         stop = side if pooling == "avg" else max(side, min(8, image_size))
-        layers, c, size, widths = [], 3, image_size, []
+        layers, c, size, widths, sizes = [], 3, image_size, [], []
         while size // 2 >= stop and len(layers) < 5 * 3:
             out = width * (1 if not layers else 2)
             layers += [nn.Conv2d(c, out, 3, stride=2, padding=1), nn.GroupNorm(_groups(out), out)]
             layers.append(nn.SiLU())
             c, size = out, (size + 1) // 2
             widths.append(out)
+            sizes.append(size)
         self.features = nn.Sequential(*layers) if layers else nn.Identity()
         self.pooling = pooling
         if pooling == "avg":
@@ -163,23 +204,48 @@ class CameraEncoder(nn.Module):
             self.proj = nn.Linear(c + 2, d_model)
         self.pos = nn.Parameter(torch.randn(tokens, d_model) * 0.02)
         self.film = None if film_dim is None else nn.ModuleList(FiLM(film_dim, w) for w in widths)
+        self.keypoints = None
+        if keypoints:
+            fine = [i for i, n in enumerate(sizes) if n >= min(8, image_size)]
+            self.tap = fine[-1] if fine else 0  # the stage whose map the keypoints read
+            tap_width = widths[self.tap] if widths else 3
+            self.keypoints = LanguageKeypoints(tap_width, query_dim, keypoints)
+            self.keypoint_proj = nn.Linear(tap_width + 2, d_model)
+            self.keypoint_pos = nn.Parameter(torch.randn(keypoints, d_model) * 0.02)
 
-    def forward(self, image: torch.Tensor, film: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self,
+        image: torch.Tensor,
+        film: torch.Tensor | None = None,
+        query: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         x = image.float() / 255.0 if image.dtype == torch.uint8 else image.float()
         x = x * 2.0 - 1.0
-        if self.film is None:
+        if self.keypoints is not None and query is None:
+            raise ValueError("this CameraEncoder has language keypoints: pass query=[B, dim]")
+        tapped = None
+        if self.film is None and self.keypoints is None:
             x = self.features(x)
         else:
-            if film is None:
+            if self.film is not None and film is None:
                 raise ValueError("this CameraEncoder has FiLM layers: pass film=[B, film_dim]")
-            for stage, modulate in enumerate(self.film):
+            if self.keypoints is not None and not len(self.features):
+                tapped = x  # no stage: the keypoints read the image itself
+            for stage in range(len(self.features) // 3):
                 x = self.features[3 * stage : 3 * stage + 3](x)
-                x = modulate(x, film)
+                if self.film is not None:
+                    x = self.film[stage](x, film)
+                if self.keypoints is not None and stage == self.tap:
+                    tapped = x
         if self.pooling == "avg":
             x = self.pool(x).flatten(2).transpose(1, 2)  # [B, side * side, C]
         else:
             x = self.pool(x)  # [B, tokens, C + 2]
-        return self.proj(x) + self.pos
+        tokens = self.proj(x) + self.pos
+        if self.keypoints is None:
+            return tokens
+        points = self.keypoint_proj(self.keypoints(tapped, query)) + self.keypoint_pos
+        return torch.cat([tokens, points.to(tokens.dtype)], dim=1)
 
 
 class WordTokenizer:

@@ -28,7 +28,11 @@ __all__ = [
 ]
 
 #: the FlowVLAConfig fields added after the first cells, in the order they were added
-LEVER_BATCHES = (("pooling", "film", "language_mode"), ("backbone", "vlm", "freeze_backbone"))
+LEVER_BATCHES = (
+    ("pooling", "film", "language_mode"),
+    ("backbone", "vlm", "freeze_backbone"),
+    ("language_keypoints",),
+)
 
 JSONL = "episodes.jsonl"
 IDENTITY = "eval_config.json"

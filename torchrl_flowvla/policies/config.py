@@ -45,6 +45,7 @@ LEVER_DEFAULTS = {
     "backbone": "cnn",
     "vlm": None,
     "freeze_backbone": False,
+    "language_keypoints": 0,
 }
 #: the condition encoders: our small CNNs and word embeddings, or SigLIP + Gemma
 BACKBONES = ("cnn", "siglip_gemma")
@@ -155,6 +156,11 @@ class FlowVLAConfig(DictFields):
         vlm: a :class:`VLMConfig` (or its dict) for ``backbone="siglip_gemma"``; None there
             means the paper's tiny sizes.
         freeze_backbone: the SigLIP, projector and Gemma weights are not trained.
+        language_keypoints: when > 0, each camera adds this many tokens chosen by the
+            instruction (:class:`~torchrl_flowvla.components.encoders.LanguageKeypoints`:
+            the pooled instruction's queries attend over the camera's 8x8 feature map; each
+            token carries the expected ``(x, y)`` it attends to), a localization lever for
+            "the named object"; 0 (default) adds none.
     """
 
     LIST_FIELDS = ("cameras", "drop", "vocab")  # to_dict's lists (not a field)
@@ -189,6 +195,7 @@ class FlowVLAConfig(DictFields):
     backbone: str = "cnn"
     vlm: VLMConfig | None = None
     freeze_backbone: bool = False
+    language_keypoints: int = 0
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -270,6 +277,12 @@ class FlowVLAConfig(DictFields):
                 raise ValueError(
                     f"FlowVLAConfig.{name} must be one of {choices}, got {getattr(self, name)!r}"
                 )
+        set_(self, "language_keypoints", _int("language_keypoints", self.language_keypoints, 0))
+        if self.language_keypoints and "language" not in self.components:
+            raise ValueError(
+                f"FlowVLAConfig.language_keypoints={self.language_keypoints} needs the language "
+                f"component, but drop={list(self.drop)}"
+            )
         if self.film is True and "language" not in self.components:
             raise ValueError(
                 f"FlowVLAConfig.film=True needs the language component, but drop={list(self.drop)}"
@@ -290,7 +303,12 @@ class FlowVLAConfig(DictFields):
             elif not isinstance(vlm, VLMConfig):
                 raise TypeError(f"FlowVLAConfig.vlm must be a VLMConfig or a dict, got {vlm!r}")
             set_(self, "vlm", vlm)
-            for name, off in (("film", False), ("pooling", "avg"), ("language_mode", "words")):
+            for name, off in (
+                ("film", False),
+                ("pooling", "avg"),
+                ("language_mode", "words"),
+                ("language_keypoints", 0),
+            ):
                 if getattr(self, name) != off:
                     raise ValueError(
                         f"FlowVLAConfig.{name}={getattr(self, name)!r} is a lever of the cnn "

@@ -93,7 +93,8 @@ class Normalizer(nn.Module):
 
 class FlowVLAEncoder(TensorDictModuleBase):
     """Canonical VLA keys -> prefix tokens ``("vla_prefix", "tokens")`` ``[B, Np, D]`` and mask
-    ``("vla_prefix", "mask")`` ``[B, Np]``: ``tokens_per_camera`` tokens per camera, the
+    ``("vla_prefix", "mask")`` ``[B, Np]``: ``tokens_per_camera`` tokens per camera (plus
+    its ``language_keypoints``), the
     instruction's words (PAD masked) and one state token, in that order. A dropped
     component (``config.drop``) has no module and no tokens; a component in :attr:`masked`
     keeps its tokens but masks them out of attention (evaluation-time ablation)."""
@@ -114,6 +115,8 @@ class FlowVLAEncoder(TensorDictModuleBase):
                     tokens=config.tokens_per_camera,
                     pooling=config.pooling,
                     film_dim=d if config.film else None,
+                    keypoints=config.language_keypoints,
+                    query_dim=d if config.language_keypoints else None,
                 )
                 for cam in (config.model_cameras if cnn else ())
             }
@@ -168,17 +171,19 @@ class FlowVLAEncoder(TensorDictModuleBase):
             device = self.state_norm.center.device
             ids, valid = ids.to(device), valid.to(device)
             language = (self.language(ids, valid), valid & ("language" not in self.masked))
-        film = None
-        if self.config.film:  # the pooled instruction (zero, the identity, when masked)
-            h, valid = language
+        pooled = None
+        if self.config.film or self.config.language_keypoints:
+            h, valid = language  # the pooled instruction (zero, the identity, when masked)
             w = valid.unsqueeze(-1).to(h.dtype)
-            film = (h * w).sum(1) / w.sum(1).clamp_min(1.0)
+            pooled = (h * w).sum(1) / w.sum(1).clamp_min(1.0)
+        film = pooled if self.config.film else None
+        query = pooled if self.config.language_keypoints else None
         for cam, encoder in self.cameras.items():
-            t = (
-                encoder(tensordict.get(CAMERA_KEYS[cam]))
-                if film is None
-                else encoder(tensordict.get(CAMERA_KEYS[cam]), film)
-            )
+            image = tensordict.get(CAMERA_KEYS[cam])
+            if film is None and query is None:
+                t = encoder(image)  # the call before the levers, unchanged
+            else:
+                t = encoder(image, film, query)
             component = "wrist" if cam == "wrist_image" else "image"
             tokens.append(t)
             masks.append(torch.full(t.shape[:2], component not in self.masked, device=t.device))
