@@ -253,3 +253,27 @@ def test_is_int_is_an_integer_but_not_a_bool():
 
     assert is_int(3) and is_int(np.int64(3)) and is_int(0)
     assert not is_int(True) and not is_int(3.0) and not is_int("3") and not is_int(None)
+
+
+@pytest.mark.parametrize(
+    "module, argv, message",
+    [
+        ("torchrl_flowvla.evaluation.levers", [], "root=DIR is required"),
+        ("torchrl_flowvla.evaluation.levers", ["--baseline", "x"], r"unknown option\(s\)"),
+        ("torchrl_flowvla.evaluation.seeds", ["out=/tmp/x"], r"runs=\[DIR,DIR,...\] is required"),
+        ("torchrl_flowvla.data.lerobot_format", ["out=/tmp/x"], "demos=DIR .* are required"),
+        (
+            "torchrl_flowvla.data.lerobot_format",
+            ["demos=/tmp/x", "out=/tmp/y", "version=v9"],
+            r"version must be one of \('v2.1', 'v3.0'\), got 'v9'",
+        ),
+        ("torchrl_flowvla.envs.sheets", ["--out", "x"], r"unknown option\(s\)"),
+    ],
+)
+def test_every_package_command_takes_key_value_options_and_names_a_bad_one(module, argv, message):
+    """The package's one CLI dialect (``key=value``, as Hydra's): a missing or unknown option
+    is refused by name before any work."""
+    import importlib
+
+    with pytest.raises(SystemExit, match=message):
+        importlib.import_module(module).main(argv)

@@ -471,9 +471,9 @@ def test_corrupt_datasets_fail_clearly(small_dataset, tmp_path):
     # a resealed task_id edit still disagrees with the stored task_id column
     with pytest.raises(DatasetError, match="episode 0 has task_id"):
         TabletopDemos(edited("task_resealed", other_task))
-    # a manifest from before checksums is refused with the fix, and --seal fixes it
+    # a manifest from before checksums is refused with the fix, and seal=PATH fixes it
     unsealed = edited("unsealed", lambda m: m.pop(MANIFEST_CHECKSUM), reseal=False)
-    with pytest.raises(DatasetError, match="--seal"):
+    with pytest.raises(DatasetError, match="seal="):
         TabletopDemos(unsealed)
     seal_manifest(unsealed)
     assert (
@@ -628,3 +628,21 @@ def test_dart_demos_store_the_clean_expert_action_and_are_seeded(small_dataset, 
     assert sa["action"].abs().max() <= 1.0
     with pytest.raises(ValueError, match="dart_noise must be a number in \\[0, 1\\), got 2"):
         write_demos(tmp_path / "c", dart_noise=2, **kw)
+
+
+def test_the_demo_writer_cli_takes_key_value_options(tmp_path, capsys):
+    """``python -m torchrl_flowvla.data.tabletop_demos out=DIR ...``: the package's one
+    dialect; an unknown option or a bad task list is refused before anything is written."""
+    from torchrl_flowvla.data.tabletop_demos import TabletopDemos, main
+
+    with pytest.raises(SystemExit, match=r"unknown option\(s\) \['--out'\]"):
+        main(["--out=x"])
+    with pytest.raises(SystemExit, match="tasks must be a list, a range"):
+        main([f"out={tmp_path / 'bad'}", "tasks=one"])
+    with pytest.raises(SystemExit, match="out=DIR is required"):
+        main(["n=2"])
+    assert not (tmp_path / "bad").exists()
+    main([f"out={tmp_path / 'd'}", "suites=goal", "tasks=[6]", "n=1", "workers=1"])
+    demos = TabletopDemos(tmp_path / "d")
+    assert [(r["suite"], r["task"]) for r in demos.manifest["episodes"]] == [("goal", 6)]
+    assert "1 episodes" in capsys.readouterr().out

@@ -500,26 +500,31 @@ class LeRobotDemos(DemoSourceMixin):
         return h.hexdigest()[:16]
 
 
-def main(argv: list[str] | None = None) -> None:
-    import argparse
+#: the command line's ``key=value`` options and their defaults
+CLI_OPTIONS = {"demos": None, "out": None, "fps": 10, "version": "v2.1"}
+#: v2.1: one parquet per episode, images in it; v3.0: many episodes per file, mp4 cameras
+#: (AV1, LeRobot's settings)
+EXPORT_VERSIONS = ("v2.1", "v3.0")
 
-    parser = argparse.ArgumentParser(description="Export tabletop demos to LeRobot's format")
-    parser.add_argument("--demos", required=True, help="a tabletop dataset directory")
-    parser.add_argument("--out", required=True, help="the LeRobot dataset to write (new)")
-    parser.add_argument("--fps", type=int, default=10)
-    parser.add_argument(
-        "--version",
-        default="v2.1",
-        choices=["v2.1", "v3.0"],
-        help="v2.1: one parquet per episode, images in it; v3.0: many episodes per file, mp4 "
-        "cameras (AV1, LeRobot's settings)",
-    )
-    args = parser.parse_args(argv)
-    demos = TabletopDemos(args.demos)
-    if args.version == "v3.0":
-        root = export_lerobot_v3(demos, args.out, fps=args.fps)
+
+def main(argv: list[str] | None = None) -> None:
+    """Export tabletop demos to LeRobot's format: ``python -m
+    torchrl_flowvla.data.lerobot_format demos=DIR out=NEW_DIR [fps=10 version=v2.1|v3.0]``."""
+    import sys
+
+    from torchrl_flowvla.cli import parse_options
+
+    opts = parse_options(sys.argv[1:] if argv is None else list(argv), CLI_OPTIONS)
+    if not opts["demos"] or not opts["out"]:
+        raise SystemExit("demos=DIR (a tabletop dataset) and out=DIR (new) are required")
+    version = str(opts["version"])
+    if version not in EXPORT_VERSIONS:
+        raise SystemExit(f"version must be one of {EXPORT_VERSIONS}, got {version!r}")
+    demos = TabletopDemos(opts["demos"])
+    if version == "v3.0":
+        root = export_lerobot_v3(demos, opts["out"], fps=int(opts["fps"]))
     else:
-        root = export_lerobot(demos, args.out, fps=args.fps)
+        root = export_lerobot(demos, opts["out"], fps=int(opts["fps"]))
     print(f"wrote {root} ({LeRobotDemos(root).num_episodes} episodes)")
 
 

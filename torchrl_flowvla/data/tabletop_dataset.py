@@ -151,7 +151,7 @@ def _read_manifest(path: Path, *, sealed: bool = True) -> dict:
     if stored is None and sealed:
         raise DatasetError(
             f"{file} has no manifest checksum (written before manifests were checksummed): "
-            f"seal it once with python -m torchrl_flowvla.data.tabletop_demos --seal {path} "
+            f"seal it once with python -m torchrl_flowvla.data.tabletop_demos seal={path} "
             "(it verifies the stored data first)"
         )
     if stored is not None and stored != manifest_checksum(manifest):

@@ -22,16 +22,16 @@ written atomically after the storage is flushed, so a killed run resumes from th
 commit without duplicating or losing an episode.
 
 This module is the writer and its CLI: ``python -m torchrl_flowvla.data.tabletop_demos
---out data/tabletop --n 50``. The dataset it writes is read by
+out=data/tabletop n=50`` (``key=value`` options, as every command of the package takes). The dataset it writes is read by
 :class:`~torchrl_flowvla.data.tabletop_dataset.TabletopDemos` and batched by
 :class:`~torchrl_flowvla.data.chunk_loader.ChunkLoader` (both importable from here too).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import shutil
+import sys
 import time
 from collections.abc import Sequence
 from functools import partial
@@ -46,6 +46,7 @@ from torchrl.data import (
 )
 from tqdm.auto import tqdm
 
+from torchrl_flowvla.cli import parse_options
 from torchrl_flowvla.data.chunk_loader import (  # noqa: F401  (the names' old home)
     CAMERA_STORAGE_KEYS,
     SAMPLING_MODES,
@@ -405,57 +406,66 @@ def expert_success_markdown(table: list[dict]) -> str:
 # ------------------------------------------------------------------------------ loading
 
 
+#: the command line's ``key=value`` options and their defaults (the package's one dialect)
+CLI_OPTIONS = {
+    "out": None,  # the dataset directory (resumed if present)
+    "seal": None,  # verify a finished pre-checksum dataset, then add its manifest checksum
+    "suites": list(SUITES),  # a list ([goal,object]) or a comma-separated string
+    "tasks": "0-9",  # task indices: a list ([0,3,5]), a range string (0-9) or 0,3,5
+    "n": 50,  # demos per task
+    "image_size": 64,
+    "expert_seed": 0,
+    "workers": 2,
+    "dart_noise": 0.0,  # DART: execute the expert's action plus this noise std (0: plain)
+}
+
+
+def _index_list(value) -> list[int]:
+    if isinstance(value, int) and not isinstance(value, bool):
+        return [value]
+    if isinstance(value, list | tuple):
+        return [int(v) for v in value]
+    text = str(value)
+    if "-" in text:
+        lo, hi = (int(v) for v in text.split("-"))
+        return list(range(lo, hi + 1))
+    return [int(v) for v in text.split(",") if v]
+
+
 def main(argv: Sequence[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", help="dataset directory (resumed if present)")
-    parser.add_argument(
-        "--seal",
-        metavar="PATH",
-        help="verify a finished dataset written before manifests were checksummed, then add "
-        "its manifest checksum (nothing is written otherwise)",
-    )
-    parser.add_argument("--suites", default=",".join(SUITES), help="comma-separated suites")
-    parser.add_argument("--tasks", default="0-9", help="task indices, e.g. 0-9 or 0,3,5")
-    parser.add_argument("--n", type=int, default=50, help="demos per task")
-    parser.add_argument("--image-size", type=int, default=64)
-    parser.add_argument("--expert-seed", type=int, default=0)
-    parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument(
-        "--dart-noise",
-        type=float,
-        default=0.0,
-        help="DART: execute the expert's action plus Gaussian noise of this std, store the "
-        "expert's clean action (0: plain demos)",
-    )
-    args = parser.parse_args(argv)
-    if args.seal is not None:
-        manifest = seal_manifest(args.seal)
-        print(f"verified and sealed {args.seal}: {manifest[MANIFEST_CHECKSUM]}")
+    """``python -m torchrl_flowvla.data.tabletop_demos out=DIR n=50 [suites=[goal]
+    tasks=0-9 image_size=64 expert_seed=0 workers=2 dart_noise=0.0]``, or ``seal=PATH``."""
+    opts = parse_options(list(sys.argv[1:] if argv is None else argv), CLI_OPTIONS)
+    if opts["seal"] is not None:
+        manifest = seal_manifest(opts["seal"])
+        print(f"verified and sealed {opts['seal']}: {manifest[MANIFEST_CHECKSUM]}")
         return
-    if args.out is None:
-        parser.error("--out is required (or --seal PATH)")
-    if "-" in args.tasks:
-        lo, hi = (int(v) for v in args.tasks.split("-"))
-        tasks = list(range(lo, hi + 1))
-    else:
-        tasks = [int(v) for v in args.tasks.split(",")]
-    suites = [s for s in args.suites.split(",") if s]
+    if opts["out"] is None:
+        raise SystemExit("out=DIR is required (or seal=PATH)")
+    try:
+        tasks = _index_list(opts["tasks"])
+    except ValueError:
+        raise SystemExit(
+            f"tasks must be a list, a range (0-9) or 0,3,5, got {opts['tasks']!r}"
+        ) from None
+    suites = opts["suites"]
+    suites = [s for s in suites.split(",") if s] if isinstance(suites, str) else list(suites)
     manifest = write_demos(
-        args.out,
+        opts["out"],
         suites=suites,
         tasks=tasks,
-        n_per_task=args.n,
-        image_size=args.image_size,
-        expert_seed=args.expert_seed,
-        num_workers=args.workers,
-        dart_noise=args.dart_noise,
+        n_per_task=opts["n"],
+        image_size=opts["image_size"],
+        expert_seed=opts["expert_seed"],
+        num_workers=opts["workers"],
+        dart_noise=opts["dart_noise"],
     )
     print(
         f"{len(manifest['episodes'])} episodes, {manifest['committed_steps']} steps, "
         f"{len(manifest['failed'])} expert failures, "
-        f"{manifest.get('last_run_seconds', 0):.0f} s -> {args.out}"
+        f"{manifest.get('last_run_seconds', 0):.0f} s -> {opts['out']}"
     )
-    md = Path(args.out) / "expert_success.md"
+    md = Path(opts["out"]) / "expert_success.md"
     if md.exists():
         print(md.read_text())
 

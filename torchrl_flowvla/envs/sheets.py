@@ -1,6 +1,6 @@
 """Contact sheets: both cameras for one init state of every task, and one per probe.
 
-``python -m torchrl_flowvla.envs.sheets --out sheets --image-size 64`` writes
+``python -m torchrl_flowvla.envs.sheets out=sheets image_size=64`` writes
 ``tasks.png`` (4 suites x 10 tasks, agentview above wrist) and ``probe_<name>.png`` for
 each perturbation (task 1 of each suite: unperturbed beside perturbed, both cameras,
 with the instruction when the probe changes it), and ``probe_varied.png`` (the
@@ -10,7 +10,7 @@ size, upscaled without smoothing, so what you see is what a 64x64 policy sees.
 
 from __future__ import annotations
 
-import argparse
+import sys
 import textwrap
 from pathlib import Path
 
@@ -19,6 +19,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from torchrl_flowvla.cli import parse_options
 from torchrl_flowvla.envs.perturbations import PERTURBATIONS  # noqa: E402
 from torchrl_flowvla.envs.tabletop import TabletopEnv  # noqa: E402
 from torchrl_flowvla.envs.tasks import SUITES, TASKS_PER_SUITE  # noqa: E402
@@ -134,16 +135,18 @@ def varied_sheet(out: Path, image_size: int = 64, task: int = 1, episodes: int =
     return save_figure(fig, out / "probe_varied.png")
 
 
+#: the command line's ``key=value`` options and their defaults
+CLI_OPTIONS = {"out": "sheets", "image_size": 64}
+
+
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", default="sheets")
-    parser.add_argument("--image-size", type=int, default=64)
-    args = parser.parse_args(argv)
-    out = Path(args.out)
-    print(task_sheet(out, args.image_size))
+    """``python -m torchrl_flowvla.envs.sheets [out=sheets image_size=64]``."""
+    opts = parse_options(sys.argv[1:] if argv is None else list(argv), CLI_OPTIONS)
+    out, size = Path(opts["out"]), int(opts["image_size"])
+    print(task_sheet(out, size))
     for name in PERTURBATIONS:
-        print(probe_sheet(out, name, args.image_size))
-    print(varied_sheet(out, args.image_size))
+        print(probe_sheet(out, name, size))
+    print(varied_sheet(out, size))
 
 
 if __name__ == "__main__":

@@ -6,18 +6,19 @@ the table gives its success with a Wilson 95% interval, its training seconds, st
 parameters, the thread count it trained with, and the exact McNemar test against the
 baseline row on the episodes both ran (same tasks, init states and decoding noise).
 
-    python -m torchrl_flowvla.evaluation.levers results/tabletop_levers/dev [--baseline base]
+    python -m torchrl_flowvla.evaluation.levers root=results/tabletop_levers/dev [baseline=base]
 
 writes ``<root>/summary.md`` and ``<root>/results.json`` (atomically) and prints the table.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from torchrl_flowvla.cli import parse_options
 from torchrl_flowvla.evaluation.tables import EPISODE, paired_comparison, success_rates
 from torchrl_flowvla.io import atomic_write_text, write_json
 from torchrl_flowvla.training.recipe import environment_record, training_seconds
@@ -125,20 +126,26 @@ def lever_table(rows: Sequence[dict]) -> str:
     return "\n".join(lines)
 
 
+#: the command line's ``key=value`` options and their defaults
+CLI_OPTIONS = {"root": None, "baseline": "base"}
+
+
 def main(argv: Sequence[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("root", help="the pilot root (one tabletop_vla out_dir per row)")
-    parser.add_argument("--baseline", default="base", help="the row the others pair against")
-    args = parser.parse_args(argv)
-    root = Path(args.root)
-    rows = lever_rows(root, baseline=args.baseline)
+    """``python -m torchrl_flowvla.evaluation.levers root=DIR [baseline=base]``: ``root``
+    the pilot root (one tabletop_vla out_dir per row), ``baseline`` the row the others pair
+    against."""
+    opts = parse_options(sys.argv[1:] if argv is None else list(argv), CLI_OPTIONS)
+    if not opts["root"]:
+        raise SystemExit("root=DIR is required (the pilot root: one tabletop_vla out_dir per row)")
+    root, baseline = Path(opts["root"]), str(opts["baseline"])
+    rows = lever_rows(root, baseline=baseline)
     table = lever_table(rows)
     n = rows[0]["n"]
     text = "\n".join(
         [
             f"# Competence levers: {root}",
             "",
-            f"Each row against `{args.baseline}` on the same {n} episodes (paired: same tasks, "
+            f"Each row against `{baseline}` on the same {n} episodes (paired: same tasks, "
             "init states and decoding noise); exact McNemar on the discordant episodes.",
             "",
             table,

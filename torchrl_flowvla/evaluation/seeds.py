@@ -4,7 +4,7 @@ fs comparison pooled over them (paired within each seed's episodes).
 CPU training is not bit-identical across thread counts and instruction sets, and one run's
 sign is not a finding: the quickstart is reported over its training seeds with this.
 
-    python -m torchrl_flowvla.evaluation.seeds OUT_DIR [OUT_DIR ...] [--out DIR]
+    python -m torchrl_flowvla.evaluation.seeds runs=[OUT_DIR,OUT_DIR,...] [out=DIR]
 
 Each ``OUT_DIR`` is a ``tabletop_vla`` output folder whose finished run has one closed-loop
 cell with two or more fs values. Writes ``DIR/summary.md`` and ``DIR/results.json``
@@ -13,10 +13,11 @@ cell with two or more fs values. Writes ``DIR/summary.md`` and ``DIR/results.jso
 
 from __future__ import annotations
 
-import argparse
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from torchrl_flowvla.cli import parse_options
 from torchrl_flowvla.evaluation.levers import read_row
 from torchrl_flowvla.evaluation.tables import EPISODE, paired_comparison, success_rates
 from torchrl_flowvla.io import atomic_write_text, write_json
@@ -90,15 +91,23 @@ def seed_table(report: dict) -> str:
     return "\n".join(lines)
 
 
+#: the command line's ``key=value`` options and their defaults
+CLI_OPTIONS = {"runs": [], "out": None}
+
+
 def main(argv: Sequence[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("out_dirs", nargs="+", help="one tabletop_vla output folder per seed")
-    parser.add_argument("--out", default=None, help="write summary.md and results.json here")
-    args = parser.parse_args(argv)
-    report = seed_rows(args.out_dirs)
+    """``python -m torchrl_flowvla.evaluation.seeds runs=[DIR,DIR,...] [out=DIR]``: one
+    tabletop_vla output folder per seed; ``out`` also writes summary.md and results.json."""
+    opts = parse_options(sys.argv[1:] if argv is None else list(argv), CLI_OPTIONS)
+    runs = opts["runs"]
+    if isinstance(runs, str):
+        runs = [runs]
+    if not runs:
+        raise SystemExit("runs=[DIR,DIR,...] is required: one tabletop_vla output folder per seed")
+    report = seed_rows([str(r) for r in runs])
     text = seed_table(report)
-    if args.out:
-        out = Path(args.out)
+    if opts["out"]:
+        out = Path(opts["out"])
         write_json(out / "results.json", report)
         atomic_write_text(out / "summary.md", text + "\n")
     print(text)

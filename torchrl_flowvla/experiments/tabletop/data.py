@@ -42,7 +42,7 @@ def open_demos(cfg: DictConfig, *, write: bool = True) -> DemoSource:
         if not (cfg.data.write_if_missing and write):
             raise DatasetError(
                 f"no dataset at {path}; write it with: python -m "
-                f"torchrl_flowvla.data.tabletop_demos --out {path} --n {cfg.data.n_per_task}"
+                f"torchrl_flowvla.data.tabletop_demos out={path} n={cfg.data.n_per_task}"
             )
         write_demos(
             path,
@@ -66,7 +66,7 @@ def check_dataset(demos: DemoSource, cfg: DictConfig) -> None:
         raise DatasetError(
             f"{demos.path} holds {data_cfg['n_per_task']} demos per task, the config asks for "
             f"data.n_per_task={cfg.data.n_per_task}: write that set (python -m "
-            f"torchrl_flowvla.data.tabletop_demos --out DIR --n {cfg.data.n_per_task}) and "
+            f"torchrl_flowvla.data.tabletop_demos out=DIR n={cfg.data.n_per_task}) and "
             "point data.path at it"
         )
     have = {(e["suite"], e["task"]) for e in demos.manifest["episodes"]}
