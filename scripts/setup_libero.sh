@@ -8,8 +8,8 @@
 # editable install among them - are processed). .venv-libero's own mujoco 3.x and robosuite
 # come first; torch, torchrl and this package come from the interpreter that ran the setup.
 # (`python -m venv --system-site-packages` run from inside a venv layers on the *base*
-# interpreter instead, which has none of them.) tests/test_libero_environment.py runs
-# tests/test_libero.py inside it. About 550 MB of wheels (the LIBERO assets).
+# interpreter instead, which has none of them.) tests/envs/test_libero_environment.py runs
+# tests/envs/test_libero.py inside it. About 550 MB of wheels (the LIBERO assets).
 set -euo pipefail
 PY="${PYTHON:-python3}"
 cd "$(dirname "$0")/.."

@@ -4,7 +4,7 @@ from pathlib import Path
 import pytest
 from recipe_utils import load_recipe, recipe_config, run_recipe
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 RECIPE = ROOT / "recipes" / "toy_ring" / "train.py"
 
 

@@ -1,4 +1,4 @@
-"""Runs the real-LIBERO tests (tests/test_libero.py) in the LIBERO environment,
+"""Runs the real-LIBERO tests (tests/envs/test_libero.py) in the LIBERO environment,
 ``.venv-libero`` (scripts/setup_libero.sh; ``mujoco<4``, which the tabletop suites' dm_control
 cannot share). Skipped where that environment was not built; a built one that cannot import
 what the tests need fails with the module's name and the fix, before any LIBERO test runs."""
@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PYTHON = ROOT / ".venv-libero" / "bin" / "python"
 NEEDS = ("torch", "torchrl", "tensordict", "torchrl_flowvla", "libero.libero", "robosuite")
 PROBE = (
@@ -39,7 +39,7 @@ def missing_module(python: Path) -> str | None:
 
 def run_libero_suite(python: Path, cwd: Path = ROOT) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [str(python), "-m", "pytest", "-q", "-p", "no:cacheprovider", "tests/test_libero.py"],
+        [str(python), "-m", "pytest", "-q", "-p", "no:cacheprovider", "tests/envs/test_libero.py"],
         cwd=cwd, capture_output=True, text=True, timeout=900,
     )  # fmt: skip
 
@@ -93,12 +93,12 @@ def test_setup_inside_a_fresh_venv_gives_a_working_libero_environment(tmp_path):
     not PYTHON.exists(), reason="no .venv-libero: bash scripts/setup.sh --with-libero"
 )
 def test_the_libero_preset_end_to_end_in_its_environment():
-    """tests/test_libero.py's slow end-to-end test (record real LIBERO, write v3.0, train
+    """tests/envs/test_libero.py's slow end-to-end test (record real LIBERO, write v3.0, train
     the ``libero`` preset 20 steps, evaluate one episode, serve and query it), in
     ``.venv-libero``."""
     done = subprocess.run(
         [str(PYTHON), "-m", "pytest", "-q", "-p", "no:cacheprovider", "-m", "slow",
-         "tests/test_libero.py"],
+         "tests/envs/test_libero.py"],
         cwd=ROOT, capture_output=True, text=True, timeout=1800,
     )  # fmt: skip
     assert done.returncode == 0 and "1 passed" in done.stdout, done.stdout[-3000:]

@@ -19,7 +19,7 @@ from torchrl_flowvla.data.lerobot_format import LeRobotDemos, export_lerobot  # 
 from torchrl_flowvla.data.tabletop_demos import TabletopDemos, write_demos  # noqa: E402
 from torchrl_flowvla.io import DatasetError  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")

@@ -30,7 +30,7 @@ from torchrl_flowvla.data.mnist import (
 )
 from torchrl_flowvla.evaluation.statistics import sequence_accuracy
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")

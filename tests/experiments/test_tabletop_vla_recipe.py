@@ -15,7 +15,7 @@ import pytest
 import torch
 from recipe_utils import recipe_config
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 RECIPE = ROOT / "recipes" / "tabletop_vla" / "train.py"
 
 from torchrl_flowvla.data.tabletop_demos import DatasetError  # noqa: E402

@@ -14,7 +14,7 @@ from omegaconf import OmegaConf
 from torchrl_flowvla.components import make_time_sampler
 from torchrl_flowvla.experiments import digest, tabletop
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 #: the committed demo set (python -m torchrl_flowvla.data.tabletop_demos n=50, mujoco 4.0.1)
 DATASET = {
     "committed_steps": 213434, "format_version": 2,

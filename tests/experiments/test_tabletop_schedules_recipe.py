@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 from recipe_utils import load_recipe, recipe_config, run_recipe
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 RECIPE = ROOT / "recipes" / "tabletop_schedules" / "run.py"
 recipe = load_recipe("tabletop_schedules")
 

@@ -1,6 +1,6 @@
 """Recorded episodes (data/recording.py) written as LeRobot v3.0 and read back, the
 load-time camera resize, and the ``libero`` preset's config (its end-to-end run on real
-LIBERO is tests/test_libero.py's slow test, in .venv-libero)."""
+LIBERO is tests/envs/test_libero.py's slow test, in .venv-libero)."""
 
 from __future__ import annotations
 

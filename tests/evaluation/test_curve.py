@@ -14,7 +14,7 @@ import pytest
 from torchrl_flowvla.evaluation.curve import flattens_at
 from torchrl_flowvla.evaluation.curve import main as curve_main
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_flattens_at_the_first_point_near_every_later_best():
