@@ -7,7 +7,9 @@ slot (six classes, chance 1/6) from the first frame's features of a scene that h
 it is fit on the scenes of the demo init-state stream and scored on the evaluation
 stream's (layouts the policy may never have seen). Features: the raw agentview pixels
 (average-pooled to 16x16), and the agentview camera tokens of each policy named (and of
-the same architecture at its random initialization). If the pixels give the slot and a
+the same architecture at its random initialization); for a policy with
+``language_keypoints``, its agentview keypoint tokens too (if the instruction's keypoints
+go to the named object, they give the target's slot and little of a distractor's). If the pixels give the slot and a
 trained encoder's tokens do not, the encoder threw the localization away; if both do, the
 failure is downstream (the head's use of them).
 
@@ -55,13 +57,18 @@ def pixel_features(items: list[dict]) -> torch.Tensor:
 
 
 @torch.no_grad()
-def token_features(policy: FlowVLAPolicy, items: list[dict]) -> torch.Tensor:
+def token_features(
+    policy: FlowVLAPolicy, items: list[dict], *, keypoints: bool = False
+) -> torch.Tensor:
     from tensordict import TensorDict
 
     td = TensorDict.maybe_dense_stack([s["td"] for s in items]).clone()
     out = policy.encoder(td.select(*policy.encoder.in_keys))
-    n = policy.config.tokens_per_camera
-    return out["vla_prefix", "tokens"][:, :n].flatten(1)  # the agentview camera's tokens
+    n, k = policy.config.tokens_per_camera, policy.config.language_keypoints
+    tokens = out["vla_prefix", "tokens"]
+    if keypoints:  # the agentview camera's instruction-chosen keypoint tokens
+        return tokens[:, n : n + k].flatten(1)
+    return tokens[:, :n].flatten(1)  # the agentview camera's grid tokens
 
 
 def fit_logistic(x: torch.Tensor, y: torch.Tensor, l2: float):
@@ -127,6 +134,13 @@ def main() -> None:
         fresh.encoder.state_norm.load_state_dict(policy.encoder.state_norm.state_dict())
         for name, p in ((run, policy), (f"{run} at init", fresh)):
             row(name, token_features(p, train), token_features(p, test))
+            if p.config.language_keypoints:
+                kp = dict(keypoints=True)
+                row(
+                    f"{name}: keypoints",
+                    token_features(p, train, **kp),
+                    token_features(p, test, **kp),
+                )
     print(f"({time.perf_counter() - start:.0f} s, one thread)")
 
 
