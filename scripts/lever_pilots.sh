@@ -42,6 +42,7 @@ row_overrides() {
         early_demos100) echo "data.early_steps=10 data.early_weight=4 data.n_per_task=100" ;;
         langkp) echo "policy.language_keypoints=4" ;;  # instruction-chosen keypoint tokens
         langkp_early) echo "policy.language_keypoints=4 data.early_steps=10 data.early_weight=4" ;;
+        langkp_aux) echo "policy.language_keypoints=4 policy.aux_target_weight=1.0" ;;  # + its label
         wide_combo) echo "policy.encoder_width=32 policy.d_model=128 policy.mlp_dim=512 data.random_shift=4 data.color_jitter=0.1 policy.film=true policy.pooling=spatial_softmax" ;;
         *) echo "unknown row $1" >&2; return 2 ;;
     esac

@@ -56,7 +56,9 @@ def test_levers_off_build_the_same_parameters_and_outputs_as_before():
     """Off, the config has the same parameters in the same init order: a default policy and
     one with every lever at its off value are the same network, bit for bit."""
     a = make()
-    b = make(pooling="avg", film=False, language_mode="words", language_keypoints=0)
+    b = make(
+        pooling="avg", film=False, language_mode="words", language_keypoints=0, aux_target_weight=0
+    )
     sa, sb = a.state_dict(), b.state_dict()
     assert sa.keys() == sb.keys()
     assert all(torch.equal(sa[k], sb[k]) for k in sa)
@@ -253,6 +255,59 @@ def test_language_keypoint_tokens_follow_the_instruction_and_the_grid_tokens_do_
         FlowVLAConfig(**SMALL, vocab=("a",), language_keypoints=-1)
 
 
+def test_the_target_head_learns_from_its_own_loss_and_needs_its_label():
+    p = make(language_keypoints=2, aux_target_weight=0.5)
+    assert (
+        p.encoder.aux_target is not None and make(language_keypoints=2).encoder.aux_target is None
+    )
+    td = obs(B=4)
+    td["vla_action", "chunk"] = torch.rand(4, 4, 4) * 2 - 1
+    td["action_is_pad"] = torch.zeros(4, 4, dtype=torch.bool)
+    loss = p.loss_module()
+    with pytest.raises(ValueError, match="needs the batch's \\('privileged', 'target_xy'\\)"):
+        loss(td.clone())
+    td["privileged", "target_xy"] = torch.tensor([[0.1, -0.2], [0.0, 0.1], [-0.1, 0.2], [0.2, 0.0]])
+    out = loss(td.clone())
+    assert set(out.keys()) >= {"loss_flow", "loss_target", "target_mse"}
+    assert torch.allclose(out["loss_target"], 0.5 * out["target_mse"])
+    out["loss_target"].backward()
+    assert p.encoder.aux_target.weight.grad.abs().sum() > 0
+    queries = p.encoder.cameras["image"].keypoints.queries.weight.grad
+    assert queries is not None and queries.abs().sum() > 0  # it teaches the instruction's query
+    with pytest.raises(ValueError, match="aux_target_weight=1.0 supervises the first language"):
+        FlowVLAConfig(**SMALL, vocab=("a",), aux_target_weight=1.0)
+    with pytest.raises(ValueError, match="aux_target_weight must be a finite number >= 0"):
+        FlowVLAConfig(**SMALL, vocab=("a",), language_keypoints=1, aux_target_weight=-1)
+
+
+def test_privileged_targets_are_the_named_objects_start_positions(tmp_path):
+    """The loader's ``("privileged", "target_xy")``: each sampled step's episode's first
+    object's (x, y) in the env's own init state; the draws are the plain loader's."""
+    pytest.importorskip("dm_control")
+    from torchrl_flowvla.data.tabletop_demos import TabletopDemos, write_demos
+    from torchrl_flowvla.envs import make_env
+
+    write_demos(
+        tmp_path / "d", suites=["object"], tasks=[1], n_per_task=3, num_workers=1, progress=False
+    )
+    demos = TabletopDemos(tmp_path / "d")
+    plain = demos.chunk_loader(4, 32, seed=2).sample()
+    batch = demos.chunk_loader(4, 32, seed=2, privileged_targets=True).sample()
+    assert torch.equal(plain["step"], batch["step"]) and torch.equal(
+        plain["episode"], batch["episode"]
+    )
+    env = make_env("object", 1, image_size=64, init_state_mode="cycle", init_set="demo")
+    index = {r["episode"]: r["init_index"] for r in demos.manifest["episodes"]}
+    for ep, xy in zip(
+        batch["episode"].reshape(-1).tolist(), batch["privileged", "target_xy"], strict=True
+    ):
+        want = torch.as_tensor(env.init_states[index[ep]][:2], dtype=torch.float32)
+        assert torch.allclose(xy, want)
+    env.close()
+    with pytest.raises(ValueError, match="privileged_targets=True needs sampling='steps'"):
+        demos.chunk_loader(4, 6, sampling="episodes", privileged_targets=True)
+
+
 # ------------------------------------------------------------------------- task tokens
 def test_task_tokenizer_gives_one_token_per_instruction():
     vocab = TaskTokenizer.build_vocab(INSTRUCTIONS + INSTRUCTIONS[:2])
@@ -275,6 +330,7 @@ def test_task_tokenizer_gives_one_token_per_instruction():
         {"pooling": "spatial_softmax"},
         {"language_mode": "task"},
         {"language_keypoints": 2},
+        {"language_keypoints": 2, "aux_target_weight": 0.5},
     ],
 )
 def test_each_lever_is_seeded_and_round_trips_a_checkpoint(lever, tmp_path):

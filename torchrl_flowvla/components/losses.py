@@ -20,10 +20,10 @@ from torchrl_flowvla.components.keys import ACTION_IS_PAD, FLOW_TIME, NOISE, SAM
 from torchrl_flowvla.components.paths import LinearPath
 from torchrl_flowvla.components.time_samplers import TimeSampler, make_time_sampler
 
-__all__ = ["FlowMatchingLoss", "TokenFlowMatchingLoss", "check_loss_mask"]
+__all__ = ["FlowMatchingLoss", "TokenFlowMatchingLoss", "check_loss_mask", "time_stats"]
 
 
-def _time_stats(t: torch.Tensor) -> dict[str, torch.Tensor]:
+def time_stats(t: torch.Tensor) -> dict[str, torch.Tensor]:
     """Detached ``flow_time_{mean,std,min,max}`` of the sampled times, for logging."""
     t = t.detach()
     std = t.std() if t.numel() > 1 else torch.zeros((), device=t.device)
@@ -292,7 +292,7 @@ class FlowMatchingLoss(LossModule):
         work = self.predict(tensordict, t)
         se, weight = self.squared_error(tensordict, work)
         loss = self.reduce(se, weight)
-        return TensorDict({"loss_flow": loss, **_time_stats(t)}, batch_size=[])
+        return TensorDict({"loss_flow": loss, **time_stats(t)}, batch_size=[])
 
 
 class TokenFlowMatchingLoss(FlowMatchingLoss):
@@ -369,4 +369,4 @@ class TokenFlowMatchingLoss(FlowMatchingLoss):
             "loss_ce": self.ce_weight * ce,
             "ce": ce.detach(),
         }
-        return TensorDict({**losses, **_time_stats(t)}, batch_size=[])
+        return TensorDict({**losses, **time_stats(t)}, batch_size=[])

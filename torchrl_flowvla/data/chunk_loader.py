@@ -118,6 +118,12 @@ class ChunkLoader:
     decided from the images alone (nothing has moved yet), while every later step's chunk
     can be read from the gripper's progress; this puts more of the gradient on the former.
     Off (``k == 0`` or ``w == 1``) the loader draws exactly what it drew before the option.
+
+    ``privileged_targets=True`` (a tabletop dataset; ``sampling="steps"``) adds
+    ``("privileged", "target_xy")`` ``[B, 2]``: the table position (metres) at the episode's
+    start of the object its instruction names (the task's first object), from the episode's
+    init state; the label of ``FlowVLAConfig.aux_target_weight``. It draws nothing from the
+    generator, so the batches are otherwise the same.
     """
 
     def __init__(
@@ -133,7 +139,12 @@ class ChunkLoader:
         color_jitter: float = 0.0,
         early_steps: int = 0,
         early_weight: float = 1.0,
+        privileged_targets: bool = False,
     ):
+        if not isinstance(privileged_targets, bool):
+            raise TypeError(f"privileged_targets must be a bool, got {privileged_targets!r}")
+        if privileged_targets and sampling != "steps":
+            raise ValueError(f"privileged_targets=True needs sampling='steps', got {sampling!r}")
         if not is_int(horizon) or not is_int(batch_size) or horizon < 1 or batch_size < 1:
             raise ValueError(
                 f"horizon and batch_size must be integers >= 1, got {horizon!r}, {batch_size!r}"
@@ -175,6 +186,7 @@ class ChunkLoader:
             self._steps = torch.cat(
                 [torch.arange(r["start"], r["start"] + r["length"]) for r in rows]
             )
+            self._targets = target_table(demos) if privileged_targets else None
             self._weights = None  # uniform over steps: torch.randint, as before the option
             if weighted:
                 in_episode = torch.cat([torch.arange(r["length"]) for r in rows])
@@ -230,6 +242,8 @@ class ChunkLoader:
         last = (self._episode_end[index] - 1).unsqueeze(-1)
         batch["action_is_pad"] = offsets > last
         batch["vla_action", "chunk"] = self._actions[torch.minimum(offsets, last)]
+        if self._targets is not None:
+            batch["privileged", "target_xy"] = self._targets[batch["episode"].reshape(-1)]
         return batch.exclude(("next", "truncated"))
 
     def _sample_windows(self) -> TensorDict:
@@ -259,6 +273,33 @@ class ChunkLoader:
 
     def load_state_dict(self, state: dict) -> None:
         self.generator.set_state(state["generator"])
+
+
+def target_table(demos: DemoSource) -> torch.Tensor:
+    """``[max episode + 1, 2]`` float32: each stored episode's named object's table position
+    (metres) at its start, from its task's init-state stream (a tabletop dataset only)."""
+    from torchrl_flowvla.envs import get_task
+    from torchrl_flowvla.envs.perturbations import init_state_salt
+    from torchrl_flowvla.envs.suites import make_init_states
+
+    config, rows = demos.manifest["config"], demos.manifest["episodes"]
+    if "init_set" not in config or not all("init_index" in r for r in rows):
+        raise DatasetError(
+            f"{demos.path}: privileged targets need a tabletop dataset (its episodes' init "
+            "states); this one has no init_set"
+        )
+    salt = init_state_salt(config["init_set"])
+    by_task: dict[tuple[str, int], list[dict]] = {}
+    for row in rows:
+        by_task.setdefault((row["suite"], int(row["task"])), []).append(row)
+    table = torch.zeros(max(r["episode"] for r in rows) + 1, 2)
+    for (suite, task), group in by_task.items():
+        states = make_init_states(
+            get_task(suite, task), max(r["init_index"] for r in group) + 1, salt=salt
+        )
+        for row in group:
+            table[row["episode"]] = torch.as_tensor(states[row["init_index"], :2])
+    return table
 
 
 def split_episodes(

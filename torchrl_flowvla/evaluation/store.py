@@ -32,6 +32,7 @@ LEVER_BATCHES = (
     ("pooling", "film", "language_mode"),
     ("backbone", "vlm", "freeze_backbone"),
     ("language_keypoints",),
+    ("aux_target_weight",),
 )
 
 JSONL = "episodes.jsonl"

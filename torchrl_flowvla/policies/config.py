@@ -46,6 +46,7 @@ LEVER_DEFAULTS = {
     "vlm": None,
     "freeze_backbone": False,
     "language_keypoints": 0,
+    "aux_target_weight": 0.0,
 }
 #: the condition encoders: our small CNNs and word embeddings, or SigLIP + Gemma
 BACKBONES = ("cnn", "siglip_gemma")
@@ -196,6 +197,7 @@ class FlowVLAConfig(DictFields):
     vlm: VLMConfig | None = None
     freeze_backbone: bool = False
     language_keypoints: int = 0
+    aux_target_weight: float = 0.0
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -282,6 +284,17 @@ class FlowVLAConfig(DictFields):
             raise ValueError(
                 f"FlowVLAConfig.language_keypoints={self.language_keypoints} needs the language "
                 f"component, but drop={list(self.drop)}"
+            )
+        w = self.aux_target_weight
+        if isinstance(w, bool) or not isinstance(w, numbers.Real) or not 0.0 <= w < math.inf:
+            raise ValueError(
+                f"FlowVLAConfig.aux_target_weight must be a finite number >= 0, got {w!r}"
+            )
+        set_(self, "aux_target_weight", float(w))
+        if w > 0 and self.language_keypoints < 1:
+            raise ValueError(
+                f"FlowVLAConfig.aux_target_weight={w} supervises the first language keypoint: "
+                "set language_keypoints >= 1"
             )
         if self.film is True and "language" not in self.components:
             raise ValueError(

@@ -6,11 +6,19 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from tensordict import TensorDictBase
+import torch
+from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 
-from torchrl_flowvla.components.losses import FlowMatchingLoss
-from torchrl_flowvla.policies.modules import ACTION_NORM, CHUNK_KEY, SchemaError
+from torchrl_flowvla.components.losses import FlowMatchingLoss, time_stats
+from torchrl_flowvla.policies.modules import (
+    ACTION_NORM,
+    AUX_TARGET,
+    CHUNK_KEY,
+    TARGET_XY,
+    TARGET_XY_SCALE,
+    SchemaError,
+)
 
 if TYPE_CHECKING:
     from torchrl_flowvla.policies.flow_vla import FlowVLAPolicy
@@ -22,7 +30,11 @@ class FlowVLALoss(FlowMatchingLoss):
     """:class:`FlowMatchingLoss` for a :class:`FlowVLAPolicy`: the raw chunk
     ``("vla_action", "chunk")`` ``[B, H, action_dim]`` is normalized and zero-padded to
     ``model_action_dim`` inside the loss; ``loss_mask`` covers the physical dims unless
-    ``config.supervise_padded``; ``action_is_pad`` masks chunk steps past an episode's end."""
+    ``config.supervise_padded``; ``action_is_pad`` masks chunk steps past an episode's end.
+
+    With ``config.aux_target_weight > 0`` it also returns ``loss_target``: that weight times
+    the MSE between the policy's target-position head and the batch's
+    ``("privileged", "target_xy")`` (both scaled by ``TARGET_XY_SCALE``)."""
 
     @dataclass
     class _AcceptedKeys(FlowMatchingLoss._AcceptedKeys):
@@ -48,7 +60,27 @@ class FlowVLALoss(FlowMatchingLoss):
     @property
     def in_keys(self):
         keys = [k for k in super().in_keys if k != self.tensor_keys.target]
+        if self.policy.config.aux_target_weight > 0:
+            keys.append(TARGET_XY)
         return list(dict.fromkeys([self.tensor_keys.action_chunk, *keys]))
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        weight = self.policy.config.aux_target_weight
+        if not weight:
+            return super().forward(tensordict)
+        if tensordict.get(TARGET_XY, None) is None:
+            raise ValueError(
+                f"aux_target_weight={weight} needs the batch's {TARGET_XY!r} (a tabletop "
+                "loader built with privileged_targets=True)"
+            )
+        tensordict = self.prepare(tensordict)
+        t = self.sample_time(tensordict)
+        work = self.predict(tensordict, t)
+        se, w = self.squared_error(tensordict, work)
+        label = tensordict.get(TARGET_XY).to(work.get(AUX_TARGET).dtype) / TARGET_XY_SCALE
+        mse = torch.nn.functional.mse_loss(work.get(AUX_TARGET), label)
+        losses = {"loss_flow": self.reduce(se, w), "loss_target": weight * mse}
+        return TensorDict({**losses, "target_mse": mse.detach(), **time_stats(t)}, [])
 
     @in_keys.setter
     def in_keys(self, values):

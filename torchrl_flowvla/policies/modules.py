@@ -45,6 +45,11 @@ PREFIX_TOKENS = ("vla_prefix", "tokens")  # [B, Np, D]
 PREFIX_MASK = ("vla_prefix", "mask")  # [B, Np], True = a real token
 PREFIX_KEYS = ("vla_prefix", "keys")  # [B, depth, Np, D]
 PREFIX_VALUES = ("vla_prefix", "values")  # [B, depth, Np, D]
+#: the auxiliary head's estimate of the named object's table position [B, 2] (scaled by
+#: TARGET_XY_SCALE), and its label in a training batch (metres)
+AUX_TARGET = ("vla_prefix", "target_xy")
+TARGET_XY = ("privileged", "target_xy")
+TARGET_XY_SCALE = 0.25  # the tabletop's objects lie within +-0.22 x +-0.29 m
 ACTION_NORM = ("flow", "x1")  # the normalized, padded chunk [B, H, model_action_dim]
 
 
@@ -158,6 +163,10 @@ class FlowVLAEncoder(TensorDictModuleBase):
         keys += [INSTRUCTION_KEY] if "language" in config.components else []
         self.in_keys = keys
         self.out_keys = [PREFIX_TOKENS, PREFIX_MASK]
+        self.aux_target = None  # created last: every other parameter initializes as without it
+        if config.aux_target_weight > 0:
+            self.aux_target = nn.Linear(d, 2)
+            self.out_keys = [*self.out_keys, AUX_TARGET]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         if self.vlm is not None:
@@ -201,6 +210,9 @@ class FlowVLAEncoder(TensorDictModuleBase):
             masks.append(torch.full(t.shape[:2], "state" not in self.masked, device=t.device))
         tensordict.set(PREFIX_TOKENS, torch.cat(tokens, dim=1))
         tensordict.set(PREFIX_MASK, torch.cat(masks, dim=1))
+        if self.aux_target is not None:  # the first camera's first language keypoint token
+            first = tokens[0][:, self.config.tokens_per_camera]
+            tensordict.set(AUX_TARGET, self.aux_target(first))
         return tensordict
 
     def _forward_vlm(self, tensordict: TensorDictBase) -> TensorDictBase:

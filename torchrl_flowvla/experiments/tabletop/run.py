@@ -150,6 +150,7 @@ def _train_and_profile(cfg, run: Run, demos, policy, policy_cfg, key, run_dir, t
         int(cfg.train.batch_size),
         seed=int(cfg.train.seed),
         episodes=train_eps,
+        privileged_targets=policy_cfg.aux_target_weight > 0,
         **{k: cfg.data[k] for k in LOADER_OPTIONS},
     )
     trainer = Trainer(
