@@ -90,3 +90,20 @@ def test_every_preset_composes_against_the_schema(preset):
     assert cfg.train.steps >= 1
     if cfg.closed_loop is not None:
         tabletop.eval_config(cfg)
+
+
+def test_the_schedule_study_has_its_schema_too():
+    from hydra import compose, initialize_config_dir
+
+    conf = tabletop.conf_dir("tabletop_schedules")
+    assert set(OmegaConf.load(conf / "config.yaml")) == {"defaults", "out_dir", "hydra"}
+    cells = OmegaConf.to_container(OmegaConf.structured(schema.ScheduleCellsSection))
+    evaluation = {f.name for f in dataclasses.fields(EvalConfig)}
+    assert set(cells) == evaluation - {"perturbation", "mask", "fs", "init_indices"}
+    for preset in sorted(p.stem for p in (conf / "preset").glob("*.yaml")):
+        with initialize_config_dir(str(conf), version_base="1.3"):
+            cfg = compose("config", overrides=[f"preset={preset}", "out_dir=/tmp/unused"])
+        assert cfg.train_preset == preset and list(cfg.fs) == [1, 10]
+    with initialize_config_dir(str(conf), version_base="1.3"):
+        with pytest.raises(Exception, match="Could not override 'schedule'"):
+            compose("config", overrides=["preset=ci", "schedule=uniform"])

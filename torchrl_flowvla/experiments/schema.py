@@ -38,11 +38,14 @@ from torchrl_flowvla.policies.config import FlowVLAConfig, VLMConfig
 from torchrl_flowvla.training.trainer import TrainerConfig
 
 __all__ = [
+    "SCHEMAS",
     "SCHEMA_NAME",
     "ClosedLoopSection",
     "DataSection",
     "HeldoutSection",
     "PolicySection",
+    "ScheduleCellsSection",
+    "SchedulesConfig",
     "TabletopRunConfig",
     "TrainSection",
     "VLMSection",
@@ -227,10 +230,52 @@ class TabletopRunConfig:
     eval: HeldoutSection = dataclasses.field(default_factory=HeldoutSection)
 
 
+ScheduleCellsSection = mirror(
+    EvalConfig,
+    "ScheduleCellsSection",
+    exclude=("perturbation", "mask", "fs", "init_indices"),
+    hints={"suites": list[str], "tasks": list[int]},
+    defaults={"tasks": tuple(range(10)), "init_states": 10, "workers": 2},
+    doc="The schedule study's cells: EvalConfig's fields but ``fs`` (the study's own, per "
+    "schedule) and ``init_indices``; r = H = 10, the paper's setting.",
+)
+
+
+@dataclasses.dataclass
+class SchedulesConfig:
+    """The paper's H10 time-schedule table (``recipes/tabletop_schedules``): one
+    ``tabletop_vla`` policy per schedule, each evaluated at every ``fs`` on the same
+    episodes and noise."""
+
+    out_dir: str = "runs/tabletop_schedules"
+    device: str = "cpu"
+    logger: str = "none"
+    threads: Optional[int] = 1  # noqa: UP045  per process: the training and the evaluator
+    #: schedules trained at once, each its own process (2 one-thread trainings ran 6.2
+    #: steps/s each here, one two-thread 9.5)
+    parallel_runs: int = 1
+    schedules: list[str] = dataclasses.field(
+        default_factory=lambda: ["uniform", "shift(3)", "shift(4)", "shift(8)", "pure_noise"]
+    )
+    fs: list[int] = dataclasses.field(default_factory=lambda: [1, 10])
+    #: no ordinary 10-step trajectory (the paper's pure-noise row)
+    one_step_only: list[str] = dataclasses.field(default_factory=lambda: ["pure_noise"])
+    train_preset: str = "cpu"  # the tabletop_vla preset each policy is trained with
+    data_path: str = "data/tabletop"
+    #: more tabletop_vla overrides, e.g. ["train.steps=12000"]
+    train_overrides: list[str] = dataclasses.field(default_factory=list)
+    closed_loop: ScheduleCellsSection = dataclasses.field(default_factory=ScheduleCellsSection)  # type: ignore[valid-type]
+
+
+#: ConfigStore name -> schema (each recipe's ``config.yaml`` names its own first)
+SCHEMAS = {SCHEMA_NAME: TabletopRunConfig, "tabletop_schedules_schema": SchedulesConfig}
+
+
 def register_configs() -> None:
-    """Stores :class:`TabletopRunConfig` in Hydra's ConfigStore as ``tabletop_vla_schema``
-    (idempotent; the recipe's Hydra main calls it on import)."""
-    ConfigStore.instance().store(name=SCHEMA_NAME, node=TabletopRunConfig)
+    """Stores every schema of :data:`SCHEMAS` in Hydra's ConfigStore (idempotent; importing
+    this module calls it)."""
+    for name, node in SCHEMAS.items():
+        ConfigStore.instance().store(name=name, node=node)
 
 
 register_configs()  # on import, as TorchRL's config modules do: Hydra finds the schema

@@ -27,6 +27,7 @@ from torchrl_flowvla.evaluation.closed_loop import EvalConfig, Evaluator
 from torchrl_flowvla.evaluation.tables import EPISODE, paired_comparison, result_rows, success_rates
 from torchrl_flowvla.experiments import tabletop
 from torchrl_flowvla.experiments.claims import Claim
+from torchrl_flowvla.experiments.schema import SchedulesConfig
 from torchrl_flowvla.policies import FlowVLAPolicy
 from torchrl_flowvla.policies.checkpoint import load_policy
 from torchrl_flowvla.policies.modules import SchemaError
@@ -56,7 +57,7 @@ def schedule_study_policy(cfg: DictConfig, schedule: str) -> PolicySpec:
             f"the schedule study has no preset {cfg.preset_name!r} (its presets: {known}); "
             "the studies reuse its policies at the same preset"
         )
-    base, preset = OmegaConf.load(conf / "config.yaml"), OmegaConf.load(path)
+    base, preset = OmegaConf.structured(SchedulesConfig), OmegaConf.load(path)
     train_preset = preset.get("train_preset", base.train_preset)
     overrides = list(preset.get("train_overrides", base.train_overrides))
     return PolicySpec(
