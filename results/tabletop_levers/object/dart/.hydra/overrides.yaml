@@ -1,0 +1,9 @@
+- preset=cpu
+- data.path=/tmp/demos_obj_dart
+- out_dir=results/tabletop_levers/object/dart
+- threads=1
+- logger=csv
+- data.suites=[object]
+- train.steps=6000
+- train.lr=1e-3
+- closed_loop={suites:null,tasks:null,init_states:10,init_indices:[40,41,42,43,44,45,46,47,48,49],fs:[1],replan:10,seed:0,workers:1,videos:2,max_steps:null}
