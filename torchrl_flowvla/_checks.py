@@ -8,9 +8,14 @@ from __future__ import annotations
 
 import numbers
 
-__all__ = ["is_int"]
+__all__ = ["is_int", "is_real"]
 
 
 def is_int(value) -> bool:
     """An integer (any ``numbers.Integral``, numpy's included), not a bool."""
     return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+def is_real(value) -> bool:
+    """A real number (any ``numbers.Real``), not a bool."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)

@@ -418,3 +418,20 @@ def test_a_100_demo_set_extends_the_50_demo_set():
             assert np.array_equal(hundred[:50], make_init_states(spec, 50, salt=salt))
     with pytest.raises(ValueError, match="n_per_task must be in \\[1, 100\\], got 101"):
         write_demos("/nonexistent/never-written", suites=["goal"], tasks=[6], n_per_task=101)
+
+
+def test_privileged_targets_refuse_a_dataset_without_init_states():
+    """A LeRobot-style source (no init set, no init indices) has no targets to give."""
+    from types import SimpleNamespace
+
+    from torchrl_flowvla.data.chunk_loader import target_table
+    from torchrl_flowvla.io import DatasetError
+
+    source = SimpleNamespace(
+        path="/data/lerobot_like",
+        manifest={"config": {}, "episodes": [{"episode": 0, "suite": "goal", "task": 0}]},
+    )
+    with pytest.raises(
+        DatasetError, match="/data/lerobot_like: privileged targets need a tabletop"
+    ):
+        target_table(source)

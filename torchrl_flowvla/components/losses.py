@@ -20,10 +20,10 @@ from torchrl_flowvla.components.keys import ACTION_IS_PAD, FLOW_TIME, NOISE, SAM
 from torchrl_flowvla.components.paths import LinearPath
 from torchrl_flowvla.components.time_samplers import TimeSampler, make_time_sampler
 
-__all__ = ["FlowMatchingLoss", "TokenFlowMatchingLoss", "check_loss_mask", "time_stats"]
+__all__ = ["FlowMatchingLoss", "TokenFlowMatchingLoss", "check_loss_mask"]
 
 
-def time_stats(t: torch.Tensor) -> dict[str, torch.Tensor]:
+def _time_stats(t: torch.Tensor) -> dict[str, torch.Tensor]:
     """Detached ``flow_time_{mean,std,min,max}`` of the sampled times, for logging."""
     t = t.detach()
     std = t.std() if t.numel() > 1 else torch.zeros((), device=t.device)
@@ -291,8 +291,15 @@ class FlowMatchingLoss(LossModule):
         t = self.sample_time(tensordict)
         work = self.predict(tensordict, t)
         se, weight = self.squared_error(tensordict, work)
-        loss = self.reduce(se, weight)
-        return TensorDict({"loss_flow": loss, **time_stats(t)}, batch_size=[])
+        terms = {"loss_flow": self.reduce(se, weight), **self.extra_terms(tensordict, work, t)}
+        return TensorDict({**terms, **_time_stats(t)}, batch_size=[])
+
+    def extra_terms(
+        self, tensordict: TensorDictBase, work: TensorDictBase, t: torch.Tensor
+    ) -> dict[str, torch.Tensor]:
+        """Hook: more output entries from the prepared batch, the network's ``work`` and
+        ``t`` (``loss_*`` ones are summed by the Trainer); none here."""
+        return {}
 
 
 class TokenFlowMatchingLoss(FlowMatchingLoss):
@@ -353,20 +360,11 @@ class TokenFlowMatchingLoss(FlowMatchingLoss):
         out.set(self.tensor_keys.target, self.embedding(tokens))
         return out
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        tensordict = self.prepare(tensordict)
-        t = self.sample_time(tensordict)
-        work = self.predict(tensordict, t)
-        se, weight = self.squared_error(tensordict, work)
+    def extra_terms(self, tensordict, work, t) -> dict[str, torch.Tensor]:
         keys = self.tensor_keys
         x1_hat = self.path.x1_hat(work.get(keys.sample), work.get(keys.velocity), t)
         logits = self.embedding.logits(x1_hat)
         ce = torch.nn.functional.cross_entropy(
             logits.flatten(0, -2), tensordict.get(keys.tokens).flatten()
         )
-        losses = {
-            "loss_flow": self.reduce(se, weight),
-            "loss_ce": self.ce_weight * ce,
-            "ce": ce.detach(),
-        }
-        return TensorDict({**losses, **time_stats(t)}, batch_size=[])
+        return {"loss_ce": self.ce_weight * ce, "ce": ce.detach()}

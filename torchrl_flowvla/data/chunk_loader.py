@@ -3,7 +3,6 @@ training-time image augmentation), and the held-out episode split (:func:`split_
 
 from __future__ import annotations
 
-import numbers
 from collections.abc import Iterable, Sequence
 from typing import TYPE_CHECKING
 
@@ -16,7 +15,7 @@ from torchrl.data import (
 )
 from torchrl.envs import ActionChunkTransform
 
-from torchrl_flowvla._checks import is_int
+from torchrl_flowvla._checks import is_int, is_real
 from torchrl_flowvla.io import DatasetError
 
 if TYPE_CHECKING:  # annotations only: source.py imports this module
@@ -41,21 +40,17 @@ def check_loader_options(
         raise ValueError(f"sampling must be one of {SAMPLING_MODES}, got {sampling!r}")
     if not is_int(random_shift) or random_shift < 0:
         raise ValueError(f"random_shift must be an integer >= 0, got {random_shift!r}")
-    if not _is_real(color_jitter) or not 0.0 <= color_jitter < 1.0:
+    if not is_real(color_jitter) or not 0.0 <= color_jitter < 1.0:
         raise ValueError(f"color_jitter must be a number in [0, 1), got {color_jitter!r}")
     if not is_int(early_steps) or early_steps < 0:
         raise ValueError(f"early_steps must be an integer >= 0, got {early_steps!r}")
-    if not _is_real(early_weight) or not 1.0 <= early_weight < float("inf"):
+    if not is_real(early_weight) or not 1.0 <= early_weight < float("inf"):
         raise ValueError(f"early_weight must be a finite number >= 1, got {early_weight!r}")
     if early_steps > 0 and early_weight != 1.0 and sampling != "steps":
         raise ValueError(
             f"early_steps={early_steps}, early_weight={early_weight} need sampling='steps', "
             f"got {sampling!r}"
         )
-
-
-def _is_real(value) -> bool:
-    return not isinstance(value, bool) and isinstance(value, numbers.Real)
 
 
 def augment_images(

@@ -25,10 +25,12 @@ section is turned into the library's config (and checked) when the run starts.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
+import functools
 import types
 import typing
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any, Optional
 
 from hydra.core.config_store import ConfigStore
@@ -115,13 +117,10 @@ def mirror(
 
 
 def _field(value: Any) -> dataclasses.Field:
+    """A field of ``value``; a container (a tuple becomes a list) is copied per instance."""
     if isinstance(value, tuple | list | dict):
-        copy: Callable[[], Any] = (lambda v: lambda: type(v)(v))(value)
-        if isinstance(value, tuple):
-            copy = (lambda v: lambda: list(v))(value)
-        return dataclasses.field(default_factory=copy)
-    if dataclasses.is_dataclass(value):
-        return dataclasses.field(default_factory=(lambda v: lambda: v)(value))
+        value = list(value) if isinstance(value, tuple) else value
+        return dataclasses.field(default_factory=functools.partial(copy.deepcopy, value))
     return dataclasses.field(default=value)
 
 

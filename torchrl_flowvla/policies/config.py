@@ -12,7 +12,7 @@ import numbers
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from torchrl_flowvla._checks import is_int
+from torchrl_flowvla._checks import is_int, is_real
 from torchrl_flowvla._fields import DictFields
 from torchrl_flowvla.components.encoders import POOLINGS
 from torchrl_flowvla.components.time_samplers import make_time_sampler
@@ -286,7 +286,7 @@ class FlowVLAConfig(DictFields):
                 f"component, but drop={list(self.drop)}"
             )
         w = self.aux_target_weight
-        if isinstance(w, bool) or not isinstance(w, numbers.Real) or not 0.0 <= w < math.inf:
+        if not is_real(w) or not 0.0 <= w < math.inf:
             raise ValueError(
                 f"FlowVLAConfig.aux_target_weight must be a finite number >= 0, got {w!r}"
             )

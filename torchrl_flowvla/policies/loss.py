@@ -7,10 +7,10 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
-from torchrl_flowvla.components.losses import FlowMatchingLoss, time_stats
+from torchrl_flowvla.components.losses import FlowMatchingLoss
 from torchrl_flowvla.policies.modules import (
     ACTION_NORM,
     AUX_TARGET,
@@ -57,30 +57,22 @@ class FlowVLALoss(FlowMatchingLoss):
         )
         self.__dict__["policy"] = policy  # not a submodule: its parameters are the network's
 
+    def extra_terms(self, tensordict, work, t) -> dict[str, torch.Tensor]:
+        """``loss_target`` (and the unweighted ``target_mse``) with ``aux_target_weight``."""
+        weight = self.policy.config.aux_target_weight
+        if not weight:
+            return {}
+        guess = work.get(AUX_TARGET)
+        label = tensordict.get(TARGET_XY).to(guess.dtype) / TARGET_XY_SCALE
+        mse = torch.nn.functional.mse_loss(guess, label)
+        return {"loss_target": weight * mse, "target_mse": mse.detach()}
+
     @property
     def in_keys(self):
         keys = [k for k in super().in_keys if k != self.tensor_keys.target]
         if self.policy.config.aux_target_weight > 0:
             keys.append(TARGET_XY)
         return list(dict.fromkeys([self.tensor_keys.action_chunk, *keys]))
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        weight = self.policy.config.aux_target_weight
-        if not weight:
-            return super().forward(tensordict)
-        if tensordict.get(TARGET_XY, None) is None:
-            raise ValueError(
-                f"aux_target_weight={weight} needs the batch's {TARGET_XY!r} (a tabletop "
-                "loader built with privileged_targets=True)"
-            )
-        tensordict = self.prepare(tensordict)
-        t = self.sample_time(tensordict)
-        work = self.predict(tensordict, t)
-        se, w = self.squared_error(tensordict, work)
-        label = tensordict.get(TARGET_XY).to(work.get(AUX_TARGET).dtype) / TARGET_XY_SCALE
-        mse = torch.nn.functional.mse_loss(work.get(AUX_TARGET), label)
-        losses = {"loss_flow": self.reduce(se, w), "loss_target": weight * mse}
-        return TensorDict({**losses, "target_mse": mse.detach(), **time_stats(t)}, [])
 
     @in_keys.setter
     def in_keys(self, values):
@@ -98,6 +90,12 @@ class FlowVLALoss(FlowMatchingLoss):
             raise SchemaError(
                 f"the batch's chunk is {tuple(chunk.shape[-2:])}; the policy expects "
                 f"(H={cfg.H}, action_dim={cfg.action_dim})"
+            )
+        weight = cfg.aux_target_weight
+        if weight and tensordict.get(TARGET_XY, None) is None:
+            raise ValueError(
+                f"aux_target_weight={weight} needs the batch's {TARGET_XY!r} (a tabletop "
+                "loader built with privileged_targets=True)"
             )
         if tensordict.batch_dims != 1:
             tensordict = tensordict.reshape(-1)
