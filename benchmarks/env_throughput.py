@@ -11,17 +11,18 @@ Measured side by side in one run (these machines are noisy, so compare the ratio
 - ``env x2``: two independent processes at once (steps/s per process, and total);
 - ``MultiSyncCollector x2``: the demo writer's setup (one env per worker).
 
-    python benchmarks/env_throughput.py --steps 2000 --image-size 64
+    python benchmarks/env_throughput.py steps=2000 image_size=64
 """
 
 from __future__ import annotations
 
-import argparse
 import multiprocessing as mp
 import time
 
 import numpy as np
 import torch
+
+from torchrl_flowvla.cli import script_options
 
 WARMUP = 100
 
@@ -118,14 +119,9 @@ def collector_steps_per_s(suite, steps, image_size) -> float:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=2000)
-    parser.add_argument("--image-size", type=int, default=64)
-    parser.add_argument("--suite", default="goal")
-    parser.add_argument("--task", type=int, default=0)
-    args = parser.parse_args()
+    args = script_options({"steps": 2000, "image_size": 64, "suite": "goal", "task": 0}, __doc__)
     if args.steps < 100:
-        parser.error(f"--steps must be >= 100, got {args.steps}")
+        raise SystemExit(f"steps must be >= 100, got {args.steps}")
     s, t, n, size = args.suite, args.task, args.steps, args.image_size
     torch.set_num_threads(1)
     # each measure runs in fresh processes, so none inherits another's GL contexts

@@ -10,18 +10,18 @@ noisy, so compare the ratios):
 Reported: fs=1 / raw (the target is >= 0.8), fs=10 / fs=1, the scaling from 1 to 2
 workers, and the collector against the batched backend.
 
-    python benchmarks/eval_throughput.py --checkpoint PATH --steps 1000
+    python benchmarks/eval_throughput.py checkpoint=PATH steps=1000 [round_trip=true]
 """
 
 from __future__ import annotations
 
-import argparse
 import tempfile
 import time
 from functools import partial
 
 import torch
 
+from torchrl_flowvla.cli import script_options
 from torchrl_flowvla.compat import shutdown_collector
 from torchrl_flowvla.envs.jobs import EpisodeQueue
 from torchrl_flowvla.evaluation.closed_loop import (
@@ -152,11 +152,11 @@ def round_trip_steps_per_s(kind: str, workers: int, steps: int, *, text: bool = 
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--checkpoint", default=None, help="a policy.pt (default: untrained)")
-    parser.add_argument("--steps", type=int, default=1000, help="env steps per worker per measure")
-    parser.add_argument("--round-trip", action="store_true", help="also isolate ParallelEnv's cost")
-    args = parser.parse_args()
+    # checkpoint: a policy.pt (null: untrained); steps: env steps per worker per measure;
+    # round_trip: also isolate ParallelEnv's cost
+    args = script_options({"checkpoint": None, "steps": 1000, "round_trip": False}, __doc__)
+    if args.steps < 1:
+        raise SystemExit(f"steps must be >= 1, got {args.steps}")
     policy = _policy(args.checkpoint)
     rates = {}
     with torch_threads(1):

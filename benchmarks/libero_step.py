@@ -2,7 +2,7 @@
 
 Run it in the LIBERO environment (``bash scripts/setup_libero.sh``)::
 
-    .venv-libero/bin/python benchmarks/libero_step.py [--suite spatial] [--size 64] [--steps 20]
+    .venv-libero/bin/python benchmarks/libero_step.py [suite=spatial] [size=64] [steps=20]
 
 Times ``env.step`` (physics, both cameras, the 8-D state) of the two envs round-robin, one
 step of each per round, so a slow moment of a noisy machine hits both alike, and prints the
@@ -12,24 +12,19 @@ median ms per step and their ratio, plus the bare physics of one control step (r
 
 from __future__ import annotations
 
-import argparse
 import statistics
 import time
 
 import torch
 
+from torchrl_flowvla.cli import script_options
 from torchrl_flowvla.envs.libero import make_libero_env
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--suite", default="spatial")
-    parser.add_argument("--task", type=int, default=0)
-    parser.add_argument("--size", type=int, default=64)
-    parser.add_argument("--steps", type=int, default=20)
-    args = parser.parse_args()
+    args = script_options({"suite": "spatial", "task": 0, "size": 64, "steps": 20}, __doc__)
     if args.steps < 3:
-        parser.error(f"--steps must be >= 3, got {args.steps}")
+        raise SystemExit(f"steps must be >= 3, got {args.steps}")
     envs = {
         fast: make_libero_env(
             args.suite, args.task, image_size=args.size, fast_render=fast, init_state_mode="fixed"

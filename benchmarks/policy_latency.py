@@ -15,18 +15,18 @@ unnormalization), cached and uncached. It prints two ratios:
   ``(enc + prefix + 10 step) / (enc + prefix + step)`` (target: within 10%).
 
     python benchmarks/policy_latency.py            # cpu and paper sizes, batch 1 and 8
-    python benchmarks/policy_latency.py --sizes paper_tiny   # the SigLIP + Gemma backbone
+    python benchmarks/policy_latency.py sizes=[paper_tiny]   # the SigLIP + Gemma backbone
 """
 
 from __future__ import annotations
 
-import argparse
 import statistics
 import time
 
 import torch
 from tensordict import NonTensorStack, TensorDict
 
+from torchrl_flowvla.cli import script_options
 from torchrl_flowvla.components.encoders import WordTokenizer
 from torchrl_flowvla.envs import SUITES, suite_tasks
 from torchrl_flowvla.policies import FlowVLAConfig, FlowVLAPolicy
@@ -118,22 +118,25 @@ def measure(size: str, b: int, reps: int) -> dict:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--sizes", default="cpu,paper")
-    parser.add_argument("--batches", default="1,8")
-    parser.add_argument("--reps", type=int, default=30)
-    parser.add_argument("--threads", type=int, default=torch.get_num_threads())
-    args = parser.parse_args()
-    sizes = [s for s in args.sizes.split(",") if s]
+    args = script_options(
+        {
+            "sizes": ["cpu", "paper"],
+            "batches": [1, 8],
+            "reps": 30,
+            "threads": torch.get_num_threads(),
+        },
+        __doc__,
+    )
+    sizes = [str(s) for s in args.sizes]
     for s in sizes:
         if s not in SIZES:
-            parser.error(f"--sizes: unknown size {s!r}; known: {sorted(SIZES)}")
+            raise SystemExit(f"sizes: unknown size {s!r}; known: {sorted(SIZES)}")
     if args.reps < 5:
-        parser.error(f"--reps must be >= 5, got {args.reps}")
+        raise SystemExit(f"reps must be >= 5, got {args.reps}")
     torch.set_num_threads(args.threads)
     print(f"torch threads {args.threads}; median of {args.reps} interleaved rounds; times in ms")
     for size in sizes:
-        for b in (int(v) for v in args.batches.split(",")):
+        for b in (int(v) for v in args.batches):
             r = measure(size, b, args.reps)
             print(
                 f"\n{size} ({r['params'] / 1e6:.2f}M params, {r['prefix_tokens']} prefix tokens), "

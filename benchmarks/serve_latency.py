@@ -11,12 +11,11 @@ at fs=1 and fs=10:
 
 It prints the socket over in-process ratio and the socket overhead in ms.
 
-    python benchmarks/serve_latency.py [--checkpoint PATH] [--reps 50]
+    python benchmarks/serve_latency.py [checkpoint=PATH] [reps=50] [threads=1]
 """
 
 from __future__ import annotations
 
-import argparse
 import statistics
 import time
 
@@ -24,6 +23,7 @@ import numpy as np
 import torch
 from tensordict import NonTensorData, TensorDict
 
+from torchrl_flowvla.cli import script_options
 from torchrl_flowvla.components.encoders import WordTokenizer
 from torchrl_flowvla.envs import SUITES, suite_tasks
 from torchrl_flowvla.integrations.openpi import PolicyAdapter, serve_in_thread
@@ -34,15 +34,10 @@ INSTRUCTIONS = [t.instruction for s in SUITES for t in suite_tasks(s)]
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument(
-        "--checkpoint", default=None, help="a policy.pt (default: untrained, cpu size)"
-    )
-    parser.add_argument("--reps", type=int, default=50)
-    parser.add_argument("--threads", type=int, default=1)
-    args = parser.parse_args()
+    # checkpoint: a policy.pt (null: untrained, cpu size)
+    args = script_options({"checkpoint": None, "reps": 50, "threads": 1}, __doc__)
     if args.reps < 5:
-        parser.error(f"--reps must be >= 5, got {args.reps}")
+        raise SystemExit(f"reps must be >= 5, got {args.reps}")
     from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
     torch.set_num_threads(args.threads)

@@ -8,12 +8,11 @@ same configuration, and the mean loss over the timed steps beside fp32's (an unc
 loss curve is what makes a faster mode admissible). Each mode is timed in ``rounds``
 interleaved rounds and the median is kept, because this machine is noisy.
 
-    python benchmarks/step_speed.py --data /tmp/demos_v2 --steps 40 --threads 1
+    python benchmarks/step_speed.py data=/tmp/demos_v2 steps=40 threads=1
 """
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import json
 import platform
@@ -22,6 +21,7 @@ import time
 
 import torch
 
+from torchrl_flowvla.cli import REQUIRED, script_options
 from torchrl_flowvla.components.encoders import WordTokenizer
 from torchrl_flowvla.data.tabletop_dataset import TabletopDemos
 from torchrl_flowvla.policies import FlowVLAConfig, FlowVLAPolicy
@@ -93,16 +93,14 @@ def run_mode(demos, overrides, mode, batches, steps):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--data", required=True)
-    ap.add_argument("--steps", type=int, default=40)
-    ap.add_argument("--rounds", type=int, default=3)
-    ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--batch-size", type=int, default=64)
-    ap.add_argument("--out", default=None, help="write the table as JSON here")
-    args = ap.parse_args()
-    if args.steps < 1 or args.rounds < 1 or args.threads < 1:
-        raise SystemExit("--steps, --rounds and --threads must be >= 1")
+    # out: write the table as JSON here
+    args = script_options(
+        {"data": REQUIRED, "steps": 40, "rounds": 3, "threads": 1, "batch_size": 64, "out": None},
+        __doc__,
+    )
+    for name in ("steps", "rounds", "threads"):
+        if getattr(args, name) < 1:
+            raise SystemExit(f"{name} must be >= 1, got {getattr(args, name)}")
     torch.set_num_threads(args.threads)
     demos = TabletopDemos(args.data)
     loader = demos.chunk_loader(10, args.batch_size, seed=0)

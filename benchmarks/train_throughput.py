@@ -9,16 +9,16 @@ Measured side by side in one run (these machines are noisy, so compare the ratio
 - ``trainer, prefetch off``: the same, drawing each batch in the loop;
 - ``loader``: the chunk loader alone (its share of a step without prefetch).
 
-    python benchmarks/train_throughput.py --data /tmp/demos --steps 60
+    python benchmarks/train_throughput.py data=/tmp/demos steps=60
 """
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import torch
 
+from torchrl_flowvla.cli import REQUIRED, script_options
 from torchrl_flowvla.components.encoders import WordTokenizer
 from torchrl_flowvla.data.tabletop_dataset import TabletopDemos
 from torchrl_flowvla.policies import FlowVLAConfig, FlowVLAPolicy
@@ -81,13 +81,10 @@ def trainer_loop(demos, batch_size, steps, prefetch) -> tuple[float, float]:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--data", required=True, help="a tabletop demo dataset")
-    parser.add_argument("--steps", type=int, default=60)
-    parser.add_argument("--batch-size", type=int, default=64)
-    args = parser.parse_args()
+    # data: a tabletop demo dataset
+    args = script_options({"data": REQUIRED, "steps": 60, "batch_size": 64}, __doc__)
     if args.steps < 10:
-        parser.error(f"--steps must be >= 10, got {args.steps}")
+        raise SystemExit(f"steps must be >= 10, got {args.steps}")
     demos = TabletopDemos(args.data)
     loader = demos.chunk_loader(10, args.batch_size, seed=1)
     batches = [loader.sample() for _ in range(8)]

@@ -7,18 +7,18 @@ cosine between their summed xy motion. The baseline is the task's mean chunk at 
 (the average over its training layouts, what a policy that ignores the layout would
 output). A policy that reads its layout has cos(pred, demo) well above cos(mean, demo).
 
-    python scripts/chunk_fit.py RUN_DIR DATA [--suite object] [--at 0 10 20]
+    python scripts/chunk_fit.py run=RUN_DIR data=DATA [suite=object] [at=[0,10,20]]
 """
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 import torch
 from omegaconf import OmegaConf
 from tensordict import TensorDict
 
+from torchrl_flowvla.cli import REQUIRED, script_options
 from torchrl_flowvla.data.chunk_loader import split_episodes
 from torchrl_flowvla.data.tabletop_dataset import TabletopDemos
 from torchrl_flowvla.envs import SUITES
@@ -31,14 +31,13 @@ def cosine(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("run_dir")
-    parser.add_argument("data")
-    parser.add_argument("--suite", default="object", choices=SUITES)
-    parser.add_argument("--at", type=int, nargs="+", default=[0, 10, 20])
-    args = parser.parse_args()
+    args = script_options(
+        {"run": REQUIRED, "data": REQUIRED, "suite": "object", "at": [0, 10, 20]}, __doc__
+    )
+    if args.suite not in SUITES:
+        raise SystemExit(f"suite={args.suite!r} is not one of {list(SUITES)}")
     torch.set_num_threads(1)
-    run_dir = Path(args.run_dir)
+    run_dir = Path(args.run)
     cfg = OmegaConf.load(run_dir.parents[1] / ".hydra" / "config.yaml")
     demos = TabletopDemos(args.data)
     train, _ = split_episodes(

@@ -1,25 +1,24 @@
 """Overlay the held-out v-MSE profiles of tabletop_vla runs (paper coordinate, OpenPI tau on top).
 
-python scripts/plot_profiles.py RUN_A/results.json RUN_B/results.json --out profiles.png
+python scripts/plot_profiles.py results=[RUN_A/results.json,RUN_B/results.json] out=profiles.png
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
 import matplotlib.pyplot as plt
 
+from torchrl_flowvla.cli import REQUIRED, script_options
 from torchrl_flowvla.evaluation.figures import plot_velocity_profiles
 from torchrl_flowvla.io import save_figure
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("results", nargs="+", help="results.json files of tabletop_vla runs")
-    parser.add_argument("--out", required=True)
-    args = parser.parse_args()
+    # results: the results.json files of tabletop_vla runs
+    args = script_options({"results": REQUIRED, "out": REQUIRED}, __doc__)
+    args.results = args.results if isinstance(args.results, list) else [args.results]
     fig, ax = plt.subplots(figsize=(5.5, 3.6))
     profiles = []
     for path in args.results:

@@ -13,18 +13,18 @@ go to the named object, they give the target's slot and little of a distractor's
 trained encoder's tokens do not, the encoder threw the localization away; if both do, the
 failure is downstream (the head's use of them).
 
-    python scripts/slot_probe.py RUN_DIR [RUN_DIR ...] [--scenes 50]
+    python scripts/slot_probe.py [runs=[RUN_DIR,...]] [scenes=50] [l2=1e-3]
 """
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
+from torchrl_flowvla.cli import script_options
 from torchrl_flowvla.envs import get_task, make_env
 from torchrl_flowvla.envs.suites import OBJECT_CATALOGUE, OBJECT_SLOTS, TASKS_PER_SUITE
 from torchrl_flowvla.policies import FlowVLAPolicy
@@ -109,13 +109,10 @@ def probe(train_x, train_items, test_x, test_items, l2: float = 1e-3) -> tuple[f
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("runs", nargs="*", help="tabletop_vla run dirs (OUT/runs/KEY)")
-    parser.add_argument("--scenes", type=int, default=50, help="init states per task and set")
-    parser.add_argument("--l2", type=float, default=1e-3)
-    args = parser.parse_args()
+    # runs: tabletop_vla run dirs (OUT/runs/KEY); scenes: init states per task and set
+    args = script_options({"runs": [], "scenes": 50, "l2": 1e-3}, __doc__)
     if args.scenes < 1:
-        parser.error(f"--scenes must be >= 1, got {args.scenes}")
+        raise SystemExit(f"scenes must be >= 1, got {args.scenes}")
     torch.set_num_threads(1)
     start = time.perf_counter()
     train, test = scenes("demo", args.scenes), scenes("eval", args.scenes)

@@ -3,9 +3,9 @@ states its training demos started from (the demo stream), against the evaluation
 diagnostic of issue 24: a policy that fails the layouts it was trained on has a control
 problem; one that solves them and fails new layouts, a generalization problem.
 
-    python scripts/train_layouts.py RUN_DIR DATA [--suites object] [--per-task 10] [--fs 1]
+    python scripts/train_layouts.py run=RUN_DIR data=DATA [suites=[object]] [per_task=10] [fs=1]
 
-RUN_DIR is a tabletop_vla run (OUT/runs/KEY) trained on DATA. The first ``--per-task``
+RUN_DIR is a tabletop_vla run (OUT/runs/KEY) trained on DATA. The first ``per_task``
 training-split episodes of each task are replayed from their init states (same r, same
 decoding seed as the run's own cells); the cell is cached, resumable, under
 ``RUN_DIR/train_layouts/``.
@@ -13,13 +13,13 @@ decoding seed as the run's own cells); the cell is cached, resumable, under
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
 import numpy as np
 from omegaconf import OmegaConf
 
+from torchrl_flowvla.cli import REQUIRED, script_options
 from torchrl_flowvla.data.chunk_loader import split_episodes
 from torchrl_flowvla.data.tabletop_dataset import TabletopDemos
 from torchrl_flowvla.envs import SUITES, TabletopEnv
@@ -41,23 +41,26 @@ def demo_env(queue, *, image_size=64, wrist=True, max_steps=None, **_):
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("run_dir")
-    parser.add_argument("data")
-    parser.add_argument("--suites", nargs="+", default=["object"])
-    parser.add_argument("--per-task", type=int, default=10)
-    parser.add_argument("--fs", type=int, default=1)
-    parser.add_argument("--replan", type=int, default=10)
-    args = parser.parse_args()
+    args = script_options(
+        {
+            "run": REQUIRED,
+            "data": REQUIRED,
+            "suites": ["object"],
+            "per_task": 10,
+            "fs": 1,
+            "replan": 10,
+        },
+        __doc__,
+    )
     unknown = sorted(set(args.suites) - set(SUITES))
     if unknown:
-        parser.error(f"unknown suites {unknown}; the suites are {list(SUITES)}")
+        raise SystemExit(f"unknown suites {unknown}; the suites are {list(SUITES)}")
     if args.per_task < 1:
-        parser.error(f"--per-task must be >= 1, got {args.per_task}")
-    run_dir = Path(args.run_dir)
+        raise SystemExit(f"per_task must be >= 1, got {args.per_task}")
+    run_dir = Path(args.run)
     config = run_dir.parents[1] / ".hydra" / "config.yaml"
     if not config.exists():
-        parser.error(f"{config} is missing: RUN_DIR must be a tabletop_vla run (OUT/runs/KEY)")
+        raise SystemExit(f"{config} is missing: run must be a tabletop_vla run (OUT/runs/KEY)")
     cfg = OmegaConf.load(config)
     demos = TabletopDemos(args.data)
     train, _ = split_episodes(

@@ -107,3 +107,57 @@ def test_the_schedule_study_has_its_schema_too():
     with initialize_config_dir(str(conf), version_base="1.3"):
         with pytest.raises(Exception, match="Could not override 'schedule'"):
             compose("config", overrides=["preset=ci", "schedule=uniform"])
+
+
+#: recipe -> (its ConfigStore schema, the train keys that are the recipe's own, not the Trainer's)
+RECIPES = {
+    "toy_ring": ("toy_ring_schema", {"seeds", "n_train", "batch_size"}),
+    "mnist_image_to_text": (
+        "mnist_image_to_text_schema",
+        {"epochs", "warmup_epochs", "batch_size", "ce_weight"},
+    ),
+    "class_to_image": ("class_to_image_schema", {"batch_size"}),
+    "tabletop_studies": ("tabletop_studies_schema", None),
+}
+
+
+@pytest.mark.parametrize("recipe", sorted(RECIPES))
+def test_every_recipe_yaml_only_picks_its_schema_and_presets_compose(recipe):
+    from hydra import compose, initialize_config_dir
+
+    import torchrl_flowvla.experiments.flow_schemas  # noqa: F401  (registers the flow schemas)
+
+    name, own = RECIPES[recipe]
+    conf = tabletop.conf_dir(recipe)
+    yaml = OmegaConf.load(conf / "config.yaml")
+    assert set(yaml) <= {"defaults", "out_dir", "hydra"}
+    assert list(yaml.defaults)[0] == name
+    assert ConfigStore.instance().repo[f"{name}.yaml"].node is not None
+    for preset in sorted(p.stem for p in (conf / "preset").glob("*.yaml")):
+        with initialize_config_dir(str(conf), version_base="1.3"):
+            cfg = compose("config", overrides=[f"preset={preset}", "out_dir=/tmp/unused"])
+        if own is not None:  # one set of key names: the train section is TrainerConfig's
+            trainer = {f.name for f in dataclasses.fields(TrainerConfig)}
+            assert set(cfg.train) - trainer == own, preset
+            assert "amp" not in cfg and "compile" not in cfg and cfg.train.amp is None
+    with initialize_config_dir(str(conf), version_base="1.3"):
+        bad = "train.nonsense" if own else "nonsense"
+        with pytest.raises(Exception, match=f"Could not override '{bad}'"):
+            compose("config", overrides=["preset=ci", f"{bad}=1"])
+        if own is not None:  # the Trainer's own check of a value, before any work
+            cfg = compose("config", overrides=["preset=ci", "train.amp=fp8"])
+            with pytest.raises(ValueError, match="amp must be one of"):
+                TrainerConfig.from_section(cfg.train, steps=1, warmup_steps=0)
+
+
+def test_a_config_crossing_a_process_boundary_is_checked_against_the_schema_again():
+    from torchrl_flowvla.experiments.tabletop import config_from_container
+
+    cfg = tabletop.compose_config("ci", ["train.steps=7"])
+    container = OmegaConf.to_container(cfg, resolve=True)
+    back = config_from_container(container)
+    assert OmegaConf.to_container(back, resolve=True) == container and back._preset == "ci"
+    assert tabletop.run_key(back, {"d": 1}) == tabletop.run_key(cfg, {"d": 1})
+    container["train"]["stepz"] = 3
+    with pytest.raises(Exception, match="Key 'stepz' not in 'TrainSection'"):
+        config_from_container(container)

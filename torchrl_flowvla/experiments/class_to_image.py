@@ -25,6 +25,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from tqdm import tqdm
 
+import torchrl_flowvla.experiments.flow_schemas  # noqa: F401  (registers the schema)
 from torchrl_flowvla.components import (
     EulerSampler,
     FlowMatchingLoss,
@@ -70,8 +71,8 @@ def validate(cfg: DictConfig) -> None:
 
 
 def trainer_config(cfg, *, seed: int) -> TrainerConfig:
-    """The Trainer's config from ``cfg.train`` (bf16 when ``cfg.amp``)."""
-    return TrainerConfig.from_section(cfg.train, amp="bf16" if cfg.amp else None, seed=seed)
+    """The Trainer's config from ``cfg.train`` (bf16 with ``train.amp=bf16``)."""
+    return TrainerConfig.from_section(cfg.train, seed=seed)
 
 
 def make_data(cfg):
@@ -153,8 +154,6 @@ def train_flow(cfg, schedule, train, device, logger):
         depth=cfg.model.depth,
         time_dim=cfg.model.time_dim,
     ).to(device)
-    if cfg.compile:
-        head = torch.compile(head)
     velocity = TensorDictModule(head, in_keys=[SAMPLE, FLOW_TIME, CONDITION], out_keys=[VELOCITY])
     loss_module = FlowMatchingLoss(velocity, schedule, condition_encoder=encoder, generator=gen)
     trainer = Trainer(

@@ -29,6 +29,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict.nn import TensorDictModule
 
+import torchrl_flowvla.experiments.flow_schemas  # noqa: F401  (registers the schema)
 from torchrl_flowvla.components import (
     ConvImageEncoder,
     EulerSampler,
@@ -94,12 +95,11 @@ def validate(cfg: DictConfig) -> None:
 
 
 def trainer_config(cfg, steps: int, warmup_steps: int, *, seed: int) -> TrainerConfig:
-    """The Trainer's config from ``cfg.train`` (bf16 when ``cfg.amp``)."""
+    """The Trainer's config from ``cfg.train`` (bf16 with ``train.amp=bf16``)."""
     return TrainerConfig.from_section(
         cfg.train,
         steps=steps,
         warmup_steps=warmup_steps,
-        amp="bf16" if cfg.amp else None,
         seed=seed,
     )
 
@@ -134,8 +134,6 @@ def make_model(cfg, run: dict, device):
         mlp_dim=int(run["mlp_dim"]),
         dropout=float(m.dropout),
     )
-    if cfg.compile:
-        head = torch.compile(head)
     velocity = TensorDictModule(head, in_keys=[SAMPLE, FLOW_TIME, CONDITION], out_keys=[VELOCITY])
     embedding = TokenEmbedding(VOCAB_SIZE, d)
     if m.aligned_positions:
@@ -254,7 +252,7 @@ def decode_accuracy(cfg, encoder, velocity, embedding, test, device) -> dict[int
 #: the train keys' names when the committed runs were keyed (since: TrainerConfig's names)
 LEGACY_TRAIN_KEYS = {"final_lr": "min_lr", "clip_grad": "grad_clip"}
 #: train keys written out since then, at the values those runs trained with
-ADDED_TRAIN_KEYS = {"betas": [0.9, 0.999], "ema_decay": None}
+ADDED_TRAIN_KEYS = {"betas": [0.9, 0.999], "ema_decay": None, "amp": None, "compile": False}
 
 
 def config_hash(cfg, run) -> str:

@@ -35,6 +35,7 @@ from typing import Any, Optional
 
 from hydra.core.config_store import ConfigStore
 
+from torchrl_flowvla.envs.perturbations import PERTURBATIONS
 from torchrl_flowvla.evaluation.config import EvalConfig
 from torchrl_flowvla.policies.config import FlowVLAConfig, VLMConfig
 from torchrl_flowvla.training.trainer import TrainerConfig
@@ -48,6 +49,7 @@ __all__ = [
     "PolicySection",
     "ScheduleCellsSection",
     "SchedulesConfig",
+    "StudiesConfig",
     "TabletopRunConfig",
     "TrainSection",
     "VLMSection",
@@ -266,8 +268,112 @@ class SchedulesConfig:
     closed_loop: ScheduleCellsSection = dataclasses.field(default_factory=ScheduleCellsSection)  # type: ignore[valid-type]
 
 
+@dataclasses.dataclass
+class LongSection:
+    """The long-suite policies of the horizon and padded studies."""
+
+    suite: str = "long"
+    tasks: list[int] = dataclasses.field(default_factory=lambda: [0, 1])
+    train_preset: str = "cpu"
+    train_overrides: list[str] = dataclasses.field(default_factory=list)  # more tabletop_vla ones
+
+
+@dataclasses.dataclass
+class ConditionsSection:
+    """The H10 shift(4) policy with one component removed."""
+
+    schedule: Any = "shift(4)"
+    components: list[str] = dataclasses.field(
+        default_factory=lambda: ["image", "language", "wrist", "state"]
+    )
+    #: drop: trained without it; mask: masked at evaluation
+    ways: list[str] = dataclasses.field(default_factory=lambda: ["drop", "mask"])
+    fs: list[int] = dataclasses.field(default_factory=lambda: [1])  # the paper's table: one step
+
+
+@dataclasses.dataclass
+class HorizonSection:
+    H: list[int] = dataclasses.field(default_factory=lambda: [10, 20, 30, 40])
+    schedules: list[Any] = dataclasses.field(default_factory=lambda: ["uniform", "shift(4)"])
+
+
+@dataclasses.dataclass
+class ReplanSection:
+    r: list[int] = dataclasses.field(default_factory=lambda: [1, 2, 5, 10])
+    schedules: list[Any] = dataclasses.field(
+        default_factory=lambda: ["uniform", "shift(3)", "shift(4)", "shift(8)", "pure_noise"]
+    )
+    one_step_only: list[str] = dataclasses.field(default_factory=lambda: ["pure_noise"])
+
+
+@dataclasses.dataclass
+class PaddedSection:
+    schedules: list[Any] = dataclasses.field(default_factory=lambda: ["uniform", "shift(3)"])
+    H: int = 10
+
+
+@dataclasses.dataclass
+class RobustnessSection:
+    schedule: Any = "shift(4)"
+    probes: list[str] = dataclasses.field(default_factory=lambda: list(PERTURBATIONS))
+
+
+@dataclasses.dataclass
+class ShiftSweepSection:
+    #: H10, from the schedule study
+    schedules: list[Any] = dataclasses.field(
+        default_factory=lambda: ["uniform", "shift(3)", "shift(4)", "shift(8)"]
+    )
+    horizon_H: list[int] = dataclasses.field(default_factory=lambda: [20])  # long-suite ones
+
+
+@dataclasses.dataclass
+class ProfilesSection:
+    #: read from <root>/<name>/<preset>
+    recipes: list[str] = dataclasses.field(
+        default_factory=lambda: ["toy_ring", "mnist_image_to_text", "class_to_image"]
+    )
+
+
+@dataclasses.dataclass
+class StudiesConfig:
+    """The paper's remaining VLA studies (``recipes/tabletop_studies``), one ``study`` per
+    invocation; every policy a cached ``tabletop_vla`` run, every cell a cached evaluation."""
+
+    study: str = "conditions"
+    root: str = "runs"  # every study and recipe writes under <root>/<name>/<preset>
+    preset_name: str = "${hydra:runtime.choices.preset}"
+    out_dir: str = "${root}/tabletop_${study}/${preset_name}"
+    #: the schedule study's policies (policy folders do not follow out_dir, where reports go)
+    schedules_dir: str = "${root}/tabletop_schedules/${preset_name}"
+    long_train_dir: str = "${root}/tabletop_horizon/${preset_name}/train"  # long-suite policies
+    conditions_train_dir: str = "${root}/tabletop_conditions/${preset_name}/train"  # drop ones
+    data_path: str = "data/tabletop"
+    device: str = "cpu"
+    logger: str = "none"
+    threads: Optional[int] = 1  # noqa: UP045  per process: the trainings and the evaluator
+    parallel_runs: int = 1  # trainings at once, each its own process
+    #: false: train nothing, report what is cached (a study spanning sessions)
+    train_missing: bool = True
+    fs: list[int] = dataclasses.field(default_factory=lambda: [1, 10])
+    #: the H10 cells (policies of the schedule study)
+    closed_loop: ScheduleCellsSection = dataclasses.field(default_factory=ScheduleCellsSection)  # type: ignore[valid-type]
+    long: LongSection = dataclasses.field(default_factory=LongSection)
+    conditions: ConditionsSection = dataclasses.field(default_factory=ConditionsSection)
+    horizon: HorizonSection = dataclasses.field(default_factory=HorizonSection)
+    replan: ReplanSection = dataclasses.field(default_factory=ReplanSection)
+    padded: PaddedSection = dataclasses.field(default_factory=PaddedSection)
+    robustness: RobustnessSection = dataclasses.field(default_factory=RobustnessSection)
+    shift_sweep: ShiftSweepSection = dataclasses.field(default_factory=ShiftSweepSection)
+    profiles: ProfilesSection = dataclasses.field(default_factory=ProfilesSection)
+
+
 #: ConfigStore name -> schema (each recipe's ``config.yaml`` names its own first)
-SCHEMAS = {SCHEMA_NAME: TabletopRunConfig, "tabletop_schedules_schema": SchedulesConfig}
+SCHEMAS = {
+    SCHEMA_NAME: TabletopRunConfig,
+    "tabletop_schedules_schema": SchedulesConfig,
+    "tabletop_studies_schema": StudiesConfig,
+}
 
 
 def register_configs() -> None:

@@ -21,6 +21,7 @@ import torch
 from omegaconf import DictConfig
 from tensordict.nn import TensorDictModule
 
+import torchrl_flowvla.experiments.flow_schemas  # noqa: F401  (registers the schema)
 from torchrl_flowvla.components import (
     EulerSampler,
     FlowMatchingLoss,
@@ -76,12 +77,11 @@ def validate(cfg: DictConfig) -> None:
 
 
 def trainer_config(cfg: DictConfig, seed: int) -> TrainerConfig:
-    """The Trainer's config from ``cfg.train`` (no warmup; bf16 when ``cfg.amp``)."""
+    """The Trainer's config from ``cfg.train`` (no warmup; bf16 with ``train.amp=bf16``)."""
     return TrainerConfig.from_section(
         cfg.train,
         steps=int(cfg.train.steps),
         warmup_steps=0,
-        amp="bf16" if cfg.amp else None,
         seed=seed,
     )
 
@@ -100,8 +100,6 @@ def make_flow(cfg: DictConfig, n_conditions: int, device: torch.device):
         depth=cfg.model.depth,
         time_dim=cfg.model.time_dim,
     ).to(device)
-    if cfg.compile:
-        head = torch.compile(head)
     velocity = TensorDictModule(head, in_keys=[SAMPLE, FLOW_TIME, CONDITION], out_keys=[VELOCITY])
     return encoder, velocity
 

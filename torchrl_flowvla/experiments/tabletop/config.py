@@ -49,6 +49,17 @@ def conf_dir(recipe: str = NAME) -> Path:
     return path
 
 
+def config_from_container(container: Mapping) -> DictConfig:
+    """A composed config (a plain container, as it crosses a process boundary) checked
+    against the schema again: typed, and a key outside it refused by name."""
+    container = dict(container)
+    preset = container.pop("_preset", "?")
+    cfg = OmegaConf.merge(OmegaConf.structured(TabletopRunConfig), container)
+    OmegaConf.set_struct(cfg, False)
+    cfg._preset = preset
+    return cfg
+
+
 def compose_config(
     preset: str, overrides: Sequence[str] = (), values: Mapping[str, object] | None = None
 ) -> DictConfig:

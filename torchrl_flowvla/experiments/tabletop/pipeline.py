@@ -18,7 +18,7 @@ from torchrl_flowvla.experiments.tabletop.cell import (
     copy_success_video,
     evaluate_cell,
 )
-from torchrl_flowvla.experiments.tabletop.config import eval_config
+from torchrl_flowvla.experiments.tabletop.config import config_from_container, eval_config
 from torchrl_flowvla.experiments.tabletop.run import TrainedRun, train_policy
 
 
@@ -46,7 +46,7 @@ def train_and_evaluate(cfg: DictConfig) -> tuple[TrainedRun, Cell | None] | None
 def _job(container: dict, evaluate: bool) -> tuple[str, str | None] | None:
     """A process pool's job: one config (a plain container) trained, and evaluated when
     asked; returns its run folder and its cell's folder."""
-    cfg = OmegaConf.create(container)
+    cfg = config_from_container(container)
     if evaluate:
         done = train_and_evaluate(cfg)
         if done is None:
