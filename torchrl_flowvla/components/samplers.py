@@ -7,7 +7,6 @@ The condition ``c`` is computed once per call and reused on every step.
 
 from __future__ import annotations
 
-import numbers
 from collections.abc import Sequence
 
 import torch
@@ -30,7 +29,7 @@ def check_flow_steps(fs) -> int:
 
 def check_event_shape(event_shape) -> torch.Size:
     """Validates the shape of one target: a non-empty sequence of integers ``>= 1``."""
-    if isinstance(event_shape, numbers.Integral) and not isinstance(event_shape, bool):
+    if is_int(event_shape):
         event_shape = (event_shape,)
     if isinstance(event_shape, str | bytes) or not isinstance(event_shape, Sequence):
         raise TypeError(f"event_shape must be a sequence of ints, got {event_shape!r}")

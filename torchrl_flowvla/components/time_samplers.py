@@ -24,6 +24,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
+from torchrl_flowvla._checks import is_int
 from torchrl_flowvla.components.keys import FLOW_TIME
 
 __all__ = [
@@ -81,7 +82,7 @@ def _finite(name: str, value: Any, sampler: str) -> float:
 
 def check_sample_shape(shape) -> tuple[int, ...]:
     """Validates the shape asked of :meth:`TimeSampler.sample`: integers ``>= 0``."""
-    if isinstance(shape, int) and not isinstance(shape, bool):
+    if is_int(shape):
         shape = (shape,)
     try:
         dims = tuple(shape)

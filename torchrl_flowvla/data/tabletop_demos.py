@@ -46,6 +46,7 @@ from torchrl.data import (
 )
 from tqdm.auto import tqdm
 
+from torchrl_flowvla._checks import is_int, is_real
 from torchrl_flowvla.cli import parse_options
 from torchrl_flowvla.data.chunk_loader import (  # noqa: F401  (the names' old home)
     CAMERA_STORAGE_KEYS,
@@ -139,11 +140,7 @@ def write_demos(
     if num_workers < 1:
         raise ValueError(f"num_workers must be >= 1, got {num_workers}")
     out = Path(out_dir)
-    if (
-        isinstance(dart_noise, bool)
-        or not isinstance(dart_noise, int | float)
-        or not (0.0 <= float(dart_noise) < 1.0)
-    ):
+    if not is_real(dart_noise) or not (0.0 <= float(dart_noise) < 1.0):
         raise ValueError(f"dart_noise must be a number in [0, 1), got {dart_noise!r}")
     config = _config(suites, tasks, n_per_task, image_size, expert_seed, dart_noise)
     manifest_path = out / "manifest.json"
@@ -421,8 +418,8 @@ CLI_OPTIONS = {
 
 
 def _index_list(value) -> list[int]:
-    if isinstance(value, int) and not isinstance(value, bool):
-        return [value]
+    if is_int(value):
+        return [int(value)]
     if isinstance(value, list | tuple):
         return [int(v) for v in value]
     text = str(value)

@@ -58,6 +58,15 @@ class _FlowRun:
     logger: str = "csv"  # csv | wandb (offline) | none
 
 
+@dataclasses.dataclass
+class _FlowEval:
+    """What every flow recipe's ``eval`` holds: the decoding step counts compared and the
+    profile's t grid, ``linspace(0, 1, t_points)``."""
+
+    flow_steps: list[int] = field(default_factory=lambda: [1, 10])
+    t_points: int = 11
+
+
 # -- the ring toy -------------------------------------------------------------------------
 @dataclasses.dataclass
 class ToySection:
@@ -96,11 +105,10 @@ ToyTrainSection = _train_section(
 
 
 @dataclasses.dataclass
-class ToyEvalSection:
+class ToyEvalSection(_FlowEval):
+    t_points: int = 21
     n_heldout: int = 4000
-    t_points: int = 21  # t grid: linspace(0, 1, t_points)
     n_mc: int = 8192  # Monte Carlo draws of x_t per condition value and t, for the oracle
-    flow_steps: list[int] = field(default_factory=lambda: [1, 10])
     follow_corr: float = 0.9  # "follows the oracle": corr(log learned, log oracle) >= this
     follow_rel_gap: float = 0.25  # ... and median (learned - oracle) / oracle <= this
 
@@ -181,9 +189,7 @@ class MnistAblationSection:
 
 
 @dataclasses.dataclass
-class MnistEvalSection:
-    flow_steps: list[int] = field(default_factory=lambda: [1, 10])
-    t_points: int = 11
+class MnistEvalSection(_FlowEval):
     batch_size: int = 125
 
 
@@ -250,10 +256,8 @@ class ClassifierSection:
 
 
 @dataclasses.dataclass
-class ClassImageEvalSection:
-    flow_steps: list[int] = field(default_factory=lambda: [1, 10])
+class ClassImageEvalSection(_FlowEval):
     samples_per_class: int = 100
-    t_points: int = 11
 
 
 @dataclasses.dataclass

@@ -24,6 +24,7 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
+from torchrl_flowvla._checks import is_int
 from torchrl_flowvla.components import make_time_sampler
 from torchrl_flowvla.envs import SUITES
 from torchrl_flowvla.evaluation.closed_loop import EvalConfig
@@ -65,11 +66,7 @@ def validate(cfg: DictConfig) -> None:
     """Every schedule and the evaluation are checked before any training starts."""
     if not cfg.schedules:
         raise ValueError("schedules is empty")
-    if (
-        isinstance(cfg.parallel_runs, bool)
-        or not isinstance(cfg.parallel_runs, int)
-        or cfg.parallel_runs < 1
-    ):
+    if not is_int(cfg.parallel_runs) or cfg.parallel_runs < 1:
         raise ValueError(f"parallel_runs must be an integer >= 1, got {cfg.parallel_runs!r}")
     specs = [make_time_sampler(s).spec for s in cfg.schedules]
     if len(set(specs)) != len(specs):

@@ -27,6 +27,7 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
+from torchrl_flowvla._checks import is_int
 from torchrl_flowvla.experiments.studies import MODULES as STUDIES
 from torchrl_flowvla.experiments.studies.common import Ledger
 from torchrl_flowvla.io import atomic_write_text
@@ -39,11 +40,7 @@ def validate(cfg: DictConfig) -> None:
     """The study name and every value it reads are checked before any work."""
     if cfg.study not in STUDIES:
         raise ValueError(f"unknown study {cfg.study!r}; the studies are {sorted(STUDIES)}")
-    if (
-        isinstance(cfg.parallel_runs, bool)
-        or not isinstance(cfg.parallel_runs, int)
-        or cfg.parallel_runs < 1
-    ):
+    if not is_int(cfg.parallel_runs) or cfg.parallel_runs < 1:
         raise ValueError(f"parallel_runs must be an integer >= 1, got {cfg.parallel_runs!r}")
     STUDIES[cfg.study].validate(cfg)
 
