@@ -37,7 +37,7 @@ row_overrides() {
         tok64) echo "policy.tokens_per_camera=64" ;;
         wide) echo "policy.encoder_width=32 policy.d_model=128 policy.mlp_dim=512" ;;
         demos100) echo "data.n_per_task=100" ;;  # a data lever: DATA must be a 100-demo set
-        dart) echo "" ;;  # a data lever: DATA must be a DART set (tabletop_demos dart_noise=0.2)
+        dart) echo "" ;;  # a data lever: DATA must be a DART set (tabletop_demos dart_noise=0.2; 0.1 for all 40 tasks)
         early) echo "data.early_steps=10 data.early_weight=4" ;;  # decision-step weighting
         early_demos100) echo "data.early_steps=10 data.early_weight=4 data.n_per_task=100" ;;
         langkp) echo "policy.language_keypoints=4" ;;  # instruction-chosen keypoint tokens
