@@ -32,14 +32,16 @@ __all__ = [
 #: the TrainerConfig fields every flow recipe leaves at the Trainer's default (no
 #: checkpoints, no accumulation; the recipe sets ``warmup_steps`` and ``seed`` itself
 #: where its section does not name them)
-_NOT_IN_FLOWS = ("backbone_lr_mult", "eps", "grad_accum", "checkpoint_every", "keep_last")
+_NOT_IN_FLOWS = (
+    "backbone_lr_mult", "eps", "grad_accum", "checkpoint_every", "keep_last", "keep_every",
+)  # fmt: skip
 
 
 def _train_section(name: str, exclude: tuple[str, ...], defaults: dict, extra: list) -> type:
     return mirror(
         TrainerConfig,
         name,
-        exclude=_NOT_IN_FLOWS + ("keep_every",) + exclude,
+        exclude=_NOT_IN_FLOWS + exclude,
         defaults=defaults,
         extra=extra,
         doc=f"The ``train`` section of {name[: -len('TrainSection')]}: TrainerConfig's key "
