@@ -29,7 +29,10 @@ def test_script_options_parse_typed_values_over_the_defaults():
         (["data=x", "stepz=3"], r"unknown option\(s\) \['stepz'\]"),
         (["data=x", "steps=many"], "steps must be a int, got 'many'"),
         (["data=x", "steps=true"], "steps must be a int, got True"),
-        (["data=x", "--steps", "3"], r"arguments are key=value, got \['--steps', '3'\]"),
+        (
+            ["data=x", "--steps", "3"],
+            r"unknown option\(s\) \['--steps', '3'\]: arguments are key=value",
+        ),
     ],
 )
 def test_script_options_refuse_bad_input_by_name(argv, message):

@@ -21,9 +21,11 @@ REQUIRED = "???"
 
 
 def _merge(argv: Sequence[str], options: Mapping) -> dict:
-    bad = [a for a in argv if "=" not in a or a.startswith("-")]
-    if bad:
-        raise SystemExit(f"arguments are key=value, got {bad}; the options are {sorted(options)}")
+    bad = [a.split("=")[0] for a in argv if "=" not in a or a.startswith("-")]
+    if bad:  # a --flag or a bare word: not this dialect
+        raise SystemExit(
+            f"unknown option(s) {bad}: arguments are key=value; the options are {sorted(options)}"
+        )
     given = OmegaConf.to_container(OmegaConf.from_cli(list(argv)), resolve=True)
     unknown = sorted(set(given) - set(options))
     if unknown:
