@@ -26,6 +26,7 @@ row_overrides() {
     case "$1" in
         base) echo "" ;;
         uniform) echo "schedule=uniform" ;;  # the gate's other half (read at fs=10)
+        dart_uniform) echo "schedule=uniform" ;;  # the same, DATA a DART set (a data lever)
         aug) echo "data.random_shift=4 data.color_jitter=0.1" ;;
         film) echo "policy.film=true" ;;
         ssm) echo "policy.pooling=spatial_softmax" ;;
