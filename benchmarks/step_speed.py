@@ -2,13 +2,17 @@
 
 For each model configuration (the cpu preset, the competence levers, wider models) and each
 numeric mode (fp32; bf16 autocast over the whole step; bf16 over the camera encoders only;
-``channels_last`` images), times ``steps`` AdamW steps of ``loss(batch).backward()`` on the
-same pre-drawn batches at a fixed thread count, and reports steps/s, the ratio to fp32 of the
-same configuration, and the mean loss over the timed steps beside fp32's (an unchanged
-loss curve is what makes a faster mode admissible). Each mode is timed in ``rounds``
+``channels_last`` images; ``compile``: ``torch.compile`` of the policy's tensor-only
+submodules in place, as ``train.compile=true`` does; ``compile_loss``: of the whole loss
+module, as that flag did before, not in the default ``modes`` because it recompiles on every
+new batch's instruction strings; both compile during the warm-up steps), times ``steps``
+AdamW steps of ``loss(batch).backward()`` on the same pre-drawn batches at a fixed thread
+count, and reports steps/s, the ratio to fp32 of the same configuration, and the mean loss
+over the timed steps beside fp32's (an unchanged loss curve is what makes a faster mode admissible). Each mode is timed in ``rounds``
 interleaved rounds and the median is kept, because this machine is noisy.
 
     python benchmarks/step_speed.py data=/tmp/demos_v2 steps=40 threads=1
+    python benchmarks/step_speed.py data=D configs=[cpu] modes=[fp32,compile]   # a subset
 """
 
 from __future__ import annotations
@@ -26,11 +30,11 @@ from torchrl_flowvla.components.encoders import WordTokenizer
 from torchrl_flowvla.data.tabletop_dataset import TabletopDemos
 from torchrl_flowvla.policies import FlowVLAConfig, FlowVLAPolicy
 
-CONFIGS = {
-    "cpu (0.28M)": {},
-    "cpu + film + spatial softmax": {"film": True, "pooling": "spatial_softmax"},
-    "width 32, d 128": {"encoder_width": 32, "d_model": 128, "mlp_dim": 512},
-    "width 32, d 128, depth 4, 36 tok": {
+CONFIGS = {  # short name (the ``configs`` option) -> FlowVLAConfig overrides
+    "cpu": {},
+    "film_ssm": {"film": True, "pooling": "spatial_softmax"},
+    "wide": {"encoder_width": 32, "d_model": 128, "mlp_dim": 512},
+    "wide_deep": {
         "encoder_width": 32,
         "d_model": 128,
         "mlp_dim": 512,
@@ -38,7 +42,7 @@ CONFIGS = {
         "tokens_per_camera": 36,
     },
 }
-MODES = ("fp32", "bf16", "bf16 encoders", "channels_last")
+MODES = ("fp32", "bf16", "bf16_encoders", "channels_last", "compile", "compile_loss")
 
 
 def build(demos, overrides, seed=0):
@@ -61,7 +65,7 @@ def run_mode(demos, overrides, mode, batches, steps):
     whole = mode == "bf16"
     cams = [m for m in policy.encoder.cameras.values()]
     handles = []
-    if mode == "bf16 encoders":  # autocast around each camera encoder's forward only
+    if mode == "bf16_encoders":  # autocast around each camera encoder's forward only
         for cam in cams:
             fwd = cam.forward
 
@@ -74,14 +78,19 @@ def run_mode(demos, overrides, mode, batches, steps):
     ctx = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if whole else contextlib.nullcontext
     losses = []
 
+    if mode == "compile":
+        for module in loss.compile_targets():  # what the Trainer compiles
+            module.compile()
+    forward = torch.compile(loss) if mode == "compile_loss" else loss
+
     def step(batch):
         opt.zero_grad(set_to_none=True)
         with ctx():
-            out = loss(batch)["loss_flow"]
+            out = forward(batch)["loss_flow"]
         out.backward()
         torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
         opt.step()
-        return float(out)
+        return float(out.detach())
 
     for batch in batches[:3]:
         step(batch)
@@ -95,9 +104,23 @@ def run_mode(demos, overrides, mode, batches, steps):
 def main():
     # out: write the table as JSON here
     args = script_options(
-        {"data": REQUIRED, "steps": 40, "rounds": 3, "threads": 1, "batch_size": 64, "out": None},
+        {
+            "data": REQUIRED,
+            "steps": 40,
+            "rounds": 3,
+            "threads": 1,
+            "batch_size": 64,
+            "out": None,
+            "configs": list(CONFIGS),
+            "modes": [m for m in MODES if m != "compile_loss"],
+        },
         __doc__,
     )
+    configs = {c: CONFIGS[c] for c in CONFIGS if c in args.configs}
+    modes = ["fp32"] + [m for m in MODES if m in args.modes and m != "fp32"]
+    unknown = sorted(set(args.configs) - set(CONFIGS)) + sorted(set(args.modes) - set(MODES))
+    if unknown:
+        raise SystemExit(f"unknown configs/modes {unknown}; {list(CONFIGS)} and {list(MODES)}")
     for name in ("steps", "rounds", "threads"):
         if getattr(args, name) < 1:
             raise SystemExit(f"{name} must be >= 1, got {getattr(args, name)}")
@@ -105,11 +128,11 @@ def main():
     demos = TabletopDemos(args.data)
     loader = demos.chunk_loader(10, args.batch_size, seed=0)
     batches = [loader.sample() for _ in range(args.steps + 3)]
-    rates = {(c, m): [] for c in CONFIGS for m in MODES}
+    rates = {(c, m): [] for c in configs for m in modes}
     info = {}
     for _ in range(args.rounds):  # interleaved rounds: drift hits every mode alike
-        for cname, overrides in CONFIGS.items():
-            for mode in MODES:
+        for cname, overrides in configs.items():
+            for mode in modes:
                 rate, mean_loss, n = run_mode(demos, overrides, mode, batches, args.steps)
                 rates[cname, mode].append(rate)
                 info[cname, mode] = (mean_loss, n)
@@ -120,9 +143,9 @@ def main():
     )
     print("| config | params | mode | steps/s | vs fp32 | mean loss (fp32's) |")
     print("|---|---|---|---|---|---|")
-    for cname in CONFIGS:
+    for cname in configs:
         base = statistics.median(rates[cname, "fp32"])
-        for mode in MODES:
+        for mode in modes:
             r = statistics.median(rates[cname, mode])
             mean_loss, n = info[cname, mode]
             rows.append(

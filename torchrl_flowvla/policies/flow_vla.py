@@ -324,6 +324,17 @@ class FlowVLAPolicy(VLAWrapperBase):
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
 
+    def compile_targets(self) -> list[nn.Module]:
+        """The tensor-only submodules that ``torch.compile`` takes whole: each camera encoder,
+        the word encoder, the state encoder and the action head (not the SigLIP + Gemma
+        backbone). The tensordict plumbing around them stays eager: compiled, it guards on the
+        batch's instruction strings and recompiles on every new batch. The Trainer compiles
+        these in place (``nn.Module.compile``) when ``TrainerConfig.compile`` is set, so the
+        state dict keeps its keys and the noise and time draws stay eager."""
+        enc = self.encoder
+        mods = [*enc.cameras.values(), enc.language, enc.state, self.head]
+        return [m for m in mods if m is not None]
+
 
 #: each policy's submodules, walked once (walking its ~100 modules costs ~55 us; a query ~4 ms)
 _SUBMODULES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()

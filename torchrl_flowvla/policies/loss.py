@@ -57,6 +57,10 @@ class FlowVLALoss(FlowMatchingLoss):
         )
         self.__dict__["policy"] = policy  # not a submodule: its parameters are the network's
 
+    def compile_targets(self) -> list[torch.nn.Module]:
+        """The policy's tensor-only submodules (:meth:`FlowVLAPolicy.compile_targets`)."""
+        return self.policy.compile_targets()
+
     def extra_terms(self, tensordict, work, t) -> dict[str, torch.Tensor]:
         """``loss_target`` (and the unweighted ``target_mse``) with ``aux_target_weight``."""
         weight = self.policy.config.aux_target_weight

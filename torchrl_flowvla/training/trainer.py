@@ -349,7 +349,12 @@ class Trainer:
                 )
             self._forward = torch.nn.parallel.DistributedDataParallel(_LossAdapter(loss_module))
         if config.compile:
-            self._forward = torch.compile(self._forward)
+            targets = getattr(loss_module, "compile_targets", None)
+            if callable(targets):  # the tensor-only submodules, in place (see FlowVLAPolicy)
+                for module in targets():
+                    module.compile()
+            else:
+                self._forward = torch.compile(self._forward)
 
     def _groups(self, param_groups) -> list[dict]:
         param_groups = list(param_groups)
