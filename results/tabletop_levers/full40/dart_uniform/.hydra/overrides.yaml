@@ -1,0 +1,11 @@
+- preset=cpu
+- data.path=/tmp/demos_dart40_n01
+- out_dir=results/tabletop_levers/full40/dart_uniform
+- threads=1
+- logger=csv
+- data.suites=[spatial,object,goal,long]
+- train.steps=16000
+- train.lr=1e-3
+- closed_loop={suites:null,tasks:null,init_states:10,init_indices:[40,41,42,43,44,45,46,47,48,49],fs:[1],replan:10,seed:0,workers:1,videos:2,max_steps:null}
+- train.keep_every=4000
+- schedule=uniform
