@@ -1,0 +1,10 @@
+- preset=cpu
+- data.path=/tmp/demos_dart40_n01
+- out_dir=results/tabletop_levers/full40_22k/dart_uniform
+- threads=2
+- logger=csv
+- data.suites=[spatial,object,goal,long]
+- train.steps=22000
+- train.lr=1e-3
+- closed_loop={suites:null,tasks:null,init_states:10,init_indices:null,fs:[10],replan:10,seed:0,workers:2,videos:2,max_steps:null}
+- schedule=uniform
