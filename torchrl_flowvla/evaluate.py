@@ -18,7 +18,8 @@ fs, replan, seed, workers, videos, max_steps, perturbation (a probe of
 (condition components masked at every query, e.g. ``mask=[state]``), out_dir, overwrite, schedule (a label for the
 tables; read from the run's results.json beside the checkpoint when absent), device,
 threads (torch threads of this process; 1 by default during the episodes), backend
-(auto | collector | batched, see docs/evaluation.md).
+(auto | collector | batched, see docs/evaluation.md), suite_version (the benchmark's version:
+by default the one the checkpoint's run was trained on, read from its results.json).
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from pathlib import Path
 import torch
 
 from torchrl_flowvla.cli import parse_options
+from torchrl_flowvla.envs.suites import resolve_suite_version
 from torchrl_flowvla.evaluation.closed_loop import EvalConfig, Evaluator
 from torchrl_flowvla.evaluation.tables import write_report
 from torchrl_flowvla.policies.checkpoint import load_policy
@@ -43,6 +45,9 @@ OPTIONS = {
         f.name: list(f.default) if isinstance(f.default, tuple) else f.default
         for f in dataclasses.fields(EvalConfig)
     },
+    # null: the version of the demos the run beside the checkpoint was trained on (its
+    # results.json; 1 when it names none), else envs.suites.SUITE_VERSION
+    "suite_version": None,
     "out_dir": "runs/evaluate",
     "overwrite": False,
     "schedule": None,
@@ -57,12 +62,24 @@ def parse(argv: list[str]) -> dict:
     return parse_options(argv, OPTIONS)
 
 
-def schedule_label(checkpoint: Path) -> str | None:
-    """The time schedule recorded by the recipe that trained ``checkpoint``, if any."""
+def _run_results(checkpoint: Path) -> dict | None:
+    """The ``results.json`` of the recipe's run beside ``checkpoint``, if any."""
     for results in (checkpoint.parent / "results.json", checkpoint.parent.parent / "results.json"):
         if results.exists():
-            return json.loads(results.read_text()).get("schedule")
+            return json.loads(results.read_text())
     return None
+
+
+def schedule_label(checkpoint: Path) -> str | None:
+    """The time schedule recorded by the recipe that trained ``checkpoint``, if any."""
+    return (_run_results(checkpoint) or {}).get("schedule")
+
+
+def trained_suite_version(checkpoint: Path) -> int | None:
+    """The suite version of the demos the run beside ``checkpoint`` was trained on (1 when
+    its results.json names none: every run before version 2), or None without a run."""
+    results = _run_results(checkpoint)
+    return None if results is None else int(results.get("suite_version", 1))
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
@@ -70,6 +87,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
     if opts["threads"]:
         torch.set_num_threads(int(opts["threads"]))
     checkpoint = Path(opts["checkpoint"])
+    opts["suite_version"] = resolve_suite_version(
+        opts["suite_version"], trained_suite_version(checkpoint)
+    )
     config = EvalConfig(**{k: opts[k] for k in EVAL_FIELDS})
     policy = load_policy(checkpoint, opts["device"])
     schedule = opts["schedule"] or schedule_label(checkpoint) or policy.config.schedule

@@ -17,9 +17,9 @@ from torchrl_flowvla.data.tabletop_demos import (
     manifest_checksum,
     seal_manifest,
 )
-from torchrl_flowvla.envs import PERTURBATIONS, SUITES, TabletopEnv, make_env, suite_tasks, task_id
+from torchrl_flowvla.envs import SUITES, TabletopEnv, make_env, suite_tasks, task_id
 from torchrl_flowvla.envs.experts import ScriptedExpert
-from torchrl_flowvla.envs.perturbations import make_variant
+from torchrl_flowvla.envs.perturbations import ROBUSTNESS_PROBES, make_variant
 from torchrl_flowvla.envs.tabletop import expert_episode_seed
 from torchrl_flowvla.envs.tasks import (
     SETTLE_STEPS,
@@ -206,7 +206,7 @@ EXPECTED_CHANGES = {
 }
 
 
-@pytest.mark.parametrize("probe", PERTURBATIONS)
+@pytest.mark.parametrize("probe", ROBUSTNESS_PROBES)  # layout_shuffle: test_suite_versions.py
 def test_each_probe_changes_what_it_claims_and_nothing_else(probe):
     agent_changes, wrist_changes, text_changes, pos_changes = EXPECTED_CHANGES[probe]
     base_env, base = _reset("goal", 4, index=5)
@@ -546,10 +546,12 @@ def test_torchrl_vla_policy_runs_unchanged():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("suite", SUITES)
-def test_expert_succeeds_on_every_init_state(suite):
+@pytest.mark.parametrize(
+    "suite,version", [(s, 2) for s in SUITES] + [("object", 1)]
+)  # versions 1 and 2 differ in the object suite only
+def test_expert_succeeds_on_every_init_state(suite, version):
     # the >= 98% claim of docs/tabletop_expert_success.md, physics only (~30 s a suite)
-    for spec in suite_tasks(suite):
+    for spec in suite_tasks(suite, version):
         seed_of = partial(expert_episode_seed, spec.suite, spec.index)  # the writer's seeds
         wins = sum(_expert_episodes(spec, range(50), seed_of))
         assert wins >= 49, f"{spec.name}: expert {wins}/50"

@@ -190,7 +190,11 @@ def test_a_cell_of_another_policy_is_still_refused(tmp_path):
     cell = runs / "e406ff50c234" / "closed_loop" / "60679faf8b64"
     stored = json.loads((cell / "eval_config.json").read_text())
     fields = ("suites", "tasks", "init_states", "init_indices", "fs", "replan", "seed")
-    config = EvalConfig(**{k: stored[k] for k in fields}, max_steps=stored.get("max_steps"))
+    config = EvalConfig(
+        **{k: stored[k] for k in fields},
+        max_steps=stored.get("max_steps"),
+        suite_version=stored.get("suite_version", 1),  # a committed cell: version 1
+    )
     shutil.copy(cell / "eval_config.json", tmp_path / "eval_config.json")
 
     def claim(run_key: str) -> None:

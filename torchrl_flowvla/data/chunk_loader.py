@@ -290,7 +290,9 @@ def target_table(demos: DemoSource) -> torch.Tensor:
     table = torch.zeros(max(r["episode"] for r in rows) + 1, 2)
     for (suite, task), group in by_task.items():
         states = make_init_states(
-            get_task(suite, task), max(r["init_index"] for r in group) + 1, salt=salt
+            get_task(suite, task, int(config.get("suite_version", 1))),
+            max(r["init_index"] for r in group) + 1,
+            salt=salt,
         )
         for row in group:
             table[row["episode"]] = torch.as_tensor(states[row["init_index"], :2])

@@ -162,6 +162,14 @@ def _read_manifest(path: Path, *, sealed: bool = True) -> dict:
     return manifest
 
 
+def dataset_suite_version(path: str | Path) -> int | None:
+    """The benchmark version of the tabletop demos at ``path`` (1 when its config names
+    none), or None when ``path`` holds no tabletop dataset (yet)."""
+    if not (Path(path) / "manifest.json").exists():
+        return None
+    return int(_read_manifest(Path(path), sealed=False)["config"].get("suite_version", 1))
+
+
 def content_checksum(data: TensorDict) -> str:
     """blake2b of every stored key's bytes (keys sorted), for ``verify=True``."""
     digest = hashlib.blake2b(digest_size=16)
@@ -249,6 +257,11 @@ class TabletopDemos(DemoSourceMixin):
             for name, values in stats.items():
                 if not all(math.isfinite(v) for v in values):
                     raise DatasetError(f"{stats_file}: {group}.{name} is not finite")
+
+    @property
+    def suite_version(self) -> int:
+        """The benchmark version its tasks were written at (1 when the config names none)."""
+        return int(self.manifest["config"].get("suite_version", 1))
 
     def _validate(self, n: int, config: dict) -> None:
         data = self.storage[:n]

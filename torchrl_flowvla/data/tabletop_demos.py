@@ -72,6 +72,7 @@ from torchrl_flowvla.data.tabletop_dataset import (  # noqa: F401  (the names' o
     seal_manifest,
 )
 from torchrl_flowvla.envs import SUITES, TabletopEnv, get_task, task_id
+from torchrl_flowvla.envs.suites import SUITE_VERSION, check_suite_version
 from torchrl_flowvla.envs.tasks import ACTION_DIM, N_INIT_STATES, STATE_DIM, TASKS_PER_SUITE
 from torchrl_flowvla.io import DatasetError, atomic_write_text, write_json
 
@@ -80,8 +81,10 @@ def _jobs(suites: Sequence[str], tasks: Sequence[int], n: int) -> list[tuple[str
     return [(s, t, i) for s in suites for t in tasks for i in range(n)]
 
 
-def _config(suites, tasks, n, image_size, expert_seed, dart_noise=0.0) -> dict:
+def _config(suites, tasks, n, image_size, expert_seed, dart_noise=0.0, suite_version=1) -> dict:
     extra = {"dart_noise": float(dart_noise)} if dart_noise else {}  # absent: plain demos
+    if suite_version != 1:  # absent: version 1, so every earlier dataset keeps its config
+        extra["suite_version"] = int(suite_version)
     return {
         "format_version": FORMAT_VERSION,
         "suites": list(suites),
@@ -120,6 +123,7 @@ def write_demos(
     stop_after: int | None = None,
     progress: bool = True,
     dart_noise: float = 0.0,
+    suite_version: int = SUITE_VERSION,
 ) -> dict:
     """Writes (or resumes) ``n_per_task`` expert demos per task into ``out_dir``.
 
@@ -130,11 +134,16 @@ def write_demos(
     action plus seeded Gaussian noise of that std, and each step stores the expert's clean
     action for the perturbed state as its label. The dataset's config records
     ``dart_noise`` (plain demos have no such field), so the two kinds never mix.
+
+    ``suite_version`` is the benchmark version of the tasks (:data:`~torchrl_flowvla.envs.
+    suites.SUITE_VERSIONS`); the config records it unless it is 1 (every dataset written
+    before version 2 existed is a version-1 set and keeps its bytes and its hash).
     """
     suites, tasks = list(suites), [int(t) for t in tasks]
+    suite_version = check_suite_version(suite_version)
     for s in suites:
         for t in tasks:
-            get_task(s, t)  # names the bad suite or task before any work
+            get_task(s, t, suite_version)  # names the bad suite or task before any work
     if not 1 <= n_per_task <= MAX_DEMOS_PER_TASK:
         raise ValueError(f"n_per_task must be in [1, {MAX_DEMOS_PER_TASK}], got {n_per_task}")
     if num_workers < 1:
@@ -142,7 +151,7 @@ def write_demos(
     out = Path(out_dir)
     if not is_real(dart_noise) or not (0.0 <= float(dart_noise) < 1.0):
         raise ValueError(f"dart_noise must be a number in [0, 1), got {dart_noise!r}")
-    config = _config(suites, tasks, n_per_task, image_size, expert_seed, dart_noise)
+    config = _config(suites, tasks, n_per_task, image_size, expert_seed, dart_noise, suite_version)
     manifest_path = out / "manifest.json"
     if manifest_path.exists():
         manifest = _read_manifest(out, sealed=False)
@@ -166,7 +175,9 @@ def write_demos(
         if MANIFEST_CHECKSUM not in manifest:  # written before manifests were checksummed
             manifest = seal_manifest(out)
         return manifest
-    max_size = sum(get_task(s, t).step_limit for s, t, _ in _jobs(suites, tasks, n_per_task))
+    max_size = sum(
+        get_task(s, t, suite_version).step_limit for s, t, _ in _jobs(suites, tasks, n_per_task)
+    )
     storage = _open_storage(out / "storage", max_size, manifest["committed_steps"])
     if not todo:
         _finalize(out, manifest, storage)
@@ -184,6 +195,7 @@ def write_demos(
             schedule=sch,
             image_size=image_size,
             init_set="demo",
+            suite_version=suite_version,
             # the demo init states are one seeded stream per task: a 100-demo set's first 50
             # are the 50-demo set's
             n_init_states=max(N_INIT_STATES, int(n_per_task)),
@@ -295,7 +307,8 @@ def _store_episode(storage, manifest: dict, episode: TensorDict, cursor: int) ->
         "length": length,
     }
     # from the task, not the stream: collectors do not refresh non-tensor entries
-    manifest["instructions"][str(tid)] = get_task(suite, task).instruction
+    version = int(manifest["config"].get("suite_version", 1))
+    manifest["instructions"][str(tid)] = get_task(suite, task, version).instruction
     if not success:
         manifest["failed"].append(row)
         return cursor
@@ -414,6 +427,7 @@ CLI_OPTIONS = {
     "expert_seed": 0,
     "workers": 2,
     "dart_noise": 0.0,  # DART: execute the expert's action plus this noise std (0: plain)
+    "suite_version": SUITE_VERSION,  # the benchmark version of the tasks (1 or 2)
 }
 
 
@@ -431,7 +445,8 @@ def _index_list(value) -> list[int]:
 
 def main(argv: Sequence[str] | None = None) -> None:
     """``python -m torchrl_flowvla.data.tabletop_demos out=DIR n=50 [suites=[goal]
-    tasks=0-9 image_size=64 expert_seed=0 workers=2 dart_noise=0.0]``, or ``seal=PATH``."""
+    tasks=0-9 image_size=64 expert_seed=0 workers=2 dart_noise=0.0 suite_version=2]``, or
+    ``seal=PATH``."""
     opts = parse_options(list(sys.argv[1:] if argv is None else argv), CLI_OPTIONS)
     if opts["seal"] is not None:
         manifest = seal_manifest(opts["seal"])
@@ -456,6 +471,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         expert_seed=opts["expert_seed"],
         num_workers=opts["workers"],
         dart_noise=opts["dart_noise"],
+        suite_version=opts["suite_version"],
     )
     print(
         f"{len(manifest['episodes'])} episodes, {manifest['committed_steps']} steps, "

@@ -17,7 +17,14 @@ thing only:
 ``swap_positions``        swaps the positions of the target (obj0) and obj1
 ``changed_task``          a new goal and instruction for the same scene and states, one
                           the original task's behaviour does not achieve
+``layout_shuffle``        object suite only: a fresh permutation of the six
+                          ``OBJECT_SLOTS`` on every init state, with +-2 cm noise
+                          (LIBERO-Pro's Position perturbation; exactly the layouts of
+                          suite version 1)
 ========================  ==========================================================
+
+The robustness study runs :data:`ROBUSTNESS_PROBES` by default (all but
+``layout_shuffle``, which applies to one suite and is set beside LIBERO-Pro on its own).
 
 The spatial suite's two blocks are identical, so ``object_colour`` and
 ``swap_positions`` would change nothing there; they raise a ``ValueError`` instead
@@ -36,6 +43,7 @@ import re
 import numpy as np
 
 from torchrl_flowvla.envs import scene as sc
+from torchrl_flowvla.envs.suites import OBJECT_SLOTS_V1_NOISE
 from torchrl_flowvla.envs.tasks import (
     TaskSpec,
     in_zone,
@@ -54,7 +62,10 @@ PERTURBATIONS = (
     "paraphrase",
     "swap_positions",
     "changed_task",
+    "layout_shuffle",
 )
+#: the probes the robustness study runs unless told otherwise (every scene-wide probe)
+ROBUSTNESS_PROBES = tuple(p for p in PERTURBATIONS if p != "layout_shuffle")
 #: the distribution-shift mode: a seeded mild combination per episode
 VARIED = "varied"
 #: the factors ``varied`` combines
@@ -141,6 +152,11 @@ def make_variant(
             base,
             init_states=make_init_states(spec, n_init_states, noise=3 * spec.noise, salt=salt),
         )
+    if perturbation == "layout_shuffle":  # version 1's sampler on this task's objects
+        shuffled = dataclasses.replace(spec, shuffle_slots=True, noise=OBJECT_SLOTS_V1_NOISE)
+        return dataclasses.replace(
+            base, init_states=make_init_states(shuffled, n_init_states, salt=salt)
+        )
     if perturbation == "swap_positions":
         states = base.init_states.copy()
         states[:, 0:2], states[:, 4:6] = base.init_states[:, 4:6], base.init_states[:, 0:2]
@@ -159,6 +175,11 @@ def check_perturbation(spec: TaskSpec, perturbation: str | None) -> None:
     if perturbation not in PERTURBATIONS:
         raise ValueError(
             f"unknown perturbation {perturbation!r}; expected one of {PERTURBATIONS} or {VARIED!r}"
+        )
+    if perturbation == "layout_shuffle" and spec.suite != "object":
+        raise ValueError(
+            f"perturbation 'layout_shuffle' is defined for the object suite only (it permutes "
+            f"OBJECT_SLOTS), not for {spec.name}"
         )
     twins = spec.objects[0].colour == spec.objects[1].colour and (
         spec.objects[0].shape == spec.objects[1].shape

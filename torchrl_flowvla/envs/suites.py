@@ -21,6 +21,8 @@ from torchrl_flowvla.envs import scene as sc
 
 __all__ = [
     "SUITES",
+    "SUITE_VERSION",
+    "SUITE_VERSIONS",
     "TASKS_PER_SUITE",
     "STEP_LIMITS",
     "CONTROL_SUBSTEPS",
@@ -36,6 +38,9 @@ __all__ = [
     "MAT",
     "OBJECT_CATALOGUE",
     "OBJECT_SLOTS",
+    "OBJECT_SLOTS_V1_NOISE",
+    "check_suite_version",
+    "resolve_suite_version",
     "tasks_alt_text",
     "suite_tasks",
     "get_task",
@@ -47,6 +52,12 @@ __all__ = [
 
 
 SUITES = ("spatial", "object", "goal", "long")
+#: the benchmark's versions. 1: the object suite permutes its objects over six slots on every
+#: init state (LIBERO-Pro's Position perturbation; every result committed before version 2
+#: names it). 2: the object suite as LIBERO-Object builds it, one fixed layout per task; the
+#: other three suites are the same in both (docs/tabletop.md, "The suites against LIBERO").
+SUITE_VERSIONS = (1, 2)
+SUITE_VERSION = 2  # what new demos, runs and evaluations use unless they name another
 TASKS_PER_SUITE = 10
 STEP_LIMITS = {"spatial": 180, "object": 200, "goal": 200, "long": 380}
 CONTROL_SUBSTEPS = 10  # x 0.005 s physics steps: 20 Hz control
@@ -234,16 +245,28 @@ OBJECT_CATALOGUE = (
     ("black", "block"),
 )
 OBJECT_SLOTS = ((0.13, 0.0), (0.13, 0.16), (0.0, 0.06), (0.0, 0.21), (-0.14, 0.13), (0.15, -0.19))
+OBJECT_SLOTS_V1_NOISE = 0.02  # version 1's per-object noise over its shuffled slots
 
 
-def _object_suite() -> list[TaskSpec]:
-    """Varied objects; 'put the {object} in the basket'. Layouts permute six slots."""
+def _object_suite(version: int) -> list[TaskSpec]:
+    """Varied objects; 'put the {object} in the basket'.
+
+    Version 2 (LIBERO-Object's construction): each task has one fixed layout over the four
+    spots ``OBJECT_SLOTS[:4]``, shared by all tasks; only which object stands where
+    changes. The target stands at one of two places (spot 0 for even tasks; for odd tasks
+    it trades places with the third object, so spot 2), with uniform noise of +-1 cm per
+    object (LIBERO's regions leave 0-1.9 cm). Version 1 drew a fresh permutation of all six
+    slots on every init state, with +-2 cm (the ``layout_shuffle`` probe keeps it).
+    """
     tasks = []
     for k in range(TASKS_PER_SUITE):
         n = len(OBJECT_CATALOGUE)
         picks = [k, (k + 1) % n, (k + 3) % n, (k + 6) % n]
         objs = tuple(_obj(i, *OBJECT_CATALOGUE[j]) for i, j in enumerate(picks))
         noun, other = objs[0].noun, objs[1].noun
+        layout = OBJECT_SLOTS[:4]
+        if version >= 2 and k % 2 == 1:
+            layout = (layout[2], layout[1], layout[0], layout[3])
         tasks.append(
             TaskSpec(
                 "object",
@@ -252,10 +275,10 @@ def _object_suite() -> list[TaskSpec]:
                 f"place the {noun} into the basket",
                 objs,
                 ((BASKET, (-0.03, -0.17)),),
-                OBJECT_SLOTS[:4],
+                layout,
                 (Subgoal("in", "obj0", "basket"),),
-                noise=0.02,
-                shuffle_slots=True,
+                noise=OBJECT_SLOTS_V1_NOISE if version == 1 else 0.01,
+                shuffle_slots=version == 1,
                 alternate=(f"put the {other} in the basket", (Subgoal("in", "obj1", "basket"),)),
             )
         )
@@ -450,11 +473,27 @@ def tasks_alt_text(names: list[str], goal: Subgoal) -> str:
     return f"put the {obj} {where[goal.kind]}"
 
 
+def check_suite_version(version) -> int:
+    """``version`` as an int of :data:`SUITE_VERSIONS`, or a ``ValueError`` naming it."""
+    if isinstance(version, bool) or version not in SUITE_VERSIONS:
+        raise ValueError(f"suite_version must be one of {SUITE_VERSIONS}, got {version!r}")
+    return int(version)
+
+
+def resolve_suite_version(*choices) -> int:
+    """The first of ``choices`` that is not None (each checked), else :data:`SUITE_VERSION`:
+    an evaluation's own version, then its demos', then the default."""
+    for choice in choices:
+        if choice is not None:
+            return check_suite_version(choice)
+    return SUITE_VERSION
+
+
 @functools.cache
-def suite_tasks(suite: str) -> tuple[TaskSpec, ...]:
+def _suite_tasks(suite: str, version: int) -> tuple[TaskSpec, ...]:
     builders = {
         "spatial": _spatial,
-        "object": _object_suite,
+        "object": functools.partial(_object_suite, version),
         "goal": _goal_suite,
         "long": _long_suite,
     }
@@ -463,8 +502,13 @@ def suite_tasks(suite: str) -> tuple[TaskSpec, ...]:
     return tuple(builders[suite]())
 
 
-def get_task(suite: str, task: int) -> TaskSpec:
-    tasks = suite_tasks(suite)
+def suite_tasks(suite: str, version: int = SUITE_VERSION) -> tuple[TaskSpec, ...]:
+    """The ten tasks of ``suite`` at benchmark ``version`` (:data:`SUITE_VERSIONS`)."""
+    return _suite_tasks(suite, check_suite_version(version))
+
+
+def get_task(suite: str, task: int, version: int = SUITE_VERSION) -> TaskSpec:
+    tasks = suite_tasks(suite, version)
     if not isinstance(task, int) or not 0 <= task < len(tasks):
         raise ValueError(
             f"task must be an int in [0, {len(tasks)}) for suite {suite!r}, got {task!r}"

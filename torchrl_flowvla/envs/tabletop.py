@@ -83,6 +83,9 @@ class TabletopEnv(EnvBase):
         init_set: ``"eval"`` (the evaluation states, default) or ``"demo"``: a disjoint seeded
             stream that the demonstrations start from, so no demo starts where an evaluation
             episode does.
+        suite_version: the benchmark version of the tasks (:data:`~torchrl_flowvla.envs.
+            suites.SUITE_VERSIONS`; 1 permutes the object suite's layouts, 2 is
+            LIBERO-Object's fixed layout per task).
         perturbation: a probe name from :data:`~torchrl_flowvla.envs.PERTURBATIONS`, or
             ``"varied"``: each episode's own seeded mild combination of camera shift,
             lighting, table texture, distractor and init noise (the scene is rebuilt at
@@ -119,6 +122,7 @@ class TabletopEnv(EnvBase):
         init_state_index: int = 0,
         n_init_states: int = T.N_INIT_STATES,
         init_set: str = "eval",
+        suite_version: int = T.SUITE_VERSION,
         perturbation: str | None = None,
         expert: bool = False,
         expert_seed: int = 0,
@@ -143,7 +147,8 @@ class TabletopEnv(EnvBase):
             suite, task = schedule[0][:2]
         if suite is None or task is None:
             raise TypeError("TabletopEnv needs suite and task (or a schedule)")
-        T.get_task(suite, task)  # validates both
+        self.suite_version = T.check_suite_version(suite_version)
+        T.get_task(suite, task, self.suite_version)  # validates both
         for name, cam in (("camera", camera), ("wrist_camera", wrist_camera)):
             if cam is not None and cam not in CAMERAS:
                 raise ValueError(f"{name} must be one of {CAMERAS}, got {cam!r}")
@@ -191,7 +196,7 @@ class TabletopEnv(EnvBase):
 
     # -- task loading ------------------------------------------------------------------
     def _load(self, suite: str, task: int, init_index: int = 0) -> None:
-        spec = T.get_task(suite, task)
+        spec = T.get_task(suite, task, self.suite_version)
         if self.perturbation == VARIED:
             variant = make_varied_variant(spec, init_index, self.n_init_states, self.init_set)
         else:

@@ -16,6 +16,7 @@ from torchrl.modules import MultiStepActorWrapper
 from torchrl_flowvla.components.keys import NOISE
 from torchrl_flowvla.envs import TabletopEnv
 from torchrl_flowvla.envs.jobs import EpisodeQueue
+from torchrl_flowvla.envs.suites import SUITE_VERSION
 from torchrl_flowvla.evaluation.config import EVAL_INIT_INDEX, EVAL_TASK_ID, STEP_COUNT
 from torchrl_flowvla.policies import FlowVLAPolicy, actor_transforms
 from torchrl_flowvla.policies.modules import CHUNK_KEY
@@ -39,11 +40,13 @@ def make_eval_env(
     max_steps: int | None = None,
     release_render_context: bool = False,
     perturbation: str | None = None,
+    suite_version: int = SUITE_VERSION,
 ) -> TabletopEnv:
     """One worker's env: a :class:`TabletopEnv` that claims its episodes from ``queue``
     (module-level, so spawned ``ParallelEnv`` workers can import it).
     ``release_render_context``: see :class:`TabletopEnv` (the Ray backend sets it);
-    ``perturbation``: a probe, or ``"varied"`` (see :class:`EvalConfig`)."""
+    ``perturbation``: a probe, or ``"varied"``; ``suite_version``: the benchmark's version
+    (see :class:`EvalConfig`)."""
     return TabletopEnv(
         jobs=queue,
         image_size=image_size,
@@ -51,6 +54,7 @@ def make_eval_env(
         max_steps=max_steps,
         release_render_context=release_render_context,
         perturbation=perturbation,
+        suite_version=suite_version,
     )
 
 
@@ -62,11 +66,12 @@ def make_eval_workers(
     env_factory: Callable[..., EnvBase] = make_eval_env,
     max_steps: int | None = None,
     perturbation: str | None = None,
+    suite_version: int | None = None,
 ) -> TransformedEnv:
     """``workers`` envs claiming from ``queue`` (a spawned ``ParallelEnv``; one in-process
     env for 1), rendered for ``policy``, with ``InitTracker``, the chunk primer and a
-    ``StepCounter``: batch ``[workers]``. ``perturbation`` is passed to ``env_factory``
-    only when set."""
+    ``StepCounter``: batch ``[workers]``. ``perturbation`` and ``suite_version`` are passed
+    to ``env_factory`` only when set."""
     cfg = policy.config
     factory = partial(
         env_factory,
@@ -75,6 +80,7 @@ def make_eval_workers(
         wrist="wrist_image" in cfg.cameras,
         max_steps=max_steps,
         **({"perturbation": perturbation} if perturbation is not None else {}),
+        **({"suite_version": suite_version} if suite_version is not None else {}),
     )
     if workers == 1:
         base = SerialEnv(1, factory)

@@ -156,6 +156,8 @@ class Evaluator:
         }
         if self.config.perturbation is not None:
             out["perturbation"] = self.config.perturbation
+        if not self.config.libero:
+            out["suite_version"] = self.config.suite_version
         return out
 
     def _check_env(self) -> None:
@@ -210,6 +212,7 @@ class Evaluator:
             env_factory=self.env_factory,
             max_steps=self.config.max_steps,
             perturbation=self.config.perturbation,
+            suite_version=None if self.config.libero else self.config.suite_version,
         )
 
     def _run_pending(self, pending: dict, total: int, already: int) -> None:

@@ -15,6 +15,7 @@ from torchrl_flowvla.envs.libero import (
     LIBERO_SUITES,
 )
 from torchrl_flowvla.envs.perturbations import check_perturbation
+from torchrl_flowvla.envs.suites import SUITE_VERSION, check_suite_version
 from torchrl_flowvla.io import digest
 from torchrl_flowvla.policies.config import COMPONENTS
 
@@ -62,6 +63,10 @@ class EvalConfig:
         mask: condition components (``image``, ``wrist``, ``language``, ``state``) masked
             out of attention at every query (the evaluation-time ablation); the policy must
             have them.
+        suite_version: the tabletop benchmark's version (:data:`~torchrl_flowvla.envs.
+            suites.SUITE_VERSIONS`: 1 permutes the object suite's layouts, as every result
+            before version 2 was measured; 2 is LIBERO-Object's fixed layout per task).
+            Evaluate a policy at the version its demos were written at; another is a probe.
     """
 
     suites: Sequence[str] = SUITES
@@ -76,8 +81,10 @@ class EvalConfig:
     max_steps: int | None = None
     perturbation: str | None = None
     mask: Sequence[str] = ()
+    suite_version: int = SUITE_VERSION
 
     def __post_init__(self) -> None:
+        self.suite_version = check_suite_version(self.suite_version)
         self.suites = [self.suites] if isinstance(self.suites, str) else list(self.suites)
         self.fs = [self.fs] if isinstance(self.fs, int) else list(self.fs)
         if self.tasks is not None:
@@ -98,7 +105,7 @@ class EvalConfig:
             if not is_int(task):
                 raise ValueError(f"tasks must be integers, got {task!r}")
             if not self.libero:
-                get_task(self.suites[0], task)  # names a task outside [0, 10)
+                get_task(self.suites[0], task, self.suite_version)  # a task outside [0, 10)
         _int_at_least("init_states", self.init_states, 1)
         if self.init_indices is None and self.init_states > T.N_INIT_STATES:
             raise ValueError(
@@ -136,7 +143,7 @@ class EvalConfig:
                     "LIBERO-Plus/Pro are their own suites"
                 )
             for suite, task in dict.fromkeys(j[:2] for j in jobs):
-                check_perturbation(get_task(suite, task), self.perturbation)
+                check_perturbation(get_task(suite, task, self.suite_version), self.perturbation)
 
     @property
     def libero(self) -> bool:
@@ -172,7 +179,8 @@ class EvalConfig:
 
     def identity(self) -> dict:
         """The fields that change results (not ``workers`` or ``videos``; ``perturbation``
-        and ``mask`` only when set, so older cells keep their keys)."""
+        and ``mask`` only when set, and ``suite_version`` only for a tabletop cell past
+        version 1, so older cells keep their keys)."""
         out = dataclasses.asdict(self)
         for field in ("workers", "videos"):
             out.pop(field)
@@ -180,6 +188,8 @@ class EvalConfig:
             out.pop("perturbation")
         if not out["mask"]:
             out.pop("mask")
+        if self.libero or self.suite_version == 1:
+            out.pop("suite_version")
         out["jobs"] = digest(self.jobs(), 16)
         return out
 

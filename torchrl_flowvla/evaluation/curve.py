@@ -15,12 +15,14 @@ writes ``<run>/curve/curve.json`` and ``curve.png`` (atomically) and prints the 
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
 import torch
 
 from torchrl_flowvla.cli import parse_options
+from torchrl_flowvla.envs.suites import resolve_suite_version
 from torchrl_flowvla.evaluation.closed_loop import EvalConfig, Evaluator
 from torchrl_flowvla.evaluation.tables import success_rates
 from torchrl_flowvla.io import save_figure, write_json
@@ -39,6 +41,7 @@ OPTIONS = {
     "seed": 0,
     "workers": 1,
     "max_steps": None,
+    "suite_version": None,  # null: the run's (its results.json; 1 when it names none)
     "threads": 1,
     "tolerance": 5.0,
     "device": "cpu",
@@ -67,6 +70,13 @@ def curve_points(run_dir: str | Path, config: EvalConfig, *, threads: int = 1, d
         for fs, stats in success_rates(rows, lambda r: r["fs"]).items():
             points.append({"step": step, "train_s": seconds, "fs": fs, **stats})
     return points
+
+
+def run_suite_version(run_dir: Path) -> int | None:
+    """The suite version of a tabletop_vla run's demos: its results.json's (1 when it names
+    none, as every run before version 2), or None before it has one."""
+    path = Path(run_dir) / "results.json"
+    return int(json.loads(path.read_text()).get("suite_version", 1)) if path.exists() else None
 
 
 def flattens_at(points: list[dict], tolerance: float = 5.0) -> dict | None:
@@ -111,6 +121,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         suites=opts["suites"], tasks=opts["tasks"], init_states=opts["init_states"],
         init_indices=opts["init_indices"], fs=opts["fs"], replan=opts["replan"],
         seed=opts["seed"], workers=opts["workers"], max_steps=opts["max_steps"],
+        suite_version=resolve_suite_version(opts["suite_version"], run_suite_version(run_dir)),
     )  # fmt: skip
     checkpoints(run_dir)  # refuses a run without kept checkpoints before any work
     points = curve_points(run_dir, config, threads=int(opts["threads"]), device=opts["device"])

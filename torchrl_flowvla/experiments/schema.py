@@ -35,7 +35,7 @@ from typing import Any, Optional
 
 from hydra.core.config_store import ConfigStore
 
-from torchrl_flowvla.envs.perturbations import PERTURBATIONS
+from torchrl_flowvla.envs.perturbations import ROBUSTNESS_PROBES
 from torchrl_flowvla.evaluation.config import EvalConfig
 from torchrl_flowvla.policies.config import FlowVLAConfig, VLMConfig
 from torchrl_flowvla.training.trainer import TrainerConfig
@@ -160,10 +160,10 @@ ClosedLoopSection = mirror(
     EvalConfig,
     "ClosedLoopSection",
     exclude=("perturbation", "mask"),
-    hints={"suites": Optional[list[str]]},  # noqa: UP045
-    defaults={"suites": None, "init_states": 10, "fs": (1, 10)},
+    hints={"suites": Optional[list[str]], "suite_version": Optional[int]},  # noqa: UP045
+    defaults={"suites": None, "init_states": 10, "fs": (1, 10), "suite_version": None},
     doc="The run's closed-loop evaluation: EvalConfig's fields; ``suites``/``tasks`` null "
-    "evaluate the trained ones.",
+    "evaluate the trained ones, ``suite_version`` null the version of the trained demos.",
 )
 
 
@@ -189,6 +189,10 @@ class DataSection:
     #: transform: its 256x256 frames to the model's size)
     resize: bool = False
     action_dim: int = 4
+    #: the tabletop benchmark's version (envs.suites.SUITE_VERSIONS) the demos must be of;
+    #: null: the dataset's own (SUITE_VERSION when it is written). Not hashed: the dataset's
+    #: config, which the run key holds, records it.
+    suite_version: Optional[int] = None  # noqa: UP045
     holdout: float = 0.1  # fraction of each task's episodes held out (whole episodes)
     split_seed: int = 0
     #: training-time DrQ random shift, pixels (0: off); never at evaluation
@@ -235,10 +239,11 @@ ScheduleCellsSection = mirror(
     EvalConfig,
     "ScheduleCellsSection",
     exclude=("perturbation", "mask", "fs", "init_indices"),
-    hints={"suites": list[str], "tasks": list[int]},
-    defaults={"tasks": tuple(range(10)), "init_states": 10, "workers": 2},
+    hints={"suites": list[str], "tasks": list[int], "suite_version": Optional[int]},  # noqa: UP045
+    defaults={"tasks": tuple(range(10)), "init_states": 10, "workers": 2, "suite_version": None},
     doc="The schedule study's cells: EvalConfig's fields but ``fs`` (the study's own, per "
-    "schedule) and ``init_indices``; r = H = 10, the paper's setting.",
+    "schedule) and ``init_indices``; r = H = 10, the paper's setting. ``suite_version`` "
+    "null: the version of the demos at ``data_path``.",
 )
 
 
@@ -315,7 +320,7 @@ class PaddedSection:
 @dataclasses.dataclass
 class RobustnessSection:
     schedule: Any = "shift(4)"
-    probes: list[str] = dataclasses.field(default_factory=lambda: list(PERTURBATIONS))
+    probes: list[str] = dataclasses.field(default_factory=lambda: list(ROBUSTNESS_PROBES))
 
 
 @dataclasses.dataclass

@@ -26,7 +26,9 @@ from omegaconf import DictConfig, OmegaConf
 
 from torchrl_flowvla._checks import is_int
 from torchrl_flowvla.components import make_time_sampler
+from torchrl_flowvla.data.tabletop_dataset import dataset_suite_version
 from torchrl_flowvla.envs import SUITES
+from torchrl_flowvla.envs.suites import resolve_suite_version
 from torchrl_flowvla.evaluation.closed_loop import EvalConfig
 from torchrl_flowvla.evaluation.tables import (
     paired_comparison,
@@ -73,6 +75,9 @@ def validate(cfg: DictConfig) -> None:
         raise ValueError(f"schedules lists one schedule twice: {specs}")
     for schedule in specs:
         fields = eval_fields(cfg, schedule)
+        fields["suite_version"] = resolve_suite_version(
+            fields.get("suite_version"), dataset_suite_version(cfg.data_path)
+        )  # the cell's, else the demos' (each run resolves it so from its opened dataset)
         EvalConfig(**{k: v for k, v in fields.items() if k != "videos"}, videos=0)
     for override in cfg.train_overrides:
         if "=" not in str(override):

@@ -22,7 +22,9 @@ from omegaconf import DictConfig, OmegaConf
 
 from torchrl_flowvla._checks import is_int
 from torchrl_flowvla.components import make_time_sampler
+from torchrl_flowvla.data.tabletop_dataset import dataset_suite_version
 from torchrl_flowvla.envs import SUITES
+from torchrl_flowvla.envs.suites import resolve_suite_version
 from torchrl_flowvla.evaluation.closed_loop import EvalConfig, Evaluator
 from torchrl_flowvla.evaluation.tables import EPISODE, paired_comparison, result_rows, success_rates
 from torchrl_flowvla.experiments import tabletop
@@ -209,8 +211,7 @@ def evaluate(
 ) -> list[dict]:
     """One cached closed-loop cell: ``cfg.closed_loop`` with ``fields`` over it, rows
     labelled with ``label`` (and the cell's ``r``, ``H``, ``fs``)."""
-    base = OmegaConf.to_container(cfg.closed_loop, resolve=True)
-    config = EvalConfig(**{**base, "fs": list(cfg.fs), **fields})
+    config = cell_config(cfg, **fields)
     ev_dir = run_dir / "closed_loop" / cell_key(config, label)
     print(f"[tabletop_studies] cell {label} -> {ev_dir}", flush=True)
     rows = Evaluator(policy, config, ev_dir, label=label, threads=1).run()
@@ -242,11 +243,21 @@ def study_report(
     }
 
 
+def cell_config(cfg: DictConfig, **fields) -> EvalConfig:
+    """``cfg.closed_loop`` with the study's fs and ``fields`` over it; a null
+    ``suite_version`` is the version of the demos at ``cfg.data_path``."""
+    base = OmegaConf.to_container(cfg.closed_loop, resolve=True)
+    merged = {**base, "fs": list(cfg.fs), **fields}
+    merged["suite_version"] = resolve_suite_version(
+        merged.get("suite_version"), dataset_suite_version(cfg.data_path)
+    )
+    return EvalConfig(**merged)
+
+
 def check_eval(cfg: DictConfig, H: int, **fields) -> EvalConfig:
     """The cell's EvalConfig, checked against a policy of horizon ``H`` (``r <= H``) before
     any work."""
-    base = OmegaConf.to_container(cfg.closed_loop, resolve=True)
-    config = EvalConfig(**{**base, "fs": list(cfg.fs), **fields})
+    config = cell_config(cfg, **fields)
     if config.replan > H:
         raise ValueError(f"replan r={config.replan} exceeds the policy's horizon H={H}")
     return config

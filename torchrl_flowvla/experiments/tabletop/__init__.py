@@ -2,7 +2,7 @@
 
     cfg = compose_config("cpu", ["schedule=uniform", "out_dir=runs/u"])
     run = train_policy(cfg)                  # trains, resumes, or reads the run's cache
-    cell = evaluate_cell(run, eval_config(cfg), label={"schedule": run.schedule})
+    cell = evaluate_cell(run, eval_config(cfg, run.suite_version), label={"schedule": run.schedule})
 
 - :func:`compose_config` builds the recipe's config from this package's
   ``conf/tabletop_vla`` (its ``config.yaml``, a preset, Hydra-grammar overrides); the recipe

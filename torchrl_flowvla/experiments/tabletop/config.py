@@ -19,6 +19,7 @@ from torchrl_flowvla.data.chunk_loader import check_loader_options
 from torchrl_flowvla.data.lerobot_format import is_lerobot_dataset
 from torchrl_flowvla.envs import get_task
 from torchrl_flowvla.envs.libero import LIBERO_SUITES, check_libero_job
+from torchrl_flowvla.envs.suites import resolve_suite_version
 from torchrl_flowvla.evaluation.closed_loop import (
     EvalConfig,
 )
@@ -110,9 +111,11 @@ def policy_config(
     )
 
 
-def eval_config(cfg: DictConfig) -> EvalConfig:
+def eval_config(cfg: DictConfig, data_version: int | None = None) -> EvalConfig:
     """The closed-loop evaluation: the trained suites and tasks unless ``closed_loop`` names
-    others."""
+    others, at the suite version ``closed_loop.suite_version`` names, else the trained
+    demos' (``data_version``: the opened dataset's; else ``data.suite_version``, else
+    :data:`~torchrl_flowvla.envs.suites.SUITE_VERSION`)."""
     try:  # the section's keys and types checked against its schema, its defaults filled in
         c = OmegaConf.merge(OmegaConf.structured(ClosedLoopSection), cfg.closed_loop)
     except omegaconf.errors.OmegaConfBaseException as err:
@@ -135,6 +138,9 @@ def eval_config(cfg: DictConfig) -> EvalConfig:
         workers=int(c.workers),
         videos=int(c.videos),
         max_steps=None if c.get("max_steps") is None else int(c.max_steps),
+        suite_version=resolve_suite_version(
+            c.get("suite_version"), data_version, cfg.data.get("suite_version")
+        ),
     )
 
 
@@ -162,6 +168,10 @@ def validate(cfg: DictConfig) -> None:
         raise ValueError(
             f"data.resize=true resizes a LeRobot dataset's cameras; {cfg.data.path} is not one"
         )
+    try:
+        resolve_suite_version(cfg.data.get("suite_version"))
+    except ValueError as err:
+        raise ValueError(f"data.{err}") from None
     if int(cfg.train.batch_size) < 1:
         raise ValueError(f"train.batch_size must be >= 1, got {cfg.train.batch_size!r}")
     try:

@@ -11,6 +11,7 @@ from torchrl_flowvla.data.lerobot_format import LeRobotDemos, is_lerobot_dataset
 from torchrl_flowvla.data.source import DemoSource
 from torchrl_flowvla.data.tabletop_dataset import TabletopDemos
 from torchrl_flowvla.data.tabletop_demos import write_demos
+from torchrl_flowvla.envs.suites import resolve_suite_version
 from torchrl_flowvla.experiments.tabletop.config import trained_tasks
 from torchrl_flowvla.io import (
     DatasetError,
@@ -49,6 +50,7 @@ def open_demos(cfg: DictConfig, *, write: bool = True) -> DemoSource:
             suites=list(cfg.data.suites),
             tasks=[int(t) for t in cfg.data.tasks],
             n_per_task=int(cfg.data.n_per_task),
+            suite_version=resolve_suite_version(cfg.data.get("suite_version")),
         )
     return TabletopDemos(path)
 
@@ -61,6 +63,15 @@ def check_dataset(demos: DemoSource, cfg: DictConfig) -> None:
             raise DatasetError(
                 f"{demos.path} has {name}={data_cfg[name]}, the config asks for "
                 f"data.{name}={cfg.data[name]}"
+            )
+    want_version = cfg.data.get("suite_version")
+    if isinstance(demos, TabletopDemos) and want_version is not None:
+        if demos.suite_version != int(want_version):
+            raise DatasetError(
+                f"{demos.path} holds suite version {demos.suite_version} demos, the config "
+                f"asks for data.suite_version={want_version}: write that set (python -m "
+                f"torchrl_flowvla.data.tabletop_demos out=DIR suite_version={want_version}) "
+                "or set data.suite_version=null (the dataset's own)"
             )
     if isinstance(demos, TabletopDemos) and int(data_cfg["n_per_task"]) != int(cfg.data.n_per_task):
         raise DatasetError(

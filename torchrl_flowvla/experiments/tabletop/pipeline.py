@@ -31,7 +31,8 @@ def train_and_evaluate(cfg: DictConfig) -> tuple[TrainedRun, Cell | None] | None
         return None
     lines, cell = list(run.lines), None
     if cfg.closed_loop is not None:
-        cell = evaluate_cell(run, eval_config(cfg), label={"schedule": run.schedule})
+        config = eval_config(cfg, run.suite_version)
+        cell = evaluate_cell(run, config, label={"schedule": run.schedule})
         profile_rows = [r for r in run.results["rows"] if r["metric"] == "heldout_v_mse"]
         run.results["rows"] = profile_rows + cell_rows(run, cell)
         run.write_results()

@@ -53,6 +53,8 @@ class TrainedRun:
     lines: list[str]
     cached: bool
     run: Run
+    #: the benchmark version of its demos (1 for a LeRobot dataset: no tabletop suite)
+    suite_version: int = 1
 
     @property
     def schedule(self) -> str:
@@ -215,6 +217,12 @@ def _train_and_profile(cfg, run: Run, demos, policy, policy_cfg, key, run_dir, t
         "steps": trainer.step,
         "train_episodes": len(train_eps),
         "heldout_episodes": len(held_eps),
+        # the benchmark version of its demos, past version 1 (so earlier results keep bytes)
+        **(
+            {"suite_version": demos.suite_version}
+            if getattr(demos, "suite_version", 1) != 1
+            else {}
+        ),
         "wall_seconds": round(time.time() - start, 1),
         "train_seconds": round(trainer.train_seconds, 1),  # over every resume of the run
         **environment_record(),  # threads and versions: the weights depend on them
@@ -321,4 +329,5 @@ def train_policy(cfg: DictConfig) -> TrainedRun | None:
         lines=results["train_summary"].split("\n"),
         cached=cached,
         run=run,
+        suite_version=getattr(demos, "suite_version", 1),
     )

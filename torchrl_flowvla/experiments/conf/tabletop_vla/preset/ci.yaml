@@ -1,6 +1,7 @@
 # @package _global_
 # Proves the pipeline in well under 2 minutes: 2 goal tasks x 4 demos, a tiny policy.
 data:
+  suite_version: 1   # its committed results name version 1 (the goal suite is the same in both)
   path: ${out_dir}/data
   suites: [goal]
   tasks: [6, 8]

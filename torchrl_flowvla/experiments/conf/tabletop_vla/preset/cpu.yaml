@@ -5,3 +5,6 @@
 train:
   steps: 6000
   batch_size: 64
+data:
+  suite_version: 1   # the benchmark version its committed runs name (envs/suites.py);
+                     # preset=cpu40 is the 40-task policy on version 2

@@ -6,6 +6,7 @@
 threads: 1             # pinned: CPU training is not bit-identical across thread counts, so
                        # the quickstart's numbers do not depend on how many cores run it
 data:
+  suite_version: 1   # its committed results name version 1 (the goal suite is the same in both)
   path: data/quickstart
   suites: [goal]
   tasks: [0, 1]
