@@ -11,7 +11,8 @@ traceback and closes that connection, and answers ``GET /healthz``. A request ma
 ``[H, model_action_dim]``).
 
 Options (``key=value``): checkpoint (required; a policy.pt or a Trainer checkpoint), host,
-port, fs (default: the checkpoint's), device, threads.
+port, fs (default: the checkpoint's), device, threads, noise_scale (the decoding temperature:
+queries decode from noise_scale * x0, a request's own "noise" included; 1 by default).
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from torchrl_flowvla.integrations.openpi import PolicyAdapter, PolicyServer
 from torchrl_flowvla.policies.checkpoint import load_policy
 
 OPTIONS = {"checkpoint": None, "host": "0.0.0.0", "port": 8000, "fs": None, "device": "cpu",
-           "threads": None}  # fmt: skip
+           "threads": None, "noise_scale": 1.0}  # fmt: skip
 
 
 def parse(argv: list[str]) -> dict:
@@ -45,11 +46,12 @@ def main(argv: list[str] | None = None) -> None:
     if opts["threads"]:
         torch.set_num_threads(int(opts["threads"]))
     policy = load_policy(Path(opts["checkpoint"]), opts["device"])
-    adapter = PolicyAdapter(policy, fs=opts["fs"])
+    adapter = PolicyAdapter(policy, fs=opts["fs"], noise_scale=opts["noise_scale"])
     server = PolicyServer(adapter, opts["host"], opts["port"])
     cfg = policy.config
     print(
         f"[serve] {opts['checkpoint']}: H={cfg.H}, action_dim={cfg.action_dim}, fs={adapter.fs}, "
+        f"noise_scale={adapter.noise_scale}, "
         f"images {cfg.image_size}x{cfg.image_size}; ws://{opts['host']}:{opts['port']} "
         "(GET /healthz)",
         flush=True,

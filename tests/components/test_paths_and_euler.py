@@ -137,3 +137,65 @@ def test_wrong_noise_shape_is_reported():
     sampler = EulerSampler(velocity_module(lambda x, t: x), (2,))
     with pytest.raises(ValueError, match="expected"):
         sampler(TensorDict({NOISE: torch.zeros(3, 5)}, [3]))
+
+
+# ------------------------------------------------------------------ decoding temperature
+def _mlp_field():
+    torch.manual_seed(0)
+    net = nn.Sequential(nn.Linear(3, 16), nn.Tanh(), nn.Linear(16, 2))
+    return velocity_module(lambda x, t: net(torch.cat([x, t[..., None]], -1)))
+
+
+def test_noise_scale_zero_is_one_deterministic_chunk_for_any_generator():
+    sampler = EulerSampler(_mlp_field(), (2,), fs=10)
+    td = TensorDict({}, [4])
+    outs = [
+        sampler(td.clone(), generator=torch.Generator().manual_seed(s), noise_scale=0.0)["action"]
+        for s in (1, 2, 3)
+    ]
+    assert torch.equal(outs[0], outs[1]) and torch.equal(outs[0], outs[2])
+    assert torch.equal(outs[0][0], outs[0][3])  # every row decodes from x0 = 0
+    with_noise = sampler(TensorDict({NOISE: torch.randn(4, 2)}, [4]), noise_scale=0.0)["action"]
+    assert torch.equal(with_noise, outs[0])  # a given x0 is scaled too
+
+
+@pytest.mark.parametrize("scale", [0.0, 0.5, 2.0])
+def test_one_step_at_scale_s_is_s_x0_plus_the_velocity_there(scale):
+    field = _mlp_field()
+    sampler = EulerSampler(field, (2,), fs=1)
+    x0 = torch.randn(5, 2, generator=torch.Generator().manual_seed(4))
+    out = sampler(TensorDict({NOISE: x0}, [5]), noise_scale=scale)["action"]
+    start = scale * x0
+    v = field(TensorDict({SAMPLE: start, FLOW_TIME: torch.zeros(5)}, [5]))[VELOCITY]
+    torch.testing.assert_close(out, start + v, rtol=0, atol=0)
+    # the constructor's default and the call's override agree
+    made = EulerSampler(field, (2,), fs=1, noise_scale=scale)
+    assert torch.equal(made(TensorDict({NOISE: x0}, [5]))["action"], out)
+
+
+def test_the_default_path_is_the_unscaled_euler_loop_bit_for_bit():
+    field = _mlp_field()
+    sampler = EulerSampler(field, (2,), fs=4)
+    x0 = torch.randn(6, 2, generator=torch.Generator().manual_seed(9))
+    x = x0.clone()  # the loop as written before the temperature existed: no multiplication
+    for k in range(4):
+        t = torch.full((6,), k * 0.25)
+        x = x + 0.25 * field(TensorDict({SAMPLE: x, FLOW_TIME: t}, [6]))[VELOCITY]
+    for kwargs in ({}, {"noise_scale": 1.0}, {"noise_scale": 1}):
+        assert torch.equal(sampler(TensorDict({NOISE: x0}, [6]), **kwargs)["action"], x)
+    drawn = sampler(TensorDict({}, [6]), generator=torch.Generator().manual_seed(2))["action"]
+    again = sampler(
+        TensorDict({NOISE: torch.randn(6, 2, generator=torch.Generator().manual_seed(2))}, [6])
+    )
+    assert torch.equal(drawn, again["action"])
+
+
+@pytest.mark.parametrize("bad", [-0.1, float("nan"), float("inf"), "1", True, None])
+def test_a_bad_noise_scale_is_refused_by_name(bad):
+    with pytest.raises(ValueError, match="noise_scale must be a"):
+        EulerSampler(velocity_module(lambda x, t: x), (2,), noise_scale=bad)
+    if bad is not None:  # None at call time: the sampler's own
+        with pytest.raises(ValueError, match="noise_scale must be a"):
+            EulerSampler(velocity_module(lambda x, t: x), (2,))(
+                TensorDict({}, [1]), noise_scale=bad
+            )

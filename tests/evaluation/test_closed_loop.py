@@ -117,6 +117,41 @@ def test_episode_noise_depends_on_the_episode_and_step_only():
     assert not torch.equal(draw([20], [0], [0])[0], batch[0])  # another seed: another draw
 
 
+def test_episode_noise_scale_multiplies_the_paired_draw():
+    from tensordict import TensorDict
+
+    td = TensorDict(
+        {
+            "episode": {"task_id": torch.tensor([[3]]), "init_index": torch.tensor([[1]])},
+            "step_count": torch.tensor([[10]]),
+        },
+        batch_size=[1],
+    )
+    base = EpisodeNoise(4, 8, seed=3)(td.clone())["flow", "x0"]
+    for scale in (0.0, 0.5):
+        scaled = EpisodeNoise(4, 8, seed=3, scale=scale)(td.clone())["flow", "x0"]
+        assert torch.equal(scaled, base * scale)
+
+
+def test_a_cell_names_its_noise_scale_only_off_1(tmp_path):
+    assert "noise_scale" not in quick_config().identity()  # every committed cell's key
+    assert quick_config(noise_scale=0.5).identity() == {
+        **quick_config().identity(),
+        "noise_scale": 0.5,
+    }
+    policy = tiny_policy()
+    config = quick_config(tasks=[0], init_states=1, fs=[1], noise_scale=0.0, max_steps=6)
+    rows = Evaluator(policy, config, tmp_path, label={"schedule": "uniform"}).run()
+    assert [r["noise_scale"] for r in rows] == [0.0]
+    again = Evaluator(
+        policy,
+        quick_config(tasks=[0], init_states=1, fs=[1], noise_scale=0.0, max_steps=6, seed=7),
+        tmp_path / "seed7",
+        label={"schedule": "uniform"},
+    ).run()
+    assert again[0]["final_state"] == rows[0]["final_state"]  # at 0 the noise seed is moot
+
+
 # -- running, resuming, reports -------------------------------------------------------------
 @pytest.fixture(scope="module")
 def evaluated(tmp_path_factory):
@@ -255,6 +290,8 @@ def test_cli_writes_rows_summary_and_figure(tmp_path):
         (dict(suites=["goal", "libero_goal"]), "mixes tabletop and LIBERO suites"),
         (dict(suites=["libero_goal"], tasks=[12]), r"libero_goal has tasks 0..9, got task 12"),
         (dict(suites=["libero_nope"]), "unknown suite 'libero_nope'"),
+        (dict(noise_scale=-1.0), "noise_scale must be a finite number >= 0, got -1.0"),
+        (dict(suite_version=3), r"suite_version must be one of \(1, 2\), got 3"),
     ],
 )
 def test_bad_config_is_refused(fields, match):

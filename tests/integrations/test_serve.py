@@ -153,3 +153,20 @@ def test_cli_refuses_bad_options(tmp_path):
         parse([f"checkpoint={tmp_path / 'p.pt'}", "port=70000"])
     with pytest.raises(SystemExit, match="unknown option"):
         parse([f"checkpoint={tmp_path / 'p.pt'}", "bogus=1"])
+
+
+def test_noise_scale_is_a_server_option(policy):
+    """The adapter decodes every request from ``noise_scale * x0``: at 0 two requests that
+    differ only in their noise get one chunk; its metadata says the scale."""
+    adapter = PolicyAdapter(policy, fs=10, noise_scale=0.0)
+    assert adapter.metadata["noise_scale"] == 0.0
+    a = adapter.infer(request(seed=2))["actions"]
+    other = request(seed=2)
+    other["noise"] = other["noise"] + 1.0
+    np.testing.assert_array_equal(a, adapter.infer(other)["actions"])
+    half = PolicyAdapter(policy, fs=10, noise_scale=0.5).infer(request(seed=2))["actions"]
+    scaled = request(seed=2)
+    scaled["noise"] = 0.5 * scaled["noise"]
+    np.testing.assert_allclose(half, in_process(policy, scaled, 10), rtol=0, atol=1e-6)
+    with pytest.raises(ValueError, match="noise_scale must be a finite number >= 0"):
+        PolicyAdapter(policy, noise_scale=-0.5)

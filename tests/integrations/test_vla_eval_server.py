@@ -186,3 +186,10 @@ def test_bad_server_settings_are_refused(policy, kwargs, needle):
         FlowVLAModelServer(policy=policy, **kwargs)
     with pytest.raises(ValueError, match="exactly one of"):
         FlowVLAModelServer()
+
+
+def test_noise_scale_reaches_the_adapter(policy):
+    server = FlowVLAModelServer(policy=policy, fs=10, replan=1, noise_scale=0.0)
+    assert server.adapter.noise_scale == 0.0
+    with pytest.raises(ValueError, match="noise_scale must be a"):
+        FlowVLAModelServer(policy=policy, noise_scale=float("nan"))

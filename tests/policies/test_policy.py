@@ -355,3 +355,23 @@ def test_runs_in_a_torchrl_collector():
     assert len(batches) == 2 and batches[0]["action"].shape == (8, 4)
     counter = torch.cat([b["counter"] for b in batches]).flatten()
     assert counter.tolist() == [k % 4 + 1 for k in range(16)]
+
+
+def test_noise_scale_is_a_per_call_decoding_temperature():
+    pol = policy().eval()
+    td = batch()
+    x0 = torch.randn(3, 10, 32, generator=torch.Generator().manual_seed(5))
+    zero = [
+        pol(td.clone(), fs=10, generator=torch.Generator().manual_seed(s), noise_scale=0.0)
+        for s in (1, 2)
+    ]
+    assert torch.equal(zero[0]["vla_action", "chunk"], zero[1]["vla_action", "chunk"])
+    one = pol(td.clone().set(NOISE, x0), fs=10)["vla_action", "chunk"]
+    assert torch.equal(
+        one, pol(td.clone().set(NOISE, x0), fs=10, noise_scale=1.0)["vla_action", "chunk"]
+    )
+    half = pol(td.clone().set(NOISE, x0), fs=10, noise_scale=0.5)["vla_action", "chunk"]
+    assert torch.equal(half, pol(td.clone().set(NOISE, 0.5 * x0), fs=10)["vla_action", "chunk"])
+    assert pol._call_noise_scale is None  # nothing stays on the policy after the call
+    with pytest.raises(ValueError, match="noise_scale must be a finite number >= 0"):
+        pol(td.clone(), noise_scale=-1.0)

@@ -18,7 +18,7 @@ from torchrl_flowvla.components.heads import (
 )
 from torchrl_flowvla.components.losses import FlowMatchingLoss, TokenFlowMatchingLoss
 from torchrl_flowvla.components.paths import LinearPath, expand_time
-from torchrl_flowvla.components.samplers import EulerSampler, check_flow_steps
+from torchrl_flowvla.components.samplers import EulerSampler, check_flow_steps, check_noise_scale
 from torchrl_flowvla.components.time_samplers import (
     TIME_SAMPLERS,
     BetaTime,
@@ -37,6 +37,7 @@ from torchrl_flowvla.components.tokens import TokenEmbedding
 __all__ = [
     "BetaTime",
     "check_flow_steps",
+    "check_noise_scale",
     "ConvImageEncoder",
     "EulerSampler",
     "expand_time",

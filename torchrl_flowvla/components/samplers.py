@@ -7,6 +7,7 @@ The condition ``c`` is computed once per call and reused on every step.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -25,6 +26,16 @@ def check_flow_steps(fs) -> int:
     if not is_int(fs) or fs < 1:
         raise ValueError(f"fs (flow steps) must be an integer >= 1, got fs={fs!r}")
     return int(fs)
+
+
+def check_noise_scale(noise_scale) -> float:
+    """Validates a decoding temperature: a finite real number ``>= 0`` (``x0 ~ N(0, s^2 I)``;
+    1 is the paper's ``N(0, I)``, 0 decodes deterministically from ``x0 = 0``)."""
+    if isinstance(noise_scale, bool) or not isinstance(noise_scale, int | float):
+        raise ValueError(f"noise_scale must be a real number >= 0, got {noise_scale!r}")
+    if not math.isfinite(noise_scale) or noise_scale < 0:
+        raise ValueError(f"noise_scale must be a finite number >= 0, got {noise_scale!r}")
+    return float(noise_scale)
 
 
 def check_event_shape(event_shape) -> torch.Size:
@@ -57,6 +68,9 @@ class EulerSampler(TensorDictModuleBase):
         condition_encoder: optional TensorDict module run ONCE per call before the steps
             (e.g. image/language -> ``"condition"`` tokens).
         fs: default number of Euler steps; each call may override it with ``fs=...``.
+        noise_scale: the decoding temperature ``s``: the Euler loop starts from ``s * x0``
+            (``x0`` drawn, or read at ``noise_key``); 1 (default) is ``x0 ~ N(0, I)``, 0 a
+            deterministic decode. Each call may override it with ``noise_scale=...``.
         out_key: where the decoded ``x1`` is written. Default ``"action"``.
         sample_key, time_key, velocity_key, noise_key, trajectory_key: the flow keys.
             If ``noise_key`` is present in the input, it is used as ``x0`` (so several ``fs``
@@ -80,6 +94,7 @@ class EulerSampler(TensorDictModuleBase):
         trajectory_key: NestedKey = TRAJECTORY,
         return_trajectory: bool = False,
         dtype: torch.dtype | None = None,
+        noise_scale: float = 1.0,
     ) -> None:
         super().__init__()
         for name, module in (
@@ -97,6 +112,7 @@ class EulerSampler(TensorDictModuleBase):
         self.condition_encoder = condition_encoder
         self.event_shape = check_event_shape(event_shape)
         self.fs = check_flow_steps(fs)
+        self.noise_scale = check_noise_scale(noise_scale)
         self.sample_key, self.time_key = sample_key, time_key
         self.velocity_key, self.noise_key = velocity_key, noise_key
         self.out_key, self.trajectory_key = out_key, trajectory_key
@@ -117,9 +133,11 @@ class EulerSampler(TensorDictModuleBase):
         fs: int | None = None,
         generator: torch.Generator | None = None,
         return_trajectory: bool | None = None,
+        noise_scale: float | None = None,
     ) -> TensorDictBase:
         """Writes ``x1`` (``[*B, *event]``) at ``out_key``; the input's other entries are kept."""
         fs = self.fs if fs is None else check_flow_steps(fs)
+        scale = self.noise_scale if noise_scale is None else check_noise_scale(noise_scale)
         return_trajectory = (
             self.return_trajectory if return_trajectory is None else return_trajectory
         )
@@ -142,6 +160,8 @@ class EulerSampler(TensorDictModuleBase):
                 f"noise at {self.noise_key!r} has shape {tuple(x.shape)}, "
                 f"expected {(*batch, *self.event_shape)}"
             )
+        if scale != 1.0:  # the default path multiplies nothing: bit-identical to before
+            x = x * scale
         states = [x] if return_trajectory else None
         dt = 1.0 / fs
         for k in range(fs):

@@ -14,6 +14,7 @@ from torchrl.envs import EnvBase, ParallelEnv, SerialEnv, StepCounter, Transform
 from torchrl.modules import MultiStepActorWrapper
 
 from torchrl_flowvla.components.keys import NOISE
+from torchrl_flowvla.components.samplers import check_noise_scale
 from torchrl_flowvla.envs import TabletopEnv
 from torchrl_flowvla.envs.jobs import EpisodeQueue
 from torchrl_flowvla.envs.suites import SUITE_VERSION
@@ -95,14 +96,18 @@ class EpisodeNoise(TensorDictModuleBase):
     """Writes the decoding noise ``("flow", "x0")`` ``[B, H, D]`` of each row from a generator
     seeded by ``(seed, task_id, init_index, step_count)``: the same episode and step always get
     the same draw, whatever the batch, the worker or ``fs``. Drawn on CPU, then moved to
-    ``device``, so CPU and CUDA runs decode from the same noise."""
+    ``device``, so CPU and CUDA runs decode from the same noise. ``scale`` multiplies the draw
+    (the decoding temperature; at 1, the default, nothing is multiplied)."""
 
     in_keys = [EVAL_TASK_ID, EVAL_INIT_INDEX, STEP_COUNT]
     out_keys = [NOISE]
 
-    def __init__(self, H: int, width: int, *, seed: int = 0, device=None) -> None:
+    def __init__(
+        self, H: int, width: int, *, seed: int = 0, device=None, scale: float = 1.0
+    ) -> None:
         super().__init__()
         self.H, self.width, self.seed, self.device = H, width, int(seed), device
+        self.scale = check_noise_scale(scale)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         rows = torch.stack(
@@ -118,6 +123,8 @@ class EpisodeNoise(TensorDictModuleBase):
         for k, (task, init, step) in enumerate(rows):
             g.manual_seed(episode_seed(self.seed, task, init, step))
             noise[k] = torch.randn(self.H, self.width, generator=g)
+        if self.scale != 1.0:
+            noise = noise * self.scale
         device = self.device or tensordict.device or "cpu"
         tensordict.set(NOISE, noise.reshape(*tensordict.batch_size, self.H, self.width).to(device))
         return tensordict
@@ -129,11 +136,19 @@ def episode_seed(seed: int, task_id: int, init_index: int, step: int) -> int:
     return int(state.generate_state(1, np.uint64)[0] >> np.uint64(1))
 
 
-def make_eval_actor(policy: FlowVLAPolicy, replan_steps: int, *, seed: int = 0):
+def make_eval_actor(
+    policy: FlowVLAPolicy, replan_steps: int, *, seed: int = 0, noise_scale: float = 1.0
+):
     """``MultiStepActorWrapper`` over (episode noise -> policy): a query every ``r`` actions,
-    decoded from :class:`EpisodeNoise`."""
+    decoded from :class:`EpisodeNoise` (times ``noise_scale``)."""
     cfg = policy.config
-    noise = EpisodeNoise(cfg.H, cfg.model_action_dim, seed=seed, device=policy.action_low.device)
+    noise = EpisodeNoise(
+        cfg.H,
+        cfg.model_action_dim,
+        seed=seed,
+        device=policy.action_low.device,
+        scale=noise_scale,
+    )
     return MultiStepActorWrapper(
         TensorDictSequential(noise, policy),
         n_steps=cfg.H,

@@ -85,6 +85,7 @@ class EpisodeRecorder:
             "r": cfg.replan,
             "H": self.horizon,
             "seed": cfg.seed,
+            **({"noise_scale": cfg.noise_scale} if cfg.noise_scale != 1.0 else {}),
             **self.label,
             "success": success,
             "steps": int(nxt.get(STEP_COUNT).item()),

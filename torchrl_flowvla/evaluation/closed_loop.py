@@ -259,7 +259,12 @@ class Evaluator:
                     pass
 
     def _run_pass(self, queue: EpisodeQueue, env, state: PassState) -> None:
-        actor = make_eval_actor(self.policy, self.config.replan, seed=self.config.seed)
+        actor = make_eval_actor(
+            self.policy,
+            self.config.replan,
+            seed=self.config.seed,
+            noise_scale=self.config.noise_scale,
+        )
         if self.backend == "batched":
             run_batched(env, actor, state, self.recorder)
             return

@@ -7,6 +7,7 @@ import dataclasses
 from collections.abc import Sequence
 
 from torchrl_flowvla._checks import is_int
+from torchrl_flowvla.components.samplers import check_noise_scale
 from torchrl_flowvla.envs import SUITES, TASKS_PER_SUITE, get_task
 from torchrl_flowvla.envs import tasks as T
 from torchrl_flowvla.envs.jobs import check_jobs
@@ -67,6 +68,9 @@ class EvalConfig:
             suites.SUITE_VERSIONS`: 1 permutes the object suite's layouts, as every result
             before version 2 was measured; 2 is LIBERO-Object's fixed layout per task).
             Evaluate a policy at the version its demos were written at; another is a probe.
+        noise_scale: the decoding temperature ``s``: every query decodes from ``s * x0``
+            (the same paired ``x0`` as at 1). 1 is the paper's ``x0 ~ N(0, I)``; 0 decodes
+            deterministically.
     """
 
     suites: Sequence[str] = SUITES
@@ -82,9 +86,11 @@ class EvalConfig:
     perturbation: str | None = None
     mask: Sequence[str] = ()
     suite_version: int = SUITE_VERSION
+    noise_scale: float = 1.0
 
     def __post_init__(self) -> None:
         self.suite_version = check_suite_version(self.suite_version)
+        self.noise_scale = check_noise_scale(self.noise_scale)
         self.suites = [self.suites] if isinstance(self.suites, str) else list(self.suites)
         self.fs = [self.fs] if isinstance(self.fs, int) else list(self.fs)
         if self.tasks is not None:
@@ -179,8 +185,8 @@ class EvalConfig:
 
     def identity(self) -> dict:
         """The fields that change results (not ``workers`` or ``videos``; ``perturbation``
-        and ``mask`` only when set, and ``suite_version`` only for a tabletop cell past
-        version 1, so older cells keep their keys)."""
+        and ``mask`` only when set, ``suite_version`` only for a tabletop cell past version
+        1, ``noise_scale`` only off 1, so older cells keep their keys)."""
         out = dataclasses.asdict(self)
         for field in ("workers", "videos"):
             out.pop(field)
@@ -190,6 +196,8 @@ class EvalConfig:
             out.pop("mask")
         if self.libero or self.suite_version == 1:
             out.pop("suite_version")
+        if self.noise_scale == 1.0:
+            out.pop("noise_scale")
         out["jobs"] = digest(self.jobs(), 16)
         return out
 

@@ -37,7 +37,7 @@ import torch
 from tensordict import NonTensorData, TensorDict
 
 from torchrl_flowvla.components.keys import NOISE
-from torchrl_flowvla.components.samplers import check_flow_steps
+from torchrl_flowvla.components.samplers import check_flow_steps, check_noise_scale
 from torchrl_flowvla.policies.config import CAMERA_KEYS
 from torchrl_flowvla.policies.flow_vla import FlowVLAPolicy
 from torchrl_flowvla.policies.modules import INSTRUCTION_KEY, STATE_KEY
@@ -104,6 +104,8 @@ class PolicyAdapter:
             what it was trained on.
         seed: seeds the decoding noise of requests that carry none (default: torch's
             global generator).
+        noise_scale: the decoding temperature: every query decodes from ``noise_scale * x0``
+            (1, the paper's ``N(0, I)``, by default; 0: deterministic chunks).
     """
 
     def __init__(
@@ -114,8 +116,10 @@ class PolicyAdapter:
         key_map: Mapping[str, str | tuple] | None = None,
         resize: bool = False,
         seed: int | None = None,
+        noise_scale: float = 1.0,
     ) -> None:
         self.policy = policy
+        self.noise_scale = check_noise_scale(noise_scale)
         self.resize = bool(resize)
         self.generator = None if seed is None else torch.Generator().manual_seed(int(seed))
         self.fs = check_flow_steps(policy.fs if fs is None else fs)
@@ -130,6 +134,7 @@ class PolicyAdapter:
             "policy": type(policy).__name__,
             "protocol": "openpi-websocket",
             "fs": self.fs,
+            "noise_scale": self.noise_scale,
             "H": cfg.H,
             "action_dim": cfg.action_dim,
             "model_action_dim": cfg.model_action_dim,
@@ -239,7 +244,7 @@ class PolicyAdapter:
                     if NOISE not in td.keys(True):
                         td.set(NOISE, torch.randn(shape, generator=self.generator))
             td = torch.stack(group).to(device)
-            out = self.policy(td, fs=fs, generator=self.generator)
+            out = self.policy(td, fs=fs, generator=self.generator, noise_scale=self.noise_scale)
             chunks = out.get(("vla_action", "chunk")).float().cpu().numpy()
             for j, i in enumerate(idx):
                 replies[i] = {"actions": chunks[j]}

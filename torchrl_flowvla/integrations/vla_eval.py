@@ -70,6 +70,8 @@ class FlowVLAModelServer(PredictModelServer):
         resize: resize the benchmark's images (vla-eval LIBERO: 256x256) to the policy's
             ``image_size``; off by default, so a size mismatch is an error.
         seed: seeds the decoding noise.
+        noise_scale: the decoding temperature (1: the paper's ``x0 ~ N(0, I)``; 0:
+            deterministic chunks).
         device: where the policy runs.
         max_batch_size, max_wait_time, action_ensemble: vla-eval's batching and chunking.
     """
@@ -85,6 +87,7 @@ class FlowVLAModelServer(PredictModelServer):
         wrist_key: str = "wrist",
         resize: bool = False,
         seed: int | None = 0,
+        noise_scale: float = 1.0,
         device: str = "cpu",
         max_batch_size: int = 1,
         max_wait_time: float = 0.01,
@@ -113,7 +116,9 @@ class FlowVLAModelServer(PredictModelServer):
             "states": STATE_KEY,
             "task_description": INSTRUCTION_KEY,
         }
-        self.adapter = PolicyAdapter(policy, fs=fs, key_map=key_map, resize=resize, seed=seed)
+        self.adapter = PolicyAdapter(
+            policy, fs=fs, key_map=key_map, resize=resize, seed=seed, noise_scale=noise_scale
+        )
         self.image_key, self.wrist_key = image_key, wrist_key
 
     # -- inference -------------------------------------------------------------------------

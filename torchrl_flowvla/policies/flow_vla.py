@@ -22,7 +22,7 @@ from torchrl.modules.vla import VLAWrapperBase
 
 from torchrl_flowvla.components.heads import SimVLAHead
 from torchrl_flowvla.components.keys import NOISE
-from torchrl_flowvla.components.samplers import EulerSampler, check_flow_steps
+from torchrl_flowvla.components.samplers import EulerSampler, check_flow_steps, check_noise_scale
 from torchrl_flowvla.components.time_samplers import TimeSampler
 from torchrl_flowvla.policies.config import CAMERA_KEYS, COMPONENTS, FlowVLAConfig
 from torchrl_flowvla.policies.loss import FlowVLALoss
@@ -47,7 +47,9 @@ class FlowVLAPolicy(VLAWrapperBase):
     ``("vla_action", "chunk")`` ``[B, H, action_dim]``, unnormalized and clipped to
     ``[action_low, action_high]``. ``fs`` (Euler steps) is an attribute and a per-call
     argument; a ``generator`` or a ``("flow", "x0")`` entry (``[B, H, model_action_dim]``)
-    fixes the noise, so fs=1 and fs=10 can decode from the same ``x0``. A query runs under
+    fixes the noise, so fs=1 and fs=10 can decode from the same ``x0``; ``noise_scale`` (the
+    decoding temperature: the loop starts from ``s * x0``; 1, the paper's, by default) is a
+    per-call argument too. A query runs under
     ``torch.no_grad()`` in eval mode and restores the caller's train/eval mode.
 
     Args:
@@ -102,6 +104,7 @@ class FlowVLAPolicy(VLAWrapperBase):
         self.fs = config.fs
         self._call_fs: int | None = None
         self._call_generator: torch.Generator | None = None
+        self._call_noise_scale: float | None = None
         if norm_stats is not None:
             self.set_norm_stats(norm_stats)
         self._update_keys()
@@ -246,15 +249,18 @@ class FlowVLAPolicy(VLAWrapperBase):
         *,
         fs: int | None = None,
         generator: torch.Generator | None = None,
+        noise_scale: float | None = None,
         **kwargs,
     ) -> TensorDictBase:
-        """Writes ``("vla_action", "chunk")`` ``[*B, H, action_dim]`` from ``fs`` Euler steps."""
+        """Writes ``("vla_action", "chunk")`` ``[*B, H, action_dim]`` from ``fs`` Euler steps,
+        starting from ``noise_scale * x0`` (1 when None)."""
         self._call_fs = None if fs is None else check_flow_steps(fs)
         self._call_generator = generator
+        self._call_noise_scale = None if noise_scale is None else check_noise_scale(noise_scale)
         try:
             return super().forward(tensordict, **kwargs)
         finally:
-            self._call_fs, self._call_generator = None, None
+            self._call_fs, self._call_generator, self._call_noise_scale = None, None, None
 
     def _predict_chunk(self, tensordict: TensorDictBase) -> torch.Tensor:
         squeeze = tensordict.batch_dims == 0
@@ -270,7 +276,9 @@ class FlowVLAPolicy(VLAWrapperBase):
         if getattr(probe, "device", device) != device:  # a CPU env's observations, a GPU policy
             work = work.to(device)
         with torch.no_grad(), _eval_mode(self):
-            x = self._sampler_cached().forward(work, fs=fs, generator=self._call_generator)
+            x = self._sampler_cached().forward(
+                work, fs=fs, generator=self._call_generator, noise_scale=self._call_noise_scale
+            )
             chunk = self.unnormalize_chunk(x.get(ACTION_NORM))
         return chunk.squeeze(0) if squeeze else chunk
 
