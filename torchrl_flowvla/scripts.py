@@ -8,11 +8,12 @@ module that owns it:
 | ``flowvla-serve`` | the OpenPI-protocol policy server (:mod:`torchrl_flowvla.serve`) | ``checkpoint=... port=...`` |
 | ``flowvla-reproduce`` | every recipe of the paper, then PAPER.md (:mod:`torchrl_flowvla.reproduce`) | ``preset=cpu root=results`` |
 | ``flowvla-demos`` | the expert demo writer (:mod:`torchrl_flowvla.data.tabletop_demos`) | ``out=DIR n=50`` |
+| ``flowvla-diagnose`` | the decoder diagnostic of a checkpoint (:mod:`torchrl_flowvla.diagnose_decoder`) | ``checkpoint=... data=DIR`` |
 """
 
 from __future__ import annotations
 
-__all__ = ["demos", "evaluate", "reproduce", "serve", "train"]
+__all__ = ["demos", "diagnose", "evaluate", "reproduce", "serve", "train"]
 
 
 def train() -> None:
@@ -23,6 +24,12 @@ def train() -> None:
 
 def evaluate() -> None:
     from torchrl_flowvla.evaluate import main
+
+    main()
+
+
+def diagnose() -> None:
+    from torchrl_flowvla.diagnose_decoder import main
 
     main()
 
