@@ -49,16 +49,16 @@ OPTIONS = {
 
 
 def table(rows: list[dict]) -> str:
-    lines = [
-        "| fs | noise scale | spread | draw error | mean error | jitter (expert) |",
-        "|---|---|---|---|---|---|",
-    ]
-    for r in rows:
-        lines.append(
+    """The diagnostic's rows as a markdown table."""
+    head = "| fs | noise scale | spread | draw error | mean error | jitter (expert) |"
+    return "\n".join(
+        [head, "|---|---|---|---|---|---|"]
+        + [
             f"| {r['fs']} | {r['noise_scale']:g} | {r['spread']:.4f} | {r['draw_error']:.4f} | "
             f"{r['mean_error']:.4f} | {r['jitter']:.5f} ({r['expert_jitter']:.5f}) |"
-        )
-    return "\n".join(lines)
+            for r in rows
+        ]
+    )
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
