@@ -648,3 +648,25 @@ def test_the_demo_writer_cli_takes_key_value_options(tmp_path, capsys):
     demos = TabletopDemos(tmp_path / "d")
     assert [(r["suite"], r["task"]) for r in demos.manifest["episodes"]] == [("goal", 6)]
     assert "1 episodes" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "version, needle",
+    [(1, "write it anew"), (7, "newer torchrl_flowvla"), ("2", "format_version '2'")],
+)
+def test_a_dataset_of_another_format_is_told_its_version_not_to_seal(
+    small_dataset, tmp_path, version, needle
+):
+    from torchrl_flowvla.data.tabletop_demos import DatasetError, TabletopDemos, write_demos
+
+    bad = _copy(small_dataset, tmp_path / "other")
+    manifest = json.loads((bad / "manifest.json").read_text())
+    manifest["config"]["format_version"] = version
+    del manifest[MANIFEST_CHECKSUM]  # another format's writer: none of this format's checksum
+    (bad / "manifest.json").write_text(json.dumps(manifest))
+    for read in (lambda: TabletopDemos(bad), lambda: seal_manifest(bad)):
+        with pytest.raises(DatasetError, match=f"format_version {version!r} dataset") as err:
+            read()
+        assert needle in str(err.value) and "seal it" not in str(err.value)
+    with pytest.raises(DatasetError, match="this package reads format 2"):
+        write_demos(bad, suites=["goal"], tasks=[8], n_per_task=2, progress=False)

@@ -147,6 +147,19 @@ def _read_manifest(path: Path, *, sealed: bool = True) -> dict:
     except json.JSONDecodeError as err:
         raise DatasetError(f"{file} is not valid JSON ({err}); the dataset is corrupt") from err
     manifest = _check_manifest(file, manifest)
+    version = manifest["config"].get("format_version")
+    if version != FORMAT_VERSION:  # before the checksum: another format has its own rules
+        newer = is_int(version) and version > FORMAT_VERSION
+        raise DatasetError(
+            f"{path} is a format_version {version!r} dataset; this package reads format "
+            f"{FORMAT_VERSION}: "
+            + (
+                "it was written by a newer torchrl_flowvla, upgrade to read it"
+                if newer
+                else "write it anew with python -m torchrl_flowvla.data.tabletop_demos "
+                "out=NEW_DIR (no checksum or seal makes another format readable)"
+            )
+        )
     stored = manifest.get(MANIFEST_CHECKSUM)
     if stored is None and sealed:
         raise DatasetError(
@@ -214,11 +227,6 @@ class TabletopDemos(DemoSourceMixin):
         self.path = Path(path)
         self.manifest = _read_manifest(self.path, sealed=_sealed)
         config = self.manifest["config"]
-        if config.get("format_version") != FORMAT_VERSION:
-            raise DatasetError(
-                f"{self.path}: format_version {config.get('format_version')} "
-                f"is not the supported {FORMAT_VERSION}"
-            )
         n = int(self.manifest["committed_steps"])
         if n <= 0:
             raise DatasetError(f"{self.path} holds no committed steps")
