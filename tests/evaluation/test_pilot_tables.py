@@ -50,6 +50,18 @@ def test_lever_rows_pair_each_row_against_the_baseline(tmp_path):
         lever_rows(tmp_path, baseline="none")
 
 
+def test_lever_rows_of_cells_with_two_fs_pair_within_one_fs(tmp_path):
+    fake_out_dir(tmp_path / "plain", "r0", {1: [True] * 4 + [False] * 4, 10: [False] * 8})
+    fake_out_dir(tmp_path / "dart", "r1", {1: [True] * 8, 10: [True] * 2 + [False] * 6})
+    one = lever_rows(tmp_path, baseline="plain", fs=1)
+    assert one[0]["n"] == 8 and one[0]["success"] == pytest.approx(0.5)
+    assert (one[1]["only_row"], one[1]["only_base"]) == (4, 0)
+    ten = lever_rows(tmp_path, baseline="plain", fs=10)
+    assert ten[1]["success"] == pytest.approx(0.25) and ten[1]["only_row"] == 2
+    with pytest.raises(ValueError, match="ran no episode at fs=5"):
+        lever_rows(tmp_path, baseline="plain", fs=5)
+
+
 def test_seed_rows_pool_the_fs_comparison_within_each_seed(tmp_path):
     one = [True, True, False, False]
     ten = [True, False, False, False]

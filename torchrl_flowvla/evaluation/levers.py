@@ -9,6 +9,8 @@ baseline row on the episodes both ran (same tasks, init states and decoding nois
     python -m torchrl_flowvla.evaluation.levers root=results/tabletop_levers/dev [baseline=base]
 
 writes ``<root>/summary.md`` and ``<root>/results.json`` (atomically) and prints the table.
+``fs=K`` reads only the episodes decoded in K Euler steps (a cell that ran several fs, as
+preset ``cpu40``'s gate cell does) and writes ``summary_fs{K}.md`` / ``results_fs{K}.json``.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from torchrl_flowvla._checks import is_int
 from torchrl_flowvla.cli import parse_options
 from torchrl_flowvla.evaluation.tables import EPISODE, paired_comparison, success_rates
 from torchrl_flowvla.io import atomic_write_text, write_json
@@ -66,14 +69,19 @@ def read_row(row_dir: Path) -> dict | None:
     }
 
 
-def lever_rows(root: str | Path, *, baseline: str = "base") -> list[dict]:
+def lever_rows(root: str | Path, *, baseline: str = "base", fs: int | None = None) -> list[dict]:
     """Every finished row under ``root`` with its rate and its paired test against
-    ``baseline`` (the baseline row first)."""
+    ``baseline`` (the baseline row first); with ``fs``, over that fs's episodes only."""
     root = Path(root)
     if not root.is_dir():
         raise FileNotFoundError(f"no pilot root at {root}")
     found = {p.name: read_row(p) for p in sorted(root.iterdir()) if p.is_dir()}
     found = {k: v for k, v in found.items() if v is not None}
+    if fs is not None:
+        for name, row in found.items():
+            row["episodes"] = [e for e in row["episodes"] if e["fs"] == fs]
+            if not row["episodes"]:
+                raise ValueError(f"row {name!r} ran no episode at fs={fs}")
     if baseline not in found:
         raise ValueError(
             f"the baseline row {baseline!r} has not finished under {root} "
@@ -127,7 +135,7 @@ def lever_table(rows: Sequence[dict]) -> str:
 
 
 #: the command line's ``key=value`` options and their defaults
-CLI_OPTIONS = {"root": None, "baseline": "base"}
+CLI_OPTIONS = {"root": None, "baseline": "base", "fs": None}
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -138,12 +146,15 @@ def main(argv: Sequence[str] | None = None) -> None:
     if not opts["root"]:
         raise SystemExit("root=DIR is required (the pilot root: one tabletop_vla out_dir per row)")
     root, baseline = Path(opts["root"]), str(opts["baseline"])
-    rows = lever_rows(root, baseline=baseline)
+    fs = opts["fs"]
+    if fs is not None and not is_int(fs):
+        raise SystemExit(f"fs must be an integer (the Euler steps of the episodes), got {fs!r}")
+    rows = lever_rows(root, baseline=baseline, fs=fs)
     table = lever_table(rows)
     n = rows[0]["n"]
     text = "\n".join(
         [
-            f"# Competence levers: {root}",
+            f"# Competence levers: {root}" + ("" if fs is None else f", fs={fs}"),
             "",
             f"Each row against `{baseline}` on the same {n} episodes (paired: same tasks, "
             "init states and decoding noise); exact McNemar on the discordant episodes.",
@@ -152,8 +163,9 @@ def main(argv: Sequence[str] | None = None) -> None:
             "",
         ]
     )
-    write_json(root / "results.json", {"rows": rows, "reader": environment_record()})
-    atomic_write_text(root / "summary.md", text)
+    tail = "" if fs is None else f"_fs{fs}"
+    write_json(root / f"results{tail}.json", {"rows": rows, "reader": environment_record()})
+    atomic_write_text(root / f"summary{tail}.md", text)
     print(text)
 
 
