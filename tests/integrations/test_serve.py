@@ -107,8 +107,13 @@ def test_healthz(server):
         ({"observation/image": np.zeros((64, 64, 3), np.uint8)}, r"has shape \(64, 64, 3\)"),
         ({"observation/image": np.zeros((S, S, 3), np.float32)}, "images are uint8"),
         ({"observation/state": np.zeros(5, np.float32)}, "state_dim=8"),
-        ({"fs": 0}, "'fs' must be an integer >= 1"),
+        ({"fs": 0}, r"'fs' must be an integer in \[1, 100\], got 0"),
+        ({"fs": 10**9}, r"'fs' must be an integer in \[1, 100\], got 1000000000"),  # no hang
+        ({"fs": 2.5}, "'fs' must be an integer"),
         ({"noise": np.zeros((2, 2), np.float32)}, "x0 is"),
+        ({"observation/state": np.full(8, np.nan, np.float32)}, "holds a NaN or an infinity"),
+        ({"noise": np.full((H, D), np.inf, np.float32)}, "'noise' holds a NaN or an infinity"),
+        ({"observation/state": ["a"] * 8}, "'observation/state' must be numeric"),
     ],
 )
 def test_bad_requests_get_an_error_reply_and_the_server_stays_up(server, change, needle):

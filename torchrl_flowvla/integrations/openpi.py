@@ -67,6 +67,27 @@ class RequestError(ValueError):
     """A request the policy cannot answer: a missing key, a wrong shape or dtype."""
 
 
+#: the most Euler steps a request may name (``PolicyAdapter(max_fs=...)``)
+MAX_FS = 100
+#: the largest frame the server reads (``PolicyServer(max_message_bytes=...)``): two
+#: 224x224 uint8 cameras, a state and an x0 take under 0.4 MB
+MAX_MESSAGE_BYTES = 16 * 2**20
+
+
+def _finite(name: str, value) -> np.ndarray:
+    """``value`` as a float32 array, or a :class:`RequestError` when it is not numeric or
+    holds a NaN or an infinity (a reply computed from it would be garbage)."""
+    if isinstance(value, np.ndarray | np.generic) and value.dtype.kind not in "iuf":
+        raise RequestError(f"{name!r} is {value.dtype}; it must be a real number array")
+    try:
+        array = np.asarray(value, dtype=np.float32)
+    except (TypeError, ValueError, OverflowError) as err:
+        raise RequestError(f"{name!r} must be numeric: {err}") from None
+    if not np.isfinite(array).all():
+        raise RequestError(f"{name!r} holds a NaN or an infinity")
+    return array
+
+
 # ---------------------------------------------------------------- msgpack-numpy (openpi's)
 def _pack_array(obj):
     if isinstance(obj, np.ndarray | np.generic) and obj.dtype.kind in ("V", "O", "c"):
@@ -81,7 +102,18 @@ def _pack_array(obj):
 
 def _unpack_array(obj):
     if b"__ndarray__" in obj:
-        return np.ndarray(buffer=obj[b"data"], dtype=np.dtype(obj[b"dtype"]), shape=obj[b"shape"])
+        dtype, shape, data = np.dtype(obj[b"dtype"]), obj[b"shape"], obj[b"data"]
+        if dtype.kind in ("V", "O") or dtype.hasobject:
+            raise ValueError(f"unsupported dtype {dtype}")
+        if not isinstance(shape, list | tuple) or not all(isinstance(d, int) for d in shape):
+            raise ValueError(f"an array's shape is a list of integers, got {shape!r}")
+        if not isinstance(data, bytes) or len(data) != dtype.itemsize * int(np.prod(shape)):
+            raise ValueError(
+                f"an array of dtype {dtype} and shape {tuple(shape)} needs "
+                f"{dtype.itemsize * int(np.prod(shape))} bytes, the frame holds "
+                f"{len(data) if isinstance(data, bytes) else type(data).__name__}"
+            )  # numpy would read a longer buffer's prefix and ignore the rest
+        return np.ndarray(buffer=data, dtype=dtype, shape=shape)
     if b"__npgeneric__" in obj:
         return np.dtype(obj[b"dtype"]).type(obj[b"data"])
     return obj
@@ -106,6 +138,8 @@ class PolicyAdapter:
             global generator).
         noise_scale: the decoding temperature: every query decodes from ``noise_scale * x0``
             (1, the paper's ``N(0, I)``, by default; 0: deterministic chunks).
+        max_fs: the most Euler steps a request may ask for (a request's ``"fs"`` is a loop
+            count; an unbounded one would hold the server for as long as it names).
     """
 
     def __init__(
@@ -117,9 +151,11 @@ class PolicyAdapter:
         resize: bool = False,
         seed: int | None = None,
         noise_scale: float = 1.0,
+        max_fs: int = MAX_FS,
     ) -> None:
         self.policy = policy
         self.noise_scale = check_noise_scale(noise_scale)
+        self.max_fs = check_flow_steps(max_fs)
         self.resize = bool(resize)
         self.generator = None if seed is None else torch.Generator().manual_seed(int(seed))
         self.fs = check_flow_steps(policy.fs if fs is None else fs)
@@ -168,7 +204,7 @@ class PolicyAdapter:
                     raise RequestError(f"{name!r} must be a string, got {type(value).__name__}")
                 out.set(key, NonTensorData(value))
             elif key == STATE_KEY:
-                state = np.asarray(value, dtype=np.float32).reshape(-1)
+                state = _finite(name, value).reshape(-1)
                 if state.shape[0] != cfg.state_dim:
                     raise RequestError(
                         f"{name!r} has width {state.shape[0]}; the policy expects "
@@ -178,7 +214,7 @@ class PolicyAdapter:
             else:  # a camera
                 out.set(key, self._image(name, value))
         if obs.get("noise") is not None:
-            noise = np.asarray(obs["noise"], dtype=np.float32)
+            noise = _finite("noise", obs["noise"])
             if noise.shape != (cfg.H, cfg.model_action_dim):
                 raise RequestError(
                     f"'noise' is {noise.shape}; the flow's x0 is (H, model_action_dim) = "
@@ -219,10 +255,13 @@ class PolicyAdapter:
         fs = obs.get("fs") if isinstance(obs, Mapping) else None
         if fs is None:
             return self.fs
-        try:
-            return check_flow_steps(int(fs))
-        except (TypeError, ValueError) as err:
-            raise RequestError(f"'fs' must be an integer >= 1, got {fs!r}") from err
+        if (
+            isinstance(fs, bool)
+            or not isinstance(fs, int | np.integer)
+            or not 1 <= fs <= self.max_fs
+        ):
+            raise RequestError(f"'fs' must be an integer in [1, {self.max_fs}], got {fs!r}")
+        return int(fs)
 
     def infer(self, obs: Mapping) -> dict:
         """``{"actions": [H, action_dim] float32}`` for one request."""
@@ -256,10 +295,27 @@ class PolicyServer:
     """OpenPI's websocket policy server around a :class:`PolicyAdapter`.
 
     Queries run one at a time on the event loop, as in OpenPI's server: the policy is not
-    shared between threads.
+    shared between threads. A frame larger than ``max_message_bytes`` closes its connection
+    (code 1009) before it is read in full (OpenPI's server reads any size).
     """
 
-    def __init__(self, adapter: PolicyAdapter, host: str = "0.0.0.0", port: int = 8000) -> None:
+    def __init__(
+        self,
+        adapter: PolicyAdapter,
+        host: str = "0.0.0.0",
+        port: int = 8000,
+        *,
+        max_message_bytes: int = MAX_MESSAGE_BYTES,
+    ) -> None:
+        if (
+            isinstance(max_message_bytes, bool)
+            or not isinstance(max_message_bytes, int)
+            or max_message_bytes < 1
+        ):
+            raise ValueError(
+                f"max_message_bytes must be an integer >= 1, got {max_message_bytes!r}"
+            )
+        self.max_message_bytes = max_message_bytes
         self.adapter = adapter
         self.host, self.port = host, int(port)
         self._ready = threading.Event()
@@ -279,7 +335,7 @@ class PolicyServer:
             self.host,
             self.port,
             compression=None,
-            max_size=None,
+            max_size=self.max_message_bytes,
             process_request=_health_check,
         ) as server:
             self.port = server.sockets[0].getsockname()[1]  # the real port when port=0
