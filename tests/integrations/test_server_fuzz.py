@@ -205,23 +205,7 @@ def test_a_frame_header_declaring_1_gb_closes_that_connection_only(server):
 
 
 def test_a_good_request_still_gets_the_in_process_chunk(server, served_policy):
-    import torch
-    from tensordict import NonTensorData, TensorDict
-
-    from torchrl_flowvla.components.keys import NOISE
-
     obs = good_request(9)
     kind, reply = send_frame(server.port, packb(obs))
-    td = TensorDict(
-        {
-            "observation": {
-                "image": torch.from_numpy(obs["observation/image"]).permute(2, 0, 1),
-                "wrist_image": torch.from_numpy(obs["observation/wrist_image"]).permute(2, 0, 1),
-                "state": torch.from_numpy(obs["observation/state"]),
-            },
-            "language_instruction": NonTensorData(obs["prompt"]),
-        },
-        [],
-    ).set(NOISE, torch.from_numpy(obs["noise"]))
-    want = served_policy(td, fs=1).get(("vla_action", "chunk")).numpy()
+    want = PolicyAdapter(served_policy, fs=1).infer(obs)["actions"]  # the same x0: no draw
     np.testing.assert_allclose(np.asarray(reply["actions"]), want, atol=1e-6)
