@@ -1,0 +1,120 @@
+"""The OpenPI-protocol server under load, measured (docs/reliability.md's soak rows).
+
+Starts ``python -m torchrl_flowvla.serve`` in its own process on a free loopback port (a
+small untrained policy unless ``checkpoint=``), then, in one run:
+
+1. quiet: one well-behaved client alone, ``quiet`` requests: its p50 / p99 / max;
+2. soak: ``clients`` concurrent clients, ``requests`` in all, every reply checked against
+   its own request (each carries its own noise): lost or misrouted replies, p50 / p99 /
+   max, replies per second, the server's resident memory at the start, after the first
+   10% and at the end;
+3. chaos: the well-behaved client again while idle connections, stalled half frames,
+   clients that drop mid-reply and 200 connections opened and dropped run beside it: its
+   p99 over its quiet p99, and the server's memory afterwards.
+
+    python benchmarks/serve_soak.py [clients=8 requests=20000 quiet=500 threads=1 out=PATH]
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from torchrl_flowvla.cli import script_options
+from torchrl_flowvla.components.encoders import WordTokenizer
+from torchrl_flowvla.envs import suite_tasks
+from torchrl_flowvla.integrations.loadtest import misbehave, request_pool, rss_bytes, soak
+from torchrl_flowvla.integrations.openpi import PolicyAdapter
+from torchrl_flowvla.policies import FlowVLAConfig, FlowVLAPolicy
+from torchrl_flowvla.policies.checkpoint import load_policy
+from torchrl_flowvla.training.recipe import environment_record
+
+
+def main() -> None:
+    args = script_options(
+        {
+            "checkpoint": None,
+            "clients": 8,
+            "requests": 20000,
+            "quiet": 500,
+            "threads": 1,
+            "out": None,
+        },  # fmt: skip
+        __doc__,
+    )
+    torch.set_num_threads(args.threads)
+    prompts = [t.instruction for t in suite_tasks("goal")]
+    with tempfile.TemporaryDirectory() as tmp:
+        if args.checkpoint:
+            checkpoint = Path(args.checkpoint)
+            policy = load_policy(checkpoint)
+        else:  # the served-policy tests' size: 32x32 cameras, H=6
+            torch.manual_seed(0)
+            policy = FlowVLAPolicy(FlowVLAConfig(
+                d_model=32, depth=2, heads=2, mlp_dim=64, encoder_width=8, image_size=32, H=6,
+                model_action_dim=8, vocab=WordTokenizer.build_vocab(prompts)))  # fmt: skip
+            checkpoint = Path(tmp) / "policy.pt"
+            policy.save(checkpoint)
+        cfg = policy.config
+        pool = request_pool(16, image_size=cfg.image_size, H=cfg.H, width=cfg.model_action_dim,
+                            prompt=prompts[0])  # fmt: skip
+        adapter = PolicyAdapter(policy, fs=1)
+        expected = [adapter.infer(obs)["actions"] for obs in pool]
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "torchrl_flowvla.serve", f"checkpoint={checkpoint}",
+             "host=127.0.0.1", f"port={port}", "fs=1", f"threads={args.threads}"],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        )  # fmt: skip
+        try:
+            for _ in range(600):
+                with socket.socket() as s:
+                    if s.connect_ex(("127.0.0.1", port)) == 0:
+                        break
+                time.sleep(0.1)
+            quiet = soak(port, pool, expected, clients=1, requests=args.quiet)
+            load = soak(port, pool, expected, clients=args.clients, requests=args.requests,
+                        pid=proc.pid)  # fmt: skip
+            chaos = misbehave(port, pool[0], expected[0], requests=args.quiet)
+            time.sleep(1.0)
+            rss_after = rss_bytes(proc.pid)
+            again = soak(port, pool, expected, clients=1, requests=50)
+        finally:
+            proc.terminate()
+            proc.wait(30)
+    mb = 1 / 2**20
+    report = {
+        "quiet": quiet, "soak": load, "chaos": chaos, "after_chaos_rss": rss_after,
+        "serves_after": again["wrong_or_missing"] == 0 and again["replies"] == 50,
+        "chaos_p99_over_quiet_p99": chaos["p99_ms"] / quiet["p99_ms"],
+        "rss_growth_after_warmup": load["rss_end"] / load["rss_warm"] - 1,
+        **environment_record(),
+    }  # fmt: skip
+    print(f"quiet (1 client, {args.quiet} requests): p50 {quiet['p50_ms']:.2f} ms, "
+          f"p99 {quiet['p99_ms']:.2f} ms, max {quiet['max_ms']:.2f} ms")  # fmt: skip
+    print(f"soak ({args.clients} clients, {load['requests']} requests): "
+          f"{load['replies']} replies, {load['wrong_or_missing']} wrong or missing, "
+          f"{load['replies_per_s']:.0f} replies/s, p50 {load['p50_ms']:.2f} ms, "
+          f"p99 {load['p99_ms']:.2f} ms, max {load['max_ms']:.2f} ms")  # fmt: skip
+    print(f"server RSS: start {load['rss_start'] * mb:.1f} MB, after 10% "
+          f"{load['rss_warm'] * mb:.1f} MB, end {load['rss_end'] * mb:.1f} MB "
+          f"({100 * report['rss_growth_after_warmup']:+.2f}% after warm-up)")  # fmt: skip
+    print(f"chaos (good client beside idle, half-frame, mid-reply drops, 200 churned): "
+          f"p99 {chaos['p99_ms']:.2f} ms = {report['chaos_p99_over_quiet_p99']:.2f}x quiet, "
+          f"{chaos['wrong_or_missing']} wrong or missing; RSS after {rss_after * mb:.1f} MB; "
+          f"serves after: {report['serves_after']}")  # fmt: skip
+    if args.out:
+        Path(args.out).write_text(json.dumps(report, indent=2))
+
+
+if __name__ == "__main__":
+    main()

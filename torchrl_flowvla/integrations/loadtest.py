@@ -1,0 +1,246 @@
+"""Load on an OpenPI-protocol policy server, from clients on this machine's loopback only.
+
+- :func:`soak`: ``clients`` concurrent well-behaved clients, ``requests`` in all, each
+  request one of a pool of distinct observations (its own ``noise``), so a reply can be
+  matched to its own request: a lost, duplicated or misrouted reply is counted, not
+  missed. Latency percentiles, replies per second, and the server's resident memory when
+  the server runs in another process (``pid``).
+- :func:`misbehave`: slow and broken clients in threads beside a well-behaved one: idle
+  connections, half frames that stall, clients that drop mid-reply, connections opened and
+  dropped. The well-behaved client's latencies are returned for the caller to compare with
+  its quiet ones.
+
+Every request loop is bounded in count and time, and every socket is to ``127.0.0.1``.
+Used by ``tests/integrations/test_server_load.py`` and ``benchmarks/serve_soak.py``.
+"""
+
+from __future__ import annotations
+
+import socket
+import struct
+import threading
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from torchrl_flowvla.integrations.openpi import packb, unpackb
+
+__all__ = ["HOST", "misbehave", "percentiles", "request_pool", "rss_bytes", "soak"]
+
+HOST = "127.0.0.1"  # the only address these clients connect to
+
+
+def request_pool(size: int, *, image_size: int, H: int, width: int, prompt: str) -> list[dict]:
+    """``size`` distinct OpenPI LIBERO requests, each with its own ``noise`` (x0)."""
+    pool = []
+    for k in range(size):
+        rng = np.random.default_rng(k)
+        pool.append(
+            {
+                "observation/image": rng.integers(0, 256, (image_size, image_size, 3), np.uint8),
+                "observation/wrist_image": rng.integers(
+                    0, 256, (image_size, image_size, 3), np.uint8
+                ),
+                "observation/state": rng.standard_normal(8).astype(np.float32),
+                "prompt": prompt,
+                "noise": rng.standard_normal((H, width)).astype(np.float32),
+            }
+        )
+    return pool
+
+
+def rss_bytes(pid: int) -> int | None:
+    """Resident memory of process ``pid`` (Linux ``/proc``), or None where unreadable."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        return None
+    return None
+
+
+def percentiles(latencies: Sequence[float]) -> dict:
+    """p50, p99 and max in milliseconds."""
+    ms = np.asarray(latencies) * 1000
+    if ms.size == 0:
+        return {"p50_ms": None, "p99_ms": None, "max_ms": None}
+    return {
+        "p50_ms": float(np.percentile(ms, 50)),
+        "p99_ms": float(np.percentile(ms, 99)),
+        "max_ms": float(ms.max()),
+    }
+
+
+def _client(port: int, timeout: float):
+    from websockets.sync.client import connect
+
+    # entered as a context manager is (websockets >= 15 warns otherwise); closed by callers
+    ws = connect(f"ws://{HOST}:{port}", max_size=None, open_timeout=timeout).__enter__()
+    unpackb(ws.recv(timeout=timeout))  # the metadata
+    return ws
+
+
+def soak(
+    port: int,
+    pool: Sequence[dict],
+    expected: Sequence[np.ndarray],
+    *,
+    clients: int = 8,
+    requests: int = 20_000,
+    timeout: float = 30.0,
+    pid: int | None = None,
+    warmup: float = 0.1,
+    progress: Callable[[int], None] | None = None,
+) -> dict:
+    """``requests`` requests over ``clients`` concurrent connections; each reply is checked
+    against ``expected[k]`` for its request ``pool[k]`` (``atol`` 1e-5). Returns counts,
+    latency percentiles, replies per second and, with ``pid``, the server's resident memory
+    after ``warmup`` of the requests and at the end."""
+    if clients < 1 or requests < clients:
+        raise ValueError(f"need clients >= 1 and requests >= clients, got {clients}, {requests}")
+    frames = [packb(obs) for obs in pool]
+    per = [requests // clients + (i < requests % clients) for i in range(clients)]
+    lat: list[list[float]] = [[] for _ in range(clients)]
+    bad = [0] * clients  # wrong or missing replies
+    errors: list[BaseException] = []
+    done = [0]
+    lock = threading.Lock()
+    marks: dict[str, int | None] = {}
+    warm_at = max(1, int(warmup * requests))
+
+    def run(i: int) -> None:
+        rng = np.random.default_rng(1000 + i)
+        try:
+            ws = _client(port, timeout)
+            try:
+                for _ in range(per[i]):
+                    k = int(rng.integers(len(frames)))
+                    start = time.perf_counter()
+                    ws.send(frames[k])
+                    reply = ws.recv(timeout=timeout)
+                    lat[i].append(time.perf_counter() - start)
+                    ok = isinstance(reply, bytes)
+                    if ok:
+                        actions = np.asarray(unpackb(reply).get("actions"))
+                        ok = actions.shape == expected[k].shape and np.allclose(
+                            actions, expected[k], atol=1e-5
+                        )
+                    bad[i] += not ok
+                    with lock:
+                        done[0] += 1
+                        if done[0] == warm_at and pid is not None:
+                            marks["rss_warm"] = rss_bytes(pid)
+                        if progress is not None:
+                            progress(done[0])
+            finally:
+                ws.close()
+        except BaseException as err:  # noqa: BLE001 - reported to the caller
+            errors.append(err)
+
+    rss_start = rss_bytes(pid) if pid is not None else None
+    t0 = time.perf_counter()
+    threads = [threading.Thread(target=run, args=(i,), daemon=True) for i in range(clients)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout * max(per) + 60)
+    wall = time.perf_counter() - t0
+    if errors:
+        raise errors[0]
+    flat = [x for xs in lat for x in xs]
+    return {
+        "clients": clients,
+        "requests": requests,
+        "replies": len(flat),
+        "wrong_or_missing": sum(bad) + (requests - len(flat)),
+        "replies_per_s": len(flat) / wall,
+        "wall_s": wall,
+        **percentiles(flat),
+        "rss_start": rss_start,
+        "rss_warm": marks.get("rss_warm"),
+        "rss_end": rss_bytes(pid) if pid is not None else None,
+    }
+
+
+# -- slow and broken clients --------------------------------------------------------------
+def _idle(port: int, stop: threading.Event, timeout: float) -> None:
+    ws = _client(port, timeout)
+    stop.wait(timeout)
+    ws.close()
+
+
+def _half_frame(port: int, stop: threading.Event, timeout: float) -> None:
+    """A binary frame whose header declares 4096 bytes; 1000 are sent, then nothing."""
+    ws = _client(port, timeout)
+    mask = b"\x11\x22\x33\x44"
+    ws.socket.sendall(b"\x82\xfe" + struct.pack(">H", 4096) + mask + b"\0" * 1000)
+    stop.wait(timeout)
+    ws.socket.close()
+
+
+def _drop_mid_reply(port: int, frame: bytes, timeout: float) -> None:
+    """Sends a good request, then closes the TCP socket before reading the reply."""
+    ws = _client(port, timeout)
+    ws.send(frame)
+    ws.socket.shutdown(socket.SHUT_RDWR)
+    ws.socket.close()
+
+
+def _open_and_drop(port: int) -> None:
+    with socket.create_connection((HOST, port), timeout=5):
+        pass  # no handshake at all
+
+
+def misbehave(
+    port: int,
+    good: dict,
+    expected: np.ndarray,
+    *,
+    requests: int = 200,
+    idle: int = 20,
+    half: int = 20,
+    drops: int = 20,
+    churn: int = 200,
+    timeout: float = 30.0,
+) -> dict:
+    """A well-behaved client's ``requests`` queries while ``idle`` idle connections,
+    ``half`` stalled half frames, ``drops`` clients that drop mid-reply and ``churn``
+    connections opened and dropped run beside it. Returns its latencies' percentiles and
+    how many of its replies were wrong or missing."""
+    stop = threading.Event()
+    frame = packb(good)
+    chaos = [threading.Thread(target=_idle, args=(port, stop, timeout), daemon=True)
+             for _ in range(idle)]  # fmt: skip
+    chaos += [threading.Thread(target=_half_frame, args=(port, stop, timeout), daemon=True)
+              for _ in range(half)]  # fmt: skip
+
+    def churner() -> None:
+        for k in range(max(churn, drops)):
+            if k < drops:
+                _drop_mid_reply(port, frame, timeout)
+            if k < churn:
+                _open_and_drop(port)
+
+    chaos.append(threading.Thread(target=churner, daemon=True))
+    for t in chaos:
+        t.start()
+    time.sleep(0.2)  # the stalled clients are connected before the timing starts
+    lat, wrong = [], 0
+    ws = _client(port, timeout)
+    try:
+        for _ in range(requests):
+            start = time.perf_counter()
+            ws.send(frame)
+            reply = ws.recv(timeout=timeout)
+            lat.append(time.perf_counter() - start)
+            actions = np.asarray(unpackb(reply)["actions"]) if isinstance(reply, bytes) else None
+            wrong += actions is None or not np.allclose(actions, expected, atol=1e-5)
+    finally:
+        ws.close()
+        stop.set()
+        for t in chaos:
+            t.join(timeout + 10)
+    return {"requests": requests, "wrong_or_missing": wrong, **percentiles(lat)}
