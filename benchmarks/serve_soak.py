@@ -18,9 +18,6 @@ small untrained policy unless ``checkpoint=``), then, in one run:
 from __future__ import annotations
 
 import json
-import socket
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -30,7 +27,13 @@ import torch
 from torchrl_flowvla.cli import script_options
 from torchrl_flowvla.components.encoders import WordTokenizer
 from torchrl_flowvla.envs import suite_tasks
-from torchrl_flowvla.integrations.loadtest import misbehave, request_pool, rss_bytes, soak
+from torchrl_flowvla.integrations.loadtest import (
+    misbehave,
+    request_pool,
+    rss_bytes,
+    serve_process,
+    soak,
+)
 from torchrl_flowvla.integrations.openpi import PolicyAdapter
 from torchrl_flowvla.policies import FlowVLAConfig, FlowVLAPolicy
 from torchrl_flowvla.policies.checkpoint import load_policy
@@ -67,20 +70,7 @@ def main() -> None:
                             prompt=prompts[0])  # fmt: skip
         adapter = PolicyAdapter(policy, fs=1)
         expected = [adapter.infer(obs)["actions"] for obs in pool]
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            port = s.getsockname()[1]
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "torchrl_flowvla.serve", f"checkpoint={checkpoint}",
-             "host=127.0.0.1", f"port={port}", "fs=1", f"threads={args.threads}"],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-        )  # fmt: skip
-        try:
-            for _ in range(600):
-                with socket.socket() as s:
-                    if s.connect_ex(("127.0.0.1", port)) == 0:
-                        break
-                time.sleep(0.1)
+        with serve_process(checkpoint, threads=args.threads) as (proc, port):
             quiet = soak(port, pool, expected, clients=1, requests=args.quiet)
             load = soak(port, pool, expected, clients=args.clients, requests=args.requests,
                         pid=proc.pid)  # fmt: skip
@@ -88,9 +78,6 @@ def main() -> None:
             time.sleep(1.0)
             rss_after = rss_bytes(proc.pid)
             again = soak(port, pool, expected, clients=1, requests=50)
-        finally:
-            proc.terminate()
-            proc.wait(30)
     mb = 1 / 2**20
     report = {
         "quiet": quiet, "soak": load, "chaos": chaos, "after_chaos_rss": rss_after,

@@ -6,15 +6,16 @@ Latency ratios are the benchmark's (``benchmarks/serve_soak.py``), never asserte
 
 from __future__ import annotations
 
-import socket
-import subprocess
-import sys
-import time
-
 import numpy as np
 import pytest
 
-from torchrl_flowvla.integrations.loadtest import misbehave, request_pool, rss_bytes, soak
+from torchrl_flowvla.integrations.loadtest import (
+    misbehave,
+    request_pool,
+    rss_bytes,
+    serve_process,
+    soak,
+)
 from torchrl_flowvla.integrations.openpi import PolicyAdapter, serve_in_thread
 
 pytest.importorskip("websockets")
@@ -48,12 +49,6 @@ def test_slow_and_broken_clients_do_not_stop_a_good_one(served_policy, pool):
     assert after["wrong_or_missing"] == 0
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.mark.slow
 def test_soak_20000_requests_in_a_server_process(served_policy, pool, tmp_path):
     """8 clients, 20,000 requests against ``python -m torchrl_flowvla.serve``: no reply
@@ -61,24 +56,10 @@ def test_soak_20000_requests_in_a_server_process(served_policy, pool, tmp_path):
     requests, expected = pool
     checkpoint = tmp_path / "policy.pt"
     served_policy.save(checkpoint)
-    port = _free_port()
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "torchrl_flowvla.serve", f"checkpoint={checkpoint}",
-         "host=127.0.0.1", f"port={port}", "fs=1", "threads=1"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )  # fmt: skip
-    try:
-        for _ in range(600):
-            with socket.socket() as s:
-                if s.connect_ex(("127.0.0.1", port)) == 0:
-                    break
-            time.sleep(0.1)
+    with serve_process(checkpoint) as (proc, port):
         report = soak(port, requests, expected, clients=8, requests=20_000, pid=proc.pid)
         assert report["wrong_or_missing"] == 0 and report["replies"] == 20_000
         assert report["rss_end"] < 1.05 * report["rss_warm"], report
         chaos = misbehave(port, requests[0], expected[0])
         assert chaos["wrong_or_missing"] == 0
         assert rss_bytes(proc.pid) < 1.05 * report["rss_warm"]
-    finally:
-        proc.terminate()
-        proc.wait(30)

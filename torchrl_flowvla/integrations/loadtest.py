@@ -16,18 +16,29 @@ Used by ``tests/integrations/test_server_load.py`` and ``benchmarks/serve_soak.p
 
 from __future__ import annotations
 
+import contextlib
 import socket
 import struct
+import subprocess
+import sys
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
 
 from torchrl_flowvla.integrations.openpi import packb, unpackb
 
-__all__ = ["HOST", "misbehave", "percentiles", "request_pool", "rss_bytes", "soak"]
+__all__ = [
+    "HOST",
+    "misbehave",
+    "percentiles",
+    "request_pool",
+    "rss_bytes",
+    "serve_process",
+    "soak",
+]
 
 HOST = "127.0.0.1"  # the only address these clients connect to
 
@@ -49,6 +60,36 @@ def request_pool(size: int, *, image_size: int, H: int, width: int, prompt: str)
             }
         )
     return pool
+
+
+@contextlib.contextmanager
+def serve_process(
+    checkpoint: str | Path, *, threads: int = 1, fs: int = 1, timeout: float = 60.0
+) -> Iterator[tuple[subprocess.Popen, int]]:
+    """``python -m torchrl_flowvla.serve`` on a free loopback port, in its own process (so
+    its memory is its own): yields ``(process, port)`` once it accepts connections, and
+    stops it on exit."""
+    with socket.socket() as s:
+        s.bind((HOST, 0))
+        port = s.getsockname()[1]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "torchrl_flowvla.serve", f"checkpoint={checkpoint}",
+         f"host={HOST}", f"port={port}", f"fs={fs}", f"threads={threads}"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + timeout
+        while True:
+            with socket.socket() as s:
+                if s.connect_ex((HOST, port)) == 0:
+                    break
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"the server process did not listen on {HOST}:{port}")
+            time.sleep(0.1)
+        yield proc, port
+    finally:
+        proc.terminate()
+        proc.wait(30)
 
 
 def rss_bytes(pid: int) -> int | None:
