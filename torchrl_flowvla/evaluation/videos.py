@@ -73,5 +73,15 @@ def write_episode_video(
             writer.write(canvas)
     finally:
         writer.release()
+    # OpenCV reports no write error (a full disk leaves a truncated file): read it back
+    capture = cv2.VideoCapture(tmp)
+    written = int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) if capture.isOpened() else 0
+    capture.release()
+    if written != len(frames):
+        os.unlink(tmp)
+        raise OSError(
+            f"writing {path} failed: {written} of {len(frames)} frames readable back (is the "
+            "disk full?); no video was written"
+        )
     os.replace(tmp, path)
     return path

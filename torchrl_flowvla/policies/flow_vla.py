@@ -303,8 +303,18 @@ class FlowVLAPolicy(VLAWrapperBase):
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.name + ".tmp")
-        torch.save(self.checkpoint(), tmp)
-        tmp.replace(path)
+        try:
+            torch.save(self.checkpoint(), tmp)
+            tmp.replace(path)
+        except (OSError, RuntimeError) as err:  # torch reports a full disk as a RuntimeError
+            tmp.unlink(missing_ok=True)
+            raise OSError(
+                f"writing {path} failed ({err}): is the disk full or a file-size limit "
+                "reached? The previous file, if any, is untouched"
+            ) from err
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
 
     @classmethod
     def from_checkpoint(

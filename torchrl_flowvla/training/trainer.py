@@ -406,12 +406,23 @@ class Trainer:
         }
         path = directory / f"ckpt-{self.step:08d}.pt"
         tmp = path.with_name(f".{path.name}.tmp")
-        torch.save(state, tmp)
-        os.replace(tmp, path)
-        pointer = directory / "last"
         tmp_pointer = directory / ".last.tmp"
-        tmp_pointer.write_text(path.name)
-        os.replace(tmp_pointer, pointer)
+        try:  # a full disk (EFBIG, ENOSPC) leaves the previous checkpoint and pointer
+            torch.save(state, tmp)
+            os.replace(tmp, path)
+            tmp_pointer.write_text(path.name)
+            os.replace(tmp_pointer, directory / "last")
+        except (OSError, RuntimeError) as err:  # torch reports a full disk as a RuntimeError
+            tmp.unlink(missing_ok=True)
+            tmp_pointer.unlink(missing_ok=True)
+            raise OSError(
+                f"writing the checkpoint {path} failed ({err}): is the disk full or a "
+                "file-size limit reached? The previous checkpoint and 'last' are untouched"
+            ) from err
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            tmp_pointer.unlink(missing_ok=True)
+            raise
         every = self.config.keep_every
         for old in sorted(directory.glob("ckpt-*.pt"))[: -self.config.keep_last]:
             if every is not None and int(old.stem.split("-")[1]) % every == 0:
