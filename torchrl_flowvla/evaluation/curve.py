@@ -23,7 +23,8 @@ import torch
 
 from torchrl_flowvla.cli import parse_options
 from torchrl_flowvla.envs.suites import resolve_suite_version
-from torchrl_flowvla.evaluation.closed_loop import EvalConfig, Evaluator
+from torchrl_flowvla.evaluation.closed_loop import Evaluator
+from torchrl_flowvla.evaluation.config import EvalConfig
 from torchrl_flowvla.evaluation.tables import success_rates
 from torchrl_flowvla.io import save_figure, write_json
 from torchrl_flowvla.policies.checkpoint import load_policy

@@ -29,7 +29,7 @@ from torchrl_flowvla.components import make_time_sampler
 from torchrl_flowvla.data.tabletop_dataset import dataset_suite_version
 from torchrl_flowvla.envs import SUITES
 from torchrl_flowvla.envs.suites import resolve_suite_version
-from torchrl_flowvla.evaluation.closed_loop import EvalConfig
+from torchrl_flowvla.evaluation.config import EvalConfig
 from torchrl_flowvla.evaluation.tables import (
     paired_comparison,
     paired_table,

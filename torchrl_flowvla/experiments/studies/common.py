@@ -25,7 +25,8 @@ from torchrl_flowvla.components import make_time_sampler
 from torchrl_flowvla.data.tabletop_dataset import dataset_suite_version
 from torchrl_flowvla.envs import SUITES
 from torchrl_flowvla.envs.suites import resolve_suite_version
-from torchrl_flowvla.evaluation.closed_loop import EvalConfig, Evaluator
+from torchrl_flowvla.evaluation.closed_loop import Evaluator
+from torchrl_flowvla.evaluation.config import EvalConfig
 from torchrl_flowvla.evaluation.tables import EPISODE, paired_comparison, result_rows, success_rates
 from torchrl_flowvla.experiments import tabletop
 from torchrl_flowvla.experiments.claims import Claim

@@ -8,13 +8,9 @@ import json
 from collections.abc import Mapping
 from pathlib import Path
 
-from torchrl_flowvla.evaluation.closed_loop import (
-    EvalConfig,
-    Evaluator,
-    probe_observation,
-    query_latency,
-    torch_threads,
-)
+from torchrl_flowvla.evaluation.closed_loop import Evaluator
+from torchrl_flowvla.evaluation.config import EvalConfig
+from torchrl_flowvla.evaluation.latency import probe_observation, query_latency, torch_threads
 from torchrl_flowvla.evaluation.tables import (
     paired_table,
     result_rows,

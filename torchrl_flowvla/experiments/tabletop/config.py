@@ -20,9 +20,7 @@ from torchrl_flowvla.data.lerobot_format import is_lerobot_dataset
 from torchrl_flowvla.envs import get_task
 from torchrl_flowvla.envs.libero import LIBERO_SUITES, check_libero_job
 from torchrl_flowvla.envs.suites import resolve_suite_version
-from torchrl_flowvla.evaluation.closed_loop import (
-    EvalConfig,
-)
+from torchrl_flowvla.evaluation.config import EvalConfig
 from torchrl_flowvla.experiments.schema import ClosedLoopSection, TabletopRunConfig
 from torchrl_flowvla.policies import FlowVLAConfig
 from torchrl_flowvla.training.trainer import TrainerConfig

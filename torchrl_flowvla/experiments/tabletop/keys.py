@@ -8,9 +8,7 @@ from collections.abc import Mapping
 from omegaconf import DictConfig, OmegaConf
 
 from torchrl_flowvla.components import make_time_sampler
-from torchrl_flowvla.evaluation.closed_loop import (
-    EvalConfig,
-)
+from torchrl_flowvla.evaluation.config import EvalConfig
 from torchrl_flowvla.experiments.schema import TabletopRunConfig
 from torchrl_flowvla.io import (
     digest,
