@@ -14,16 +14,11 @@ import sys
 import textwrap
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-
 from torchrl_flowvla.cli import parse_options
-from torchrl_flowvla.envs.perturbations import PERTURBATIONS  # noqa: E402
-from torchrl_flowvla.envs.tabletop import TabletopEnv  # noqa: E402
-from torchrl_flowvla.envs.tasks import SUITES, TASKS_PER_SUITE  # noqa: E402
-from torchrl_flowvla.io import save_figure  # noqa: E402
+from torchrl_flowvla.envs.perturbations import PERTURBATIONS
+from torchrl_flowvla.envs.tabletop import TabletopEnv
+from torchrl_flowvla.envs.tasks import SUITES, TASKS_PER_SUITE
+from torchrl_flowvla.io import save_figure
 
 
 def first_frames(
@@ -60,6 +55,8 @@ def _blank(ax, text: str = "") -> None:
 
 
 def task_sheet(out: Path, image_size: int = 64) -> Path:
+    import matplotlib.pyplot as plt  # here, not at import: importing changes nothing
+
     fig, axes = plt.subplots(2 * len(SUITES), TASKS_PER_SUITE, figsize=(15, 13))
     for s, suite in enumerate(SUITES):
         for t in range(TASKS_PER_SUITE):
@@ -79,6 +76,8 @@ def task_sheet(out: Path, image_size: int = 64) -> Path:
 
 
 def probe_sheet(out: Path, perturbation: str, image_size: int = 64, task: int = 1) -> Path:
+    import matplotlib.pyplot as plt  # here, not at import: importing changes nothing
+
     fig, axes = plt.subplots(len(SUITES), 4, figsize=(8.5, 10))
     titles = ("agentview", f"agentview: {perturbation}", "wrist", f"wrist: {perturbation}")
     for s, suite in enumerate(SUITES):
@@ -115,6 +114,8 @@ def probe_sheet(out: Path, perturbation: str, image_size: int = 64, task: int = 
 def varied_sheet(out: Path, image_size: int = 64, task: int = 1, episodes: int = 6) -> Path:
     """The varied set: agentview at the first ``episodes`` init states of task ``task`` of
     each suite, each titled with its factors and strengths."""
+    import matplotlib.pyplot as plt  # here, not at import: importing changes nothing
+
     from torchrl_flowvla.envs.perturbations import varied_factors
     from torchrl_flowvla.envs.tasks import get_task
 
