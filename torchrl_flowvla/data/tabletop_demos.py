@@ -72,8 +72,14 @@ from torchrl_flowvla.data.tabletop_dataset import (  # noqa: F401  (the names' o
     seal_manifest,
 )
 from torchrl_flowvla.envs import SUITES, TabletopEnv, get_task, task_id
-from torchrl_flowvla.envs.suites import SUITE_VERSION, check_suite_version
-from torchrl_flowvla.envs.tasks import ACTION_DIM, N_INIT_STATES, STATE_DIM, TASKS_PER_SUITE
+from torchrl_flowvla.envs.suites import (
+    ACTION_DIM,
+    N_INIT_STATES,
+    STATE_DIM,
+    SUITE_VERSION,
+    TASKS_PER_SUITE,
+    check_suite_version,
+)
 from torchrl_flowvla.io import DatasetError, atomic_write_text, write_json
 
 

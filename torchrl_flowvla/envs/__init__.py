@@ -5,8 +5,8 @@ headless EGL: :mod:`torchrl_flowvla.envs.rendering`); importing sets no environm
 """
 
 from torchrl_flowvla.envs.perturbations import PERTURBATIONS
+from torchrl_flowvla.envs.suites import STEP_LIMITS, SUITES, TASKS_PER_SUITE, get_task, suite_tasks
 from torchrl_flowvla.envs.tabletop import TabletopEnv, make_env, task_id
-from torchrl_flowvla.envs.tasks import STEP_LIMITS, SUITES, TASKS_PER_SUITE, get_task, suite_tasks
 
 __all__ = [
     "PERTURBATIONS",

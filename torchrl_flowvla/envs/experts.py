@@ -14,7 +14,9 @@ from __future__ import annotations
 import numpy as np
 
 from torchrl_flowvla.envs import scene as sc
-from torchrl_flowvla.envs.tasks import MAX_DELTA, Subgoal, TaskSpec, gripper_state, object_pose
+from torchrl_flowvla.envs.predicates import object_pose
+from torchrl_flowvla.envs.suites import MAX_DELTA, Subgoal, TaskSpec
+from torchrl_flowvla.envs.task import gripper_state
 
 OPEN, CLOSE = -1.0, 1.0
 

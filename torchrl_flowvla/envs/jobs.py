@@ -16,7 +16,7 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
-from torchrl_flowvla.envs import tasks as T
+from torchrl_flowvla.envs import suites as T
 
 Job = tuple[str, int, int]
 

@@ -43,8 +43,8 @@ import re
 import numpy as np
 
 from torchrl_flowvla.envs import scene as sc
-from torchrl_flowvla.envs.suites import OBJECT_SLOTS_V1_NOISE
-from torchrl_flowvla.envs.tasks import (
+from torchrl_flowvla.envs.suites import (
+    OBJECT_SLOTS_V1_NOISE,
     TaskSpec,
     in_zone,
     init_state_seed,

@@ -16,8 +16,8 @@ from pathlib import Path
 
 from torchrl_flowvla.cli import parse_options
 from torchrl_flowvla.envs.perturbations import PERTURBATIONS
+from torchrl_flowvla.envs.suites import SUITES, TASKS_PER_SUITE
 from torchrl_flowvla.envs.tabletop import TabletopEnv
-from torchrl_flowvla.envs.tasks import SUITES, TASKS_PER_SUITE
 from torchrl_flowvla.io import save_figure
 
 
@@ -117,7 +117,7 @@ def varied_sheet(out: Path, image_size: int = 64, task: int = 1, episodes: int =
     import matplotlib.pyplot as plt  # here, not at import: importing changes nothing
 
     from torchrl_flowvla.envs.perturbations import varied_factors
-    from torchrl_flowvla.envs.tasks import get_task
+    from torchrl_flowvla.envs.suites import get_task
 
     fig, axes = plt.subplots(len(SUITES), episodes, figsize=(1.6 * episodes, 7.5))
     for s, suite in enumerate(SUITES):

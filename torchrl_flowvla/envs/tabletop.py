@@ -35,7 +35,7 @@ from tensordict import NonTensorData, TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase
 
-from torchrl_flowvla.envs import tasks as T
+from torchrl_flowvla.envs import suites as T
 from torchrl_flowvla.envs.experts import ScriptedExpert
 from torchrl_flowvla.envs.jobs import EpisodeQueue
 from torchrl_flowvla.envs.perturbations import (
@@ -45,6 +45,7 @@ from torchrl_flowvla.envs.perturbations import (
     make_varied_variant,
 )
 from torchrl_flowvla.envs.rendering import make_renderer, release_gl_context
+from torchrl_flowvla.envs.task import TabletopTask, make_control_env, make_physics
 
 CAMERAS = ("agentview", "wrist")
 INIT_STATE_MODES = ("cycle", "fixed", "random")
@@ -206,9 +207,9 @@ class TabletopEnv(EnvBase):
         self.instruction = variant.instruction
         self.init_states = variant.init_states
         self.max_steps = self._max_steps_arg or spec.step_limit
-        self.physics = T.make_physics(variant.spec, variant.look, self.image_size)
-        self.dm_task = T.TabletopTask(variant.spec, variant.goals)
-        self.dm_env = T.make_control_env(self.physics, self.dm_task)
+        self.physics = make_physics(variant.spec, variant.look, self.image_size)
+        self.dm_task = TabletopTask(variant.spec, variant.goals)
+        self.dm_env = make_control_env(self.physics, self.dm_task)
         if self._renderer is not None:
             self._renderer.close()
         self._renderer = make_renderer(self.physics.model.ptr, self.image_size, self.image_size)

@@ -9,7 +9,7 @@ from collections.abc import Sequence
 from torchrl_flowvla._checks import is_int
 from torchrl_flowvla.components.samplers import check_noise_scale
 from torchrl_flowvla.envs import SUITES, TASKS_PER_SUITE, get_task
-from torchrl_flowvla.envs import tasks as T
+from torchrl_flowvla.envs import suites as T
 from torchrl_flowvla.envs.jobs import check_jobs
 from torchrl_flowvla.envs.libero import (
     LIBERO_N_TASKS,

@@ -79,7 +79,7 @@ def paired_comparison(
 def _suites(rows: Sequence[dict]) -> list[str]:
     """The rows' suites in the benchmark's order: the tabletop suites, then real LIBERO's."""
     from torchrl_flowvla.envs.libero import LIBERO_SUITES
-    from torchrl_flowvla.envs.tasks import SUITES
+    from torchrl_flowvla.envs.suites import SUITES
 
     present = {r["suite"] for r in rows}
     return [s for s in (*SUITES, *LIBERO_SUITES) if s in present]
