@@ -61,6 +61,8 @@ PAPER = {
 def eval_fields(cfg: DictConfig, schedule: str) -> dict:
     fs = [1] if schedule in {make_time_sampler(s).spec for s in cfg.one_step_only} else cfg.fs
     c = OmegaConf.to_container(cfg.closed_loop, resolve=True)
+    unset = {"suite_version": None, "noise_scale": 1.0}  # left to the run (its demos' version)
+    c = {k: v for k, v in c.items() if not (k in unset and v == unset[k])}
     return {**c, "fs": [int(f) for f in fs]}
 
 

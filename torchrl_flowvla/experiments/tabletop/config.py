@@ -82,6 +82,8 @@ def compose_config(
     cfg.out_dir = f"runs/{NAME}/{preset}"
     cfg = OmegaConf.merge(cfg, OmegaConf.load(path))
     OmegaConf.set_struct(cfg, True)  # a key outside the schema is refused, as Hydra does
+    if isinstance(cfg.closed_loop, DictConfig):  # untyped in the schema: eval_config checks
+        OmegaConf.set_struct(cfg.closed_loop, False)  # its keys against ClosedLoopSection
     for key, value in (values or {}).items():
         OmegaConf.update(cfg, key, value)
     for override in OverridesParser.create().parse_overrides([str(o) for o in overrides]):
