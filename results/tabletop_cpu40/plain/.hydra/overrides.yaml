@@ -1,0 +1,5 @@
+- preset=cpu40
+- data.path=/tmp/demos_s2
+- out_dir=results/tabletop_cpu40/plain
+- threads=1
+- logger=csv
