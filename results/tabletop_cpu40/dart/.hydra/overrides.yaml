@@ -1,0 +1,5 @@
+- preset=cpu40
+- data.path=/tmp/demos_s2_dart01
+- out_dir=results/tabletop_cpu40/dart
+- threads=1
+- logger=csv
