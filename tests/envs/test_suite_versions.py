@@ -164,3 +164,7 @@ def test_the_recipe_refuses_demos_of_another_version(tmp_path):
     assert eval_config(cfg, 2).suite_version == 1  # a probe: another version than the demos'
     cfg40 = compose_config("cpu40", [f"data.path={tmp_path}"])
     assert cfg40.data.suite_version == 2 and eval_config(cfg40).suite_version == 2
+    with pytest.raises(
+        DatasetError, match="dart_noise=0.0, the config asks for data.dart_noise=0.1"
+    ):
+        check_dataset(demos, cfg40)  # cpu40 trains on DART demos; these are plain

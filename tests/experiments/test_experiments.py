@@ -32,6 +32,28 @@ def hydra_compose(preset: str, overrides: list[str]) -> dict:
     return out
 
 
+#: the version-2 demo sets of preset cpu40 (plain, and DART at noise 0.1: long/9 keeps 14)
+DATASET_V2 = {**DATASET, "committed_steps": 210218, "suite_version": 2}
+DATASET_V2_DART = {**DATASET, "committed_steps": 203949, "dart_noise": 0.1, "suite_version": 2}
+
+
+@pytest.mark.parametrize(
+    "dataset, overrides, key",
+    [
+        (DATASET_V2_DART, [], "a41c36c68748"),
+        (DATASET_V2, ["data.dart_noise=0.0"], "bb5456b010d8"),
+    ],
+)
+def test_the_cpu40_committed_runs_are_found(dataset, overrides, key):
+    """The two cpu40 runs (results/tabletop_cpu40/{dart,plain}) under the preset as it is
+    now: data.suite_version and data.dart_noise, recorded by the dataset, stay out of the
+    key."""
+    cfg = tabletop.compose_config("cpu40", ["data.path=/unused", "threads=1", *overrides])
+    assert tabletop.run_key(cfg, dataset) == key
+    plain = "plain" if "dart_noise" not in dataset else "dart"
+    assert (ROOT / "results" / "tabletop_cpu40" / plain / "runs" / key / "policy.pt").exists()
+
+
 @pytest.mark.parametrize("preset", ["ci", "quick", "cpu", "paper_tiny"])
 def test_compose_config_is_hydras_composition(preset):
     overrides = [

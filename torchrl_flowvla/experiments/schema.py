@@ -193,6 +193,11 @@ class DataSection:
     #: null: the dataset's own (SUITE_VERSION when it is written). Not hashed: the dataset's
     #: config, which the run key holds, records it.
     suite_version: Optional[int] = None  # noqa: UP045
+    #: DART demos (tabletop_demos dart_noise): the noise std the demos must have been
+    #: written with, and that a missing set is written with (0: plain demos); null: the
+    #: dataset's own (plain when written). Not hashed, like suite_version: the dataset's
+    #: config records it.
+    dart_noise: Optional[float] = None  # noqa: UP045
     holdout: float = 0.1  # fraction of each task's episodes held out (whole episodes)
     split_seed: int = 0
     #: training-time DrQ random shift, pixels (0: off); never at evaluation

@@ -51,6 +51,7 @@ def open_demos(cfg: DictConfig, *, write: bool = True) -> DemoSource:
             tasks=[int(t) for t in cfg.data.tasks],
             n_per_task=int(cfg.data.n_per_task),
             suite_version=resolve_suite_version(cfg.data.get("suite_version")),
+            dart_noise=float(cfg.data.get("dart_noise") or 0.0),
         )
     return TabletopDemos(path)
 
@@ -73,6 +74,13 @@ def check_dataset(demos: DemoSource, cfg: DictConfig) -> None:
                 f"torchrl_flowvla.data.tabletop_demos out=DIR suite_version={want_version}) "
                 "or set data.suite_version=null (the dataset's own)"
             )
+    want_dart = cfg.data.get("dart_noise")
+    have_dart = float(data_cfg.get("dart_noise", 0.0))
+    if isinstance(demos, TabletopDemos) and want_dart is not None and have_dart != want_dart:
+        raise DatasetError(
+            f"{demos.path} holds demos written with dart_noise="
+            f"{data_cfg.get('dart_noise', 0.0)}, the config asks for data.dart_noise={want_dart}"
+        )
     if isinstance(demos, TabletopDemos) and int(data_cfg["n_per_task"]) != int(cfg.data.n_per_task):
         raise DatasetError(
             f"{demos.path} holds {data_cfg['n_per_task']} demos per task, the config asks for "

@@ -37,7 +37,8 @@ def run_key(cfg: DictConfig, dataset: Mapping) -> str:
     keep["schedule"] = make_time_sampler(cfg.schedule).spec
     for name in ("path", "write_if_missing", "image_size", "action_dim"):
         keep["data"].pop(name)
-    keep["data"].pop("suite_version", None)  # the dataset's config records it
+    keep["data"].pop("suite_version", None)  # the dataset's config records both
+    keep["data"].pop("dart_noise", None)
     keep["train"].pop("stop_after")
     keep["train"].pop("keep_every", None)  # which checkpoints stay on disk, not the weights
     if keep["data"].get("early_steps", 0) == 0 or keep["data"].get("early_weight", 1) == 1:
