@@ -14,6 +14,11 @@ RECIPE = ROOT / "recipes" / "tabletop_schedules" / "run.py"
 recipe = load_recipe("tabletop_schedules")
 
 
+#: a second training seed of uniform and a headline cell on more init states
+EXTRA = ("extra_seeds=[1]", "seed_schedules=[uniform]", "headline=[uniform@1,uniform@10]",
+         "headline_init_states=3")  # fmt: skip
+
+
 def run(*overrides):
     return run_recipe("tabletop_schedules/run.py", *overrides)
 
@@ -21,14 +26,18 @@ def run(*overrides):
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
     out = tmp_path_factory.mktemp("schedules")
-    done = run("preset=ci", f"out_dir={out}", "schedules=[uniform,pure_noise]", "parallel_runs=2")
+    done = run("preset=ci", f"out_dir={out}", "schedules=[uniform,pure_noise]", "parallel_runs=2",
+               *EXTRA)  # fmt: skip
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     return out, done.stdout
 
 
 def test_each_schedule_is_trained_and_evaluated_on_the_same_episodes(study):
     out, _ = study
-    rows = json.loads((out / "results.json").read_text())["rows"]
+    every = json.loads((out / "results.json").read_text())["rows"]
+    rows = [
+        r for r in every if r["experiment"] == "tabletop_schedules" and "[" not in r["schedule"]
+    ]
     cells = {(r["schedule"], r["fs"], r["suite"]) for r in rows}
     assert cells == {
         ("uniform", 1, "goal"),
@@ -44,6 +53,25 @@ def test_each_schedule_is_trained_and_evaluated_on_the_same_episodes(study):
     assert "(4) pure noise is competitive" in summary and "McNemar p" in summary
     assert "First bar (uniform, fs=10, mean over goal >= 60%): 0.0%" in summary  # ci: meaningless
     assert (out / "figure_schedules.png").stat().st_size > 0
+
+
+def test_a_second_seed_and_the_headline_cells_are_reported_beside_the_table(study):
+    out, _ = study
+    every = json.loads((out / "results.json").read_text())["rows"]
+    seed = {
+        (r["fs"], r["suite"], r["n"]) for r in every if r["schedule"] == "uniform [train.seed=1]"
+    }
+    assert seed == {(1, "goal", 4), (10, "goal", 4), (1, "all", 4), (10, "all", 4)}
+    head = [r for r in every if r["experiment"] == "tabletop_schedules_headline"]
+    assert {(r["schedule"], r["fs"], r["n"]) for r in head} == {
+        ("uniform", 1, 6),
+        ("uniform", 10, 6),
+    }
+    summary = (out / "summary.md").read_text()
+    assert "## Training seeds" in summary and "| uniform [train.seed=1] | 10 |" in summary
+    assert "## Headline cells: 6 episodes each (init states 0..2)" in summary
+    assert "| uniform fs=1 | uniform fs=10 |" in summary
+    assert len(json.loads((out / "results.json").read_text())["policies"]) == 3
 
 
 def test_a_rerun_reads_every_cell_from_the_cache(study):
@@ -89,6 +117,16 @@ def test_another_studys_cell_on_the_same_policy_is_not_read_as_this_table(study)
         (["fs=[0,10]"], "fs must be an integer >= 1"),
         (["train_overrides=[steps]"], "key=value"),
         (["parallel_runs=0"], "parallel_runs must be an integer >= 1"),
+        (["extra_seeds=[1,1]"], "extra_seeds must be distinct integers >= 0"),
+        (["extra_seeds=[-1]"], "extra_seeds must be distinct integers >= 0"),
+        (["extra_seeds=[0]"], "the preset's own train.seed"),
+        (["extra_seeds=[1]", "seed_schedules=['shift(16)']"], "seed_schedules must name"),
+        (["headline=[uniform]"], "headline entries are schedule@fs"),
+        (["headline=['uniform@x']"], "headline entries are schedule@fs"),
+        (["headline=['uniform@3']"], "is not a cell of the study"),
+        (["headline=['shift(8)@1']"], "is not a cell of the study"),
+        (["headline=['uniform@1','uniform@1']"], "twice"),
+        (["headline=['uniform@1']", "headline_init_states=0"], "headline_init_states"),
     ],
 )
 def test_bad_config_is_refused_before_training(overrides, match):
@@ -146,3 +184,19 @@ def test_the_schedule_claims_are_decided_by_code_and_their_sentences_read_back(s
     for c in made:
         back = Claim.parse(str(c))
         assert (back.text, back.holds) == (c.text, c.holds), str(c)
+
+
+@pytest.mark.parametrize("one_step", [0.9, 0.1])
+def test_the_headline_claim_is_a_paired_test_of_shift4_fs1_against_uniform_fs10(one_step):
+    from torchrl_flowvla.experiments.claims import Claim
+
+    s4 = "shift(4.0, uniform)"
+    rows = _paired({("uniform", 10): 0.5, (s4, 1): one_step, (s4, 10): 0.5})
+    made = recipe.headline_claims(rows)
+    assert [c.text[:3] for c in made] == ["(H)", "(2)"]
+    assert made[0].holds is (one_step > 0.5) and made[1].holds is (one_step > 0.5)
+    assert "(headline cells)" in made[1].text
+    for c in made:
+        back = Claim.parse(str(c))
+        assert (back.text, back.holds) == (c.text, c.holds), str(c)
+    assert recipe.headline_claims(_paired({("uniform", 1): 0.5})) == []

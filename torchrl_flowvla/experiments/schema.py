@@ -276,6 +276,15 @@ class SchedulesConfig:
     #: more tabletop_vla overrides, e.g. ["train.steps=12000"]
     train_overrides: list[str] = dataclasses.field(default_factory=list)
     closed_loop: ScheduleCellsSection = dataclasses.field(default_factory=ScheduleCellsSection)  # type: ignore[valid-type]
+    #: more training seeds (``train.seed``) of the schedules in ``seed_schedules``: each
+    #: policy trained again and evaluated on the same cells, so the summary shows how much
+    #: of a difference is training noise (the table and the claims stay on the preset's seed)
+    extra_seeds: list[int] = dataclasses.field(default_factory=list)
+    seed_schedules: list[str] = dataclasses.field(default_factory=lambda: ["uniform", "shift(4)"])
+    #: the headline cells, ``schedule@fs`` (e.g. ``shift(4)@1``), evaluated again on
+    #: ``headline_init_states`` init states per task, paired with one another
+    headline: list[str] = dataclasses.field(default_factory=list)
+    headline_init_states: int = 50  # LIBERO's protocol
 
 
 @dataclasses.dataclass

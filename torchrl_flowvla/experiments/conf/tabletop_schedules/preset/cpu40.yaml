@@ -12,3 +12,10 @@ closed_loop:
   tasks: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]
   init_states: 10
   workers: 1
+# a second training seed of uniform and shift(4), each evaluated on the same cells: the
+# training noise the table's differences stand against
+extra_seeds: [1]
+seed_schedules: [uniform, shift(4)]
+# the headline cells again on init states 0-49 of all 40 tasks (2000 paired episodes each)
+headline: ["uniform@10", "shift(4)@1", "shift(4)@10"]
+headline_init_states: 50
