@@ -42,7 +42,18 @@ CONFIGS = {  # short name (the ``configs`` option) -> FlowVLAConfig overrides
         "tokens_per_camera": 36,
     },
 }
-MODES = ("fp32", "bf16", "bf16_encoders", "channels_last", "compile", "compile_loss")
+MODES = (
+    "fp32",
+    "bf16",
+    "bf16_encoders",
+    "channels_last",
+    "compile",
+    "compile_loss",
+    "sdpa_math",  # the head's attention through SDPA's math backend, not CPU flash attention
+    "fused_adamw",  # AdamW(fused=True): one kernel over every parameter
+    "foreach_adamw",  # AdamW(foreach=True): the multi-tensor path
+    "flush_denormal",  # torch.set_flush_denormal(True)
+)
 
 
 def build(demos, overrides, seed=0):
@@ -55,7 +66,11 @@ def build(demos, overrides, seed=0):
 
 def run_mode(demos, overrides, mode, batches, steps):
     policy, loss = build(demos, overrides)
-    opt = torch.optim.AdamW(policy.parameters(), lr=3e-4, betas=(0.9, 0.95), weight_decay=1e-10)
+    kind = {"fused_adamw": {"fused": True}, "foreach_adamw": {"foreach": True}}.get(mode, {})
+    opt = torch.optim.AdamW(
+        policy.parameters(), lr=3e-4, betas=(0.9, 0.95), weight_decay=1e-10, **kind
+    )
+    torch.set_flush_denormal(mode == "flush_denormal")
     if mode == "channels_last":
         policy.encoder.cameras.to(memory_format=torch.channels_last)
         batches = [
@@ -76,6 +91,10 @@ def run_mode(demos, overrides, mode, batches, steps):
             cam.forward = wrapped
             handles.append(cam)
     ctx = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if whole else contextlib.nullcontext
+    if mode == "sdpa_math":
+        from torch.nn.attention import SDPBackend, sdpa_kernel
+
+        ctx = lambda: sdpa_kernel(SDPBackend.MATH)  # noqa: E731
     losses = []
 
     if mode == "compile":
@@ -98,6 +117,7 @@ def run_mode(demos, overrides, mode, batches, steps):
     for i in range(steps):
         losses.append(step(batches[(3 + i) % len(batches)]))
     rate = steps / (time.perf_counter() - start)
+    torch.set_flush_denormal(False)
     return rate, sum(losses) / len(losses), sum(p.numel() for p in policy.parameters())
 
 
