@@ -4,7 +4,8 @@ training-time image augmentation), and the held-out episode split (:func:`split_
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
-from typing import TYPE_CHECKING
+from pathlib import Path
+from typing import Protocol, runtime_checkable
 
 import torch
 from tensordict import NonTensorStack, TensorDict
@@ -18,8 +19,22 @@ from torchrl.envs import ActionChunkTransform
 from torchrl_flowvla._checks import is_int, is_real
 from torchrl_flowvla.io import DatasetError
 
-if TYPE_CHECKING:  # annotations only: source.py imports this module
-    from torchrl_flowvla.data.source import DemoSource
+
+@runtime_checkable
+class StepSource(Protocol):
+    """What a :class:`ChunkLoader` reads of a demo dataset: its steps back to back in
+    ``storage`` and its ``manifest`` (the layout is in :mod:`torchrl_flowvla.data.source`,
+    whose :class:`~torchrl_flowvla.data.source.DemoSource` adds the loader itself)."""
+
+    path: Path
+    storage: object
+    manifest: dict
+    norm_stats: dict
+
+    def __len__(self) -> int: ...
+
+    def instruction(self, tid: int) -> str: ...
+
 
 SAMPLING_MODES = ("steps", "episodes")
 #: the stored camera keys that training-time augmentation touches
@@ -123,7 +138,7 @@ class ChunkLoader:
 
     def __init__(
         self,
-        demos: DemoSource,
+        demos: StepSource,
         horizon: int,
         batch_size: int,
         *,
@@ -270,7 +285,7 @@ class ChunkLoader:
         self.generator.set_state(state["generator"])
 
 
-def target_table(demos: DemoSource) -> torch.Tensor:
+def target_table(demos: StepSource) -> torch.Tensor:
     """``[max episode + 1, 2]`` float32: each stored episode's named object's table position
     (metres) at its start, from its task's init-state stream (a tabletop dataset only)."""
     from torchrl_flowvla.envs import get_task
@@ -300,7 +315,7 @@ def target_table(demos: DemoSource) -> torch.Tensor:
 
 
 def split_episodes(
-    demos: DemoSource,
+    demos: StepSource,
     holdout: float,
     *,
     seed: int = 0,

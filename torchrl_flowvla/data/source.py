@@ -13,26 +13,17 @@ env) all satisfy it: ``storage`` holds the steps back to back (canonical VLA key
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Protocol, runtime_checkable
 
-from torchrl_flowvla.data.chunk_loader import ChunkLoader
+from torchrl_flowvla.data.chunk_loader import ChunkLoader, StepSource
 
 __all__ = ["DemoSource", "DemoSourceMixin"]
 
 
 @runtime_checkable
-class DemoSource(Protocol):
-    """A dataset the recipes train from (see the module docstring for the layout)."""
-
-    path: Path
-    storage: object
-    manifest: dict
-    norm_stats: dict
-
-    def __len__(self) -> int: ...
-
-    def instruction(self, tid: int) -> str: ...
+class DemoSource(StepSource, Protocol):
+    """A dataset the recipes train from (see the module docstring for the layout): a
+    :class:`~torchrl_flowvla.data.chunk_loader.StepSource` that makes its own loader."""
 
     def chunk_loader(self, horizon: int, batch_size: int, **kwargs) -> ChunkLoader: ...
 

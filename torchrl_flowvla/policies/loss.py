@@ -4,7 +4,7 @@ the physical-dims mask and the chunk-padding mask)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import Any, Protocol
 
 import torch
 from tensordict import TensorDictBase
@@ -20,10 +20,25 @@ from torchrl_flowvla.policies.modules import (
     SchemaError,
 )
 
-if TYPE_CHECKING:
-    from torchrl_flowvla.policies.flow_vla import FlowVLAPolicy
-
 __all__ = ["FlowVLALoss"]
+
+
+class LossPolicy(Protocol):
+    """What :class:`FlowVLALoss` reads of its policy (a
+    :class:`~torchrl_flowvla.policies.flow_vla.FlowVLAPolicy`, which builds it): this module
+    needs no import of the policy's, so the two do not import each other."""
+
+    config: Any  # FlowVLAConfig
+
+    def velocity_network(self) -> torch.nn.Module: ...
+
+    def condition_encoder(self) -> torch.nn.Module: ...
+
+    def compile_targets(self) -> list[torch.nn.Module]: ...
+
+    def check_observation(self, tensordict: TensorDictBase) -> None: ...
+
+    def normalize_chunk(self, chunk: torch.Tensor) -> torch.Tensor: ...
 
 
 class FlowVLALoss(FlowMatchingLoss):
@@ -43,7 +58,7 @@ class FlowVLALoss(FlowMatchingLoss):
 
     default_keys = _AcceptedKeys
 
-    def __init__(self, policy: FlowVLAPolicy, time_sampler, **kwargs) -> None:
+    def __init__(self, policy: LossPolicy, time_sampler, **kwargs) -> None:
         cfg = policy.config
         mask = None
         if not cfg.supervise_padded and cfg.model_action_dim > cfg.action_dim:
