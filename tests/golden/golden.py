@@ -1,5 +1,6 @@
 """What the golden references pin, computed by today's code: the default policy's
-parameters, its loss on a fixed batch, and the chunk loader's first batch.
+parameters, its loss on a fixed batch, the chunk loader's first batch, and a ci-preset
+``tabletop_vla`` training's run key and logged losses.
 
     python tests/golden/golden.py          # rewrites tests/golden/default_path.json
 
@@ -90,6 +91,25 @@ def write_golden_demos(path) -> None:
     write_demos(path, suites=["goal"], tasks=[8], n_per_task=2, progress=False, num_workers=1)
 
 
+def training_record(out_dir) -> dict:
+    """The ci preset of ``tabletop_vla`` trained in ``out_dir`` (its demos written there):
+    the run key and each logged step's loss and gradient norm."""
+    from torchrl_flowvla.experiments import tabletop
+    from torchrl_flowvla.experiments.tabletop.run import train_policy
+
+    cfg = tabletop.compose_config("ci", [], {"out_dir": str(out_dir), "logger": "none"})
+    run = train_policy(cfg)
+    return {
+        "ci_training": {
+            "run": run.results["run"],
+            "history": [
+                {"step": h["step"], "loss": h["loss"], "grad_norm": h["grad_norm"]}
+                for h in run.results["history"]
+            ],
+        }
+    }
+
+
 if __name__ == "__main__":
     import tempfile
 
@@ -97,5 +117,6 @@ if __name__ == "__main__":
     with tempfile.TemporaryDirectory() as tmp:
         write_golden_demos(Path(tmp) / "demos")
         record |= loader_record(Path(tmp) / "demos")
+        record |= training_record(Path(tmp) / "ci")
     GOLDEN.write_text(json.dumps(record, indent=2) + "\n")
     print(json.dumps(record, indent=2))
