@@ -71,9 +71,7 @@ def batched_steps_per_s(policy, workers: int, steps: int, *, fs: int | None) -> 
     the policy in this process. Env steps/s over all workers; ``fs=None``: constant action."""
     with tempfile.TemporaryDirectory() as root:
         env = make_eval_workers(policy, EpisodeQueue(root, _jobs(10_000)), workers)
-        actor = make_eval_actor(policy, 10, seed=0)
-        if fs is not None:
-            policy.fs = fs
+        actor = make_eval_actor(policy, 10, fs=fs, seed=0)
         td = env.reset()
         zero = torch.zeros(*env.batch_size, 4)
         for k in range(WARMUP + steps):
@@ -102,8 +100,7 @@ def collector_steps_per_s(policy, workers: int, steps: int, *, fs: int | None) -
         if fs is None:
             actor = TensorDictModule(_ZeroAction(), [("observation", "state")], ["action"])
         else:
-            policy.fs = fs
-            actor = make_eval_actor(policy, 10, seed=0)
+            actor = make_eval_actor(policy, 10, fs=fs, seed=0)
         collector = MultiSyncCollector(
             [make] * workers, actor, frames_per_batch=100 * workers, total_frames=-1
         )

@@ -172,7 +172,26 @@ def test_every_job_runs_once_per_fs_with_its_row(evaluated):
         assert r["steps"] == 12 and r["success"] is False  # an untrained policy, 12-step limit
         assert r["wall_s"] > 0 and len(r["final_state"]) == 8
     assert len(list((out / "videos").glob("*.mp4"))) == 4  # first init of each task, per fs
-    assert policy.fs == policy.config.fs  # restored after the run
+    assert policy.fs == policy.config.fs
+
+
+def test_fs_is_a_per_call_argument_never_written_on_the_policy(tmp_path, monkeypatch):
+    """Each pass asks the policy for its fs through the call (``StepsQuery``), and the
+    policy's ``fs`` is read-only: an evaluation cannot leave its choice behind."""
+    policy = tiny_policy()
+    with pytest.raises(AttributeError):
+        policy.fs = 3
+    seen = []
+    forward = FlowVLAPolicy.forward
+
+    def spy(self, td, **kwargs):
+        seen.append(kwargs.get("fs"))
+        return forward(self, td, **kwargs)
+
+    monkeypatch.setattr(FlowVLAPolicy, "forward", spy)
+    Evaluator(policy, quick_config(fs=[2, 1], tasks=[0], init_states=1), tmp_path).run()
+    assert seen and set(seen) == {1, 2} and seen == sorted(seen, reverse=True)  # fs=2 first
+    assert policy.fs == policy.config.fs
 
 
 def test_a_killed_evaluation_resumes_only_the_missing_episodes(evaluated, tmp_path):

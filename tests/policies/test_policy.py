@@ -372,6 +372,6 @@ def test_noise_scale_is_a_per_call_decoding_temperature():
     )
     half = pol(td.clone().set(NOISE, x0), fs=10, noise_scale=0.5)["vla_action", "chunk"]
     assert torch.equal(half, pol(td.clone().set(NOISE, 0.5 * x0), fs=10)["vla_action", "chunk"])
-    assert pol._call_noise_scale is None  # nothing stays on the policy after the call
+    assert not [k for k in vars(pol) if k.startswith("_call")]  # nothing stays on the policy
     with pytest.raises(ValueError, match="noise_scale must be a finite number >= 0"):
         pol(td.clone(), noise_scale=-1.0)

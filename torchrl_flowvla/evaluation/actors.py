@@ -14,7 +14,7 @@ from torchrl.envs import EnvBase, ParallelEnv, SerialEnv, StepCounter, Transform
 from torchrl.modules import MultiStepActorWrapper
 
 from torchrl_flowvla.components.keys import NOISE
-from torchrl_flowvla.components.samplers import check_noise_scale
+from torchrl_flowvla.components.samplers import check_flow_steps, check_noise_scale
 from torchrl_flowvla.envs import TabletopEnv
 from torchrl_flowvla.envs.jobs import EpisodeQueue
 from torchrl_flowvla.envs.suites import SUITE_VERSION
@@ -24,6 +24,7 @@ from torchrl_flowvla.policies.modules import CHUNK_KEY
 
 __all__ = [
     "EpisodeNoise",
+    "StepsQuery",
     "collector_env",
     "episode_seed",
     "make_eval_actor",
@@ -136,11 +137,33 @@ def episode_seed(seed: int, task_id: int, init_index: int, step: int) -> int:
     return int(state.generate_state(1, np.uint64)[0] >> np.uint64(1))
 
 
+class StepsQuery(TensorDictModuleBase):
+    """``policy`` queried at ``fs`` Euler steps on every call: ``fs`` is this module's
+    argument to the policy, never an attribute written on the policy, so two evaluations of
+    one policy in one process cannot see each other's choice."""
+
+    def __init__(self, policy: FlowVLAPolicy, fs: int) -> None:
+        super().__init__()
+        self.policy = policy
+        self.fs = check_flow_steps(fs)
+        self.in_keys = list(policy.in_keys)
+        self.out_keys = list(policy.out_keys)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self.policy(tensordict, fs=self.fs)
+
+
 def make_eval_actor(
-    policy: FlowVLAPolicy, replan_steps: int, *, seed: int = 0, noise_scale: float = 1.0
+    policy: FlowVLAPolicy,
+    replan_steps: int,
+    *,
+    fs: int | None = None,
+    seed: int = 0,
+    noise_scale: float = 1.0,
 ):
-    """``MultiStepActorWrapper`` over (episode noise -> policy): a query every ``r`` actions,
-    decoded from :class:`EpisodeNoise` (times ``noise_scale``)."""
+    """``MultiStepActorWrapper`` over (episode noise -> policy at ``fs`` Euler steps, its
+    ``config.fs`` when None): a query every ``r`` actions, decoded from
+    :class:`EpisodeNoise` (times ``noise_scale``)."""
     cfg = policy.config
     noise = EpisodeNoise(
         cfg.H,
@@ -149,8 +172,9 @@ def make_eval_actor(
         device=policy.action_low.device,
         scale=noise_scale,
     )
+    query = StepsQuery(policy, cfg.fs if fs is None else fs)
     return MultiStepActorWrapper(
-        TensorDictSequential(noise, policy),
+        TensorDictSequential(noise, query),
         n_steps=cfg.H,
         replan_interval=replan_steps,
         chunk_keys=[CHUNK_KEY],

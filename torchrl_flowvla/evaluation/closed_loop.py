@@ -227,7 +227,7 @@ class Evaluator:
         env = self._make_env(queue) if self.backend == "batched" else None
         bar = tqdm(total=total, initial=already, desc="episodes", disable=not self.progress)
         successes = [r["success"] for r in self.finished()]
-        fs_before, masked_before = self.policy.fs, self.policy.encoder.masked
+        masked_before = self.policy.encoder.masked
         self.policy.mask_components(self.config.mask)
         state = None
         try:
@@ -235,7 +235,6 @@ class Evaluator:
                 if not jobs:
                     continue
                 queue.load(jobs)
-                self.policy.fs = fs
                 state = PassState(fs, jobs, video_jobs(jobs, self.config.videos), bar, successes)
                 self._run_pass(queue, env, state)
         except EvaluationError:
@@ -247,7 +246,6 @@ class Evaluator:
                 f"are kept in {self.jsonl}: run it again to resume"
             ) from err
         finally:
-            self.policy.fs = fs_before
             self.policy.encoder.masked = masked_before
             bar.close()
             if hasattr(queue, "close"):
@@ -262,6 +260,7 @@ class Evaluator:
         actor = make_eval_actor(
             self.policy,
             self.config.replan,
+            fs=state.fs,
             seed=self.config.seed,
             noise_scale=self.config.noise_scale,
         )

@@ -15,7 +15,7 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 from torchrl.modules.vla import VLAWrapperBase
@@ -45,8 +45,8 @@ class FlowVLAPolicy(VLAWrapperBase):
     Reads ``("observation", "image")``, ``("observation", "wrist_image")`` (where
     configured), ``("observation", "state")`` and ``language_instruction``; writes
     ``("vla_action", "chunk")`` ``[B, H, action_dim]``, unnormalized and clipped to
-    ``[action_low, action_high]``. ``fs`` (Euler steps) is an attribute and a per-call
-    argument; a ``generator`` or a ``("flow", "x0")`` entry (``[B, H, model_action_dim]``)
+    ``[action_low, action_high]``. ``fs`` (Euler steps) is a per-call argument (its
+    default ``config.fs``, read-only as :attr:`fs`); a ``generator`` or a ``("flow", "x0")`` entry (``[B, H, model_action_dim]``)
     fixes the noise, so fs=1 and fs=10 can decode from the same ``x0``; ``noise_scale`` (the
     decoding temperature: the loop starts from ``s * x0``; 1, the paper's, by default) is a
     per-call argument too. A query runs under
@@ -101,10 +101,6 @@ class FlowVLAPolicy(VLAWrapperBase):
         self.action_norm = Normalizer(config.action_dim)
         self.register_buffer("action_low", torch.tensor(config.action_low))
         self.register_buffer("action_high", torch.tensor(config.action_high))
-        self.fs = config.fs
-        self._call_fs: int | None = None
-        self._call_generator: torch.Generator | None = None
-        self._call_noise_scale: float | None = None
         if norm_stats is not None:
             self.set_norm_stats(norm_stats)
         self._update_keys()
@@ -243,6 +239,12 @@ class FlowVLAPolicy(VLAWrapperBase):
                 )
 
     # -- the query -------------------------------------------------------------------------------
+    @property
+    def fs(self) -> int:
+        """The default number of Euler steps of a query (``config.fs``); read-only: pass
+        ``fs=`` to a call instead, so no caller's choice stays on the policy."""
+        return self.config.fs
+
     def forward(
         self,
         tensordict: TensorDictBase,
@@ -250,26 +252,37 @@ class FlowVLAPolicy(VLAWrapperBase):
         fs: int | None = None,
         generator: torch.Generator | None = None,
         noise_scale: float | None = None,
+        tensordict_out: TensorDictBase | None = None,
         **kwargs,
     ) -> TensorDictBase:
-        """Writes ``("vla_action", "chunk")`` ``[*B, H, action_dim]`` from ``fs`` Euler steps,
-        starting from ``noise_scale * x0`` (1 when None)."""
-        self._call_fs = None if fs is None else check_flow_steps(fs)
-        self._call_generator = generator
-        self._call_noise_scale = None if noise_scale is None else check_noise_scale(noise_scale)
-        try:
-            return super().forward(tensordict, **kwargs)
-        finally:
-            self._call_fs, self._call_generator, self._call_noise_scale = None, None, None
+        """Writes ``("vla_action", "chunk")`` ``[*B, H, action_dim]`` from ``fs`` Euler steps
+        (``config.fs`` when None), starting from ``noise_scale * x0`` (1 when None). Every
+        choice is an argument of this call: nothing is written on the policy."""
+        chunk = self.decode(tensordict, fs=fs, generator=generator, noise_scale=noise_scale)
+        out = TensorDict({}, batch_size=chunk.shape[:-2], device=chunk.device)
+        self._set_action(out, chunk=chunk)
+        return self._output_tensordict(tensordict, out, tensordict_out)
 
     def _predict_chunk(self, tensordict: TensorDictBase) -> torch.Tensor:
+        return self.decode(tensordict)  # VLAWrapperBase's hook: the default query
+
+    def decode(
+        self,
+        tensordict: TensorDictBase,
+        *,
+        fs: int | None = None,
+        generator: torch.Generator | None = None,
+        noise_scale: float | None = None,
+    ) -> torch.Tensor:
+        """The raw chunk ``[*B, H, action_dim]`` of one query (see :meth:`forward`)."""
+        fs = check_flow_steps(self.config.fs if fs is None else fs)
+        noise_scale = None if noise_scale is None else check_noise_scale(noise_scale)
         squeeze = tensordict.batch_dims == 0
         if squeeze:
             tensordict = tensordict.unsqueeze(0)
         if tensordict.batch_dims != 1:
             tensordict = tensordict.reshape(-1)
         self.check_observation(tensordict)
-        fs = self._call_fs or check_flow_steps(self.fs)
         work = tensordict.select(*self.encoder.in_keys, NOISE, strict=False)
         device = self.action_low.device
         probe = work.get(self.encoder.in_keys[0])
@@ -277,7 +290,7 @@ class FlowVLAPolicy(VLAWrapperBase):
             work = work.to(device)
         with torch.no_grad(), _eval_mode(self):
             x = self._sampler_cached().forward(
-                work, fs=fs, generator=self._call_generator, noise_scale=self._call_noise_scale
+                work, fs=fs, generator=generator, noise_scale=noise_scale
             )
             chunk = self.unnormalize_chunk(x.get(ACTION_NORM))
         return chunk.squeeze(0) if squeeze else chunk
