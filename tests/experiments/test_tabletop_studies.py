@@ -209,6 +209,43 @@ def test_a_probe_that_cannot_apply_is_refused():
         EvalConfig(suites=["goal"], tasks=[6], mask=["eyes"])
 
 
+def test_a_bad_position_cell_is_refused():
+    with pytest.raises(ValueError, match="position_init_states must be an integer >= 1"):
+        validate(
+            "study=robustness",
+            "robustness.position_schedules=[uniform]",
+            "robustness.position_init_states=0",
+        )
+    with pytest.raises(ValueError, match="sheft"):
+        validate("study=robustness", "robustness.position_schedules=['sheft(4)']")
+
+
+def test_the_position_cells_stand_beside_libero_pros_position_test(tmp_path):
+    done = run_study(
+        "robustness",
+        tmp_path / "root",
+        f"out_dir={tmp_path}",
+        "robustness.probes=[lighting]",
+        "robustness.position_schedules=[uniform,'shift(4)']",
+        "robustness.position_init_states=3",
+    )
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    summary = (tmp_path / "summary.md").read_text()
+    assert "## Beside LIBERO-Pro's Position: `layout_shuffle` on the object suite" in summary
+    assert "(6 episodes per cell" in summary  # tasks 6 and 8, 3 init states each
+    assert "| ours, uniform |" in summary and "| ours, shift(4.0, uniform) |" in summary
+    assert "| LIBERO-Pro Position, pi0 (rate over its four suites) | 0.00 |" in summary
+    rows = json.loads((tmp_path / "results.json").read_text())["rows"]
+    position = [r for r in rows if r["experiment"] == "tabletop_robustness_position"]
+    assert {(r["schedule"], r["fs"], r["suite"]) for r in position} == {
+        (s, fs, suite)
+        for s in ("uniform", "shift(4.0, uniform)")
+        for fs in (1, 10)
+        for suite in ("object", "all")
+    }
+    assert all(r["n"] == 6 for r in position)
+
+
 def test_older_cells_keep_their_keys():
     identity = EvalConfig(suites=["goal"], tasks=[6]).identity()
     assert "perturbation" not in identity and "mask" not in identity

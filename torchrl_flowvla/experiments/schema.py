@@ -335,6 +335,10 @@ class PaddedSection:
 class RobustnessSection:
     schedule: Any = "shift(4)"
     probes: list[str] = dataclasses.field(default_factory=lambda: list(ROBUSTNESS_PROBES))
+    #: the schedule study's policies of these schedules on ``layout_shuffle`` (the object
+    #: suite, LIBERO-Pro's Position), at the study's fs, beside LIBERO-Pro's own numbers
+    position_schedules: list[Any] = dataclasses.field(default_factory=list)
+    position_init_states: int = 40  # per object task (10 tasks: 400 episodes per cell)
 
 
 @dataclasses.dataclass

@@ -9,9 +9,10 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
+from torchrl_flowvla._checks import is_int
 from torchrl_flowvla.envs import PERTURBATIONS, get_task
 from torchrl_flowvla.envs.perturbations import check_perturbation
-from torchrl_flowvla.evaluation.tables import EPISODE, success_rates
+from torchrl_flowvla.evaluation.tables import EPISODE, result_rows, success_rates
 from torchrl_flowvla.experiments.claims import Claim
 from torchrl_flowvla.experiments.studies.common import (
     Ledger,
@@ -37,6 +38,11 @@ PAPER = {
 PAPER_SUMMARY = (
     "one-step 44.2% against ten-step 43.5% over all cells; 15 of 16 cells within 5 points"
 )
+#: LIBERO-Pro's Position test (``SwapPerturbator``: the target's region swapped with another
+#: object's), success rate over its four suites (../shared/notes/anchors.md)
+LIBERO_PRO_POSITION = {"OpenVLA": "0.00", "pi0": "0.00", "pi0.5": "0.08-0.38"}
+POSITION = "layout_shuffle"
+POSITION_SUITE = "object"  # the one suite layout_shuffle applies to
 
 
 def applicable(cfg: DictConfig, probe: str) -> list[str]:
@@ -69,11 +75,30 @@ def validate(cfg: DictConfig) -> None:
                 "(its target and obj1 are identical there)"
             )
         check_eval(cfg, H, suites=suites, perturbation=p)
+    n = cfg.robustness.position_init_states
+    if cfg.robustness.position_schedules and (not is_int(n) or n < 1):
+        raise ValueError(f"robustness.position_init_states must be an integer >= 1, got {n!r}")
+    for schedule in cfg.robustness.position_schedules:
+        spec = schedule_study_policy(cfg, schedule)
+        check_eval(cfg, trained_H(spec), **position_fields(cfg))
+
+
+def position_fields(cfg: DictConfig) -> dict:
+    """The ``layout_shuffle`` cell's fields over ``cfg.closed_loop``: the object suite,
+    ``position_init_states`` per task."""
+    return {
+        "suites": [POSITION_SUITE],
+        "perturbation": POSITION,
+        "init_states": int(cfg.robustness.position_init_states),
+    }
 
 
 def run(cfg: DictConfig, run, ledger: Ledger) -> dict:
     spec = schedule_study_policy(cfg, cfg.robustness.schedule)
-    (run_dir,) = train_all(cfg, ledger, [spec])
+    position = [schedule_study_policy(cfg, s) for s in cfg.robustness.position_schedules]
+    specs = list(dict.fromkeys([spec, *position]))  # each policy trained once
+    dirs = dict(zip(specs, train_all(cfg, ledger, specs), strict=True))
+    run_dir, position_dirs = dirs[spec], [dirs[p] for p in position]
     policy = load(cfg, spec, run_dir)
     rows = []
     for p in cfg.robustness.probes:
@@ -85,6 +110,16 @@ def run(cfg: DictConfig, run, ledger: Ledger) -> dict:
             {"schedule": spec.schedule, "probe": p},
             suites=applicable(cfg, p),
             perturbation=p,
+        )
+    position_rows = []
+    for pspec, pdir in zip(position, position_dirs, strict=True):
+        position_rows += evaluate(
+            cfg,
+            ledger,
+            load(cfg, pspec, pdir),
+            pdir,
+            {"schedule": pspec.schedule, "probe": POSITION},
+            **position_fields(cfg),
         )
     claims, table = check_claims(rows, list(cfg.closed_loop.suites))
     plot(rows, list(cfg.closed_loop.suites), Path(cfg.out_dir) / "figure_robustness.png")
@@ -106,8 +141,57 @@ def run(cfg: DictConfig, run, ledger: Ledger) -> dict:
         f"Its summary: {PAPER_SUMMARY}. Our nearest probes: swap_positions (swap), "
         "object_colour (object), paraphrase (language), changed_task (task).",
         "",
+        *position_lines(position_rows),
     ]
-    return study_report("tabletop_robustness", rows, claims, summary, recipe_key="probe")
+    report = study_report("tabletop_robustness", rows, claims, summary, recipe_key="probe")
+    report["rows"] += result_rows(
+        position_rows, experiment="tabletop_robustness_position", recipe_key="schedule"
+    )
+    return report
+
+
+def position_lines(rows: list[dict]) -> list[str]:
+    """The ``layout_shuffle`` cells (one per schedule) beside LIBERO-Pro's Position test:
+    success per fs (Wilson 95%) and fs=1 against fs=10, paired."""
+    if not rows:
+        return []
+    fss = sorted({r["fs"] for r in rows})
+    lo, hi = fss[0], fss[-1]
+    first = rows[0]["schedule"]
+    n = sum(r["schedule"] == first and r["fs"] == lo for r in rows)
+    lines = [
+        f"## Beside LIBERO-Pro's Position: `{POSITION}` on the {POSITION_SUITE} suite",
+        "",
+        f"A fresh permutation of the object slots on every init state ({n} episodes per "
+        "cell, paired over fs). LIBERO-Pro swaps the target's region with another object's.",
+        "",
+        "| policy | "
+        + " | ".join(f"fs={fs} success (%)" for fs in fss)
+        + f" | fs={lo} - fs={hi} (points), McNemar p |",
+        "|---|" + "---|" * (len(fss) + 1),
+    ]
+    rates = success_rates(rows, lambda r: (r["schedule"], r["fs"]))
+    for schedule in dict.fromkeys(r["schedule"] for r in rows):
+        mine = [r for r in rows if r["schedule"] == schedule]
+        a = [r for r in mine if r["fs"] == hi]
+        b = [r for r in mine if r["fs"] == lo]
+        c, _ = paired_text(a, b)
+        cells = [
+            f"{100 * rates[(schedule, fs)]['rate']:.1f} [{100 * rates[(schedule, fs)]['low']:.0f}, "
+            f"{100 * rates[(schedule, fs)]['high']:.0f}]"
+            for fs in fss
+        ]
+        lines.append(
+            f"| ours, {schedule} | "
+            + " | ".join(cells)
+            + f" | {100 * c['diff']:+.1f} (p={c['p_value']:.2g}) |"
+        )
+    for model, rate in LIBERO_PRO_POSITION.items():
+        lines.append(
+            f"| LIBERO-Pro Position, {model} (rate over its four suites) | {rate} |"
+            + " |" * len(fss)
+        )
+    return [*lines, ""]
 
 
 def check_claims(rows: list[dict], suites: list[str]) -> tuple[list[Claim], list[str]]:
