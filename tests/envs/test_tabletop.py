@@ -436,7 +436,7 @@ def test_corrupt_datasets_fail_clearly(small_dataset, tmp_path):
     bad = _copy(small_dataset, tmp_path / "short")
     with open(bad / "storage" / "action.memmap", "r+b") as f:
         f.truncate(10)
-    with pytest.raises(DatasetError, match="cannot read the storage"):
+    with pytest.raises(DatasetError, match=r"action.memmap is 10 bytes, but .*meta.json promises"):
         TabletopDemos(bad)
     bad = _copy(small_dataset, tmp_path / "episodes")
     manifest = json.loads((bad / "manifest.json").read_text())

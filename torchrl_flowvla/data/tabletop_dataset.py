@@ -15,7 +15,7 @@ from torchrl.data import (
     TensorStorage,
 )
 
-from torchrl_flowvla._checks import is_int
+from torchrl_flowvla._checks import is_int, is_real
 from torchrl_flowvla.data.source import DemoSourceMixin
 from torchrl_flowvla.io import DatasetError, write_json
 
@@ -192,9 +192,54 @@ def content_checksum(data: TensorDict) -> str:
     return digest.hexdigest()
 
 
+def key_checksums(data: TensorDict) -> dict[str, str]:
+    """blake2b of each stored key's bytes, by its memmap's path under ``storage/``
+    (``observation/image``): what names the file when a chunk's checksum fails."""
+    return {
+        "/".join(k if isinstance(k, tuple) else (k,)): hashlib.blake2b(
+            data.get(k).contiguous().view(torch.uint8).numpy().tobytes(), digest_size=16
+        ).hexdigest()
+        for k in sorted(data.keys(True, True), key=str)
+    }
+
+
+def _read_json(file: Path):
+    """A dataset's JSON file, or a :class:`DatasetError` naming it."""
+    try:
+        return json.loads(file.read_bytes().decode("utf-8"))
+    except FileNotFoundError as err:
+        raise DatasetError(f"{file} is missing; the dataset is incomplete") from err
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise DatasetError(f"{file} is not valid JSON ({err}); the dataset is corrupt") from err
+
+
+def _memmap_file(path: Path, key) -> str:
+    """The memmap file that holds ``key`` under ``path/storage``."""
+    parts = key if isinstance(key, tuple) else (key,)
+    return str(path / "storage" / Path(*parts[:-1], f"{parts[-1]}.memmap"))
+
+
+def _meta_file(path: Path, key) -> str:
+    """The ``meta.json`` that lists ``key`` under ``path/storage``."""
+    parts = key if isinstance(key, tuple) else (key,)
+    return str(path / "storage" / Path(*parts[:-1], "meta.json"))
+
+
 def _check_memmap_sizes(directory: Path) -> None:
-    """Every ``<key>.memmap`` must hold the bytes its ``meta.json`` promises."""
-    meta = json.loads((directory / "meta.json").read_text())
+    """Every ``<key>.memmap`` must hold the bytes its ``meta.json`` promises (each
+    ``meta.json`` read and its dtypes checked, a bad one named)."""
+    meta_file = directory / "meta.json"
+    meta = _read_json(meta_file)
+    if (
+        not isinstance(meta, dict)
+        or not {"_type", "shape"} <= set(meta)
+        or not isinstance(meta["shape"], list)
+        or not all(is_int(d) for d in meta["shape"])
+    ):
+        raise DatasetError(
+            f"{meta_file} is not a TensorDict's metadata (no _type and shape); the dataset is "
+            "corrupt"
+        )
     for name, entry in meta.items():
         if not isinstance(entry, dict):
             continue
@@ -202,14 +247,59 @@ def _check_memmap_sizes(directory: Path) -> None:
             _check_memmap_sizes(directory / name)
         elif "shape" in entry and "dtype" in entry:
             file = directory / f"{name}.memmap"
-            itemsize = torch.empty((), dtype=getattr(torch, entry["dtype"].split(".")[-1]))
-            expected = math.prod(entry["shape"]) * itemsize.element_size()
-            size = file.stat().st_size if file.exists() else 0
-            if size < expected:
+            name_ = str(entry["dtype"])
+            dtype = getattr(torch, name_.removeprefix("torch."), None)
+            dtype = dtype if name_.startswith("torch.") else None
+            shape, batch = entry["shape"], meta["shape"]
+            if not isinstance(dtype, torch.dtype) or not (
+                isinstance(shape, list)
+                and all(is_int(d) and d >= 0 for d in shape)
+                and shape[: len(batch)] == batch  # the TensorDict's own batch shape
+            ):
                 raise DatasetError(
-                    f"cannot read the storage in {directory}: {file.name} is "
-                    f"{size} bytes, expected {expected}; it is truncated"
+                    f"{meta_file}: {name} has dtype {entry['dtype']!r} and shape {shape!r}, "
+                    f"not a torch dtype and a shape of batch {batch}; the dataset is corrupt"
                 )
+            itemsize = torch.empty((), dtype=dtype)
+            expected = math.prod(shape) * itemsize.element_size()
+            size = file.stat().st_size if file.exists() else 0
+            if size != expected:
+                raise DatasetError(
+                    f"{file} is {size} bytes, but {meta_file} promises {expected} for it; one "
+                    "of the two is truncated or corrupt"
+                )
+
+
+def norm_stats_checksum(raw: bytes) -> str:
+    """blake2b of ``norm_stats.json``'s bytes, kept in the manifest (which its own checksum
+    covers) by the writer since the manifest field ``norm_stats_blake2b`` exists."""
+    return hashlib.blake2b(raw, digest_size=16).hexdigest()
+
+
+def _read_norm_stats(file: Path, manifest: dict) -> dict:
+    """``norm_stats.json``: present, matching the manifest's digest of it where the manifest
+    has one, and ``{group: {statistic: [finite numbers]}}``; else a :class:`DatasetError`."""
+    if not file.exists():
+        raise DatasetError(
+            f"{file} is missing: the dataset was not finalised "
+            "(rerun the writer with the same arguments to resume)"
+        )
+    raw = file.read_bytes()
+    expected = manifest.get("norm_stats_blake2b")
+    if expected is not None and norm_stats_checksum(raw) != expected:
+        raise DatasetError(
+            f"{file} does not match the manifest's checksum of it: it was modified or is corrupt"
+        )
+    stats = _read_json(file)
+    if not isinstance(stats, dict) or not stats:
+        raise DatasetError(f"{file} is not a JSON object of statistics; the dataset is corrupt")
+    for group, values in stats.items():
+        if not isinstance(values, dict):
+            raise DatasetError(f"{file}: {group} is not an object of statistics")
+        for name, row in values.items():
+            if not isinstance(row, list) or not all(is_real(v) and math.isfinite(v) for v in row):
+                raise DatasetError(f"{file}: {group}.{name} is not a list of finite numbers")
+    return stats
 
 
 class TabletopDemos(DemoSourceMixin):
@@ -232,11 +322,13 @@ class TabletopDemos(DemoSourceMixin):
             raise DatasetError(f"{self.path} holds no committed steps")
         storage_dir = self.path / "storage"
         try:
-            meta = json.loads((storage_dir / "storage_metadata.json").read_text())
-            if meta["len"] != n:
+            meta_file = storage_dir / "storage_metadata.json"
+            meta = _read_json(meta_file)
+            if not isinstance(meta, dict) or meta.get("len") != n:
                 raise DatasetError(
-                    f"{storage_dir} holds {meta['len']} steps, the manifest "
-                    f"commits {n}; the dataset is corrupt or unfinished"
+                    f"{meta_file}: the storage holds "
+                    f"{meta.get('len') if isinstance(meta, dict) else meta!r} steps, the "
+                    f"manifest commits {n}; the dataset is corrupt or unfinished"
                 )
             _check_memmap_sizes(storage_dir)  # load_memmap would silently zero-extend
             memmap = TensorDict.load_memmap(storage_dir)
@@ -254,17 +346,7 @@ class TabletopDemos(DemoSourceMixin):
         self._validate(n, config)
         if verify:
             self.verify()
-        stats_file = self.path / "norm_stats.json"
-        if not stats_file.exists():
-            raise DatasetError(
-                f"{stats_file} is missing: the dataset was not finalised "
-                "(rerun the writer with the same arguments to resume)"
-            )
-        self.norm_stats = json.loads(stats_file.read_text())
-        for group, stats in self.norm_stats.items():
-            for name, values in stats.items():
-                if not all(math.isfinite(v) for v in values):
-                    raise DatasetError(f"{stats_file}: {group}.{name} is not finite")
+        self.norm_stats = _read_norm_stats(self.path / "norm_stats.json", self.manifest)
 
     @property
     def suite_version(self) -> int:
@@ -298,30 +380,33 @@ class TabletopDemos(DemoSourceMixin):
         keys = set(data.keys(True, True))
         extra = keys - set(expected)
         if extra:
+            files = sorted({_meta_file(self.path, k) for k in extra})
             raise DatasetError(
-                f"{self.path}: stored steps hold unexpected keys {sorted(map(str, extra))}"
+                f"{', '.join(files)}: stored steps hold unexpected keys {sorted(map(str, extra))}"
             )
         for key, (shape, dtype) in expected.items():
             if key not in keys:
-                raise DatasetError(f"{self.path}: stored steps lack the key {key}")
+                raise DatasetError(f"{_meta_file(self.path, key)}: stored steps lack the key {key}")
             value = data.get(key)
             if tuple(value.shape[1:]) != shape or value.dtype != dtype:
                 raise DatasetError(
-                    f"{self.path}: {key} is {value.dtype} {tuple(value.shape[1:])}"
-                    f", expected {dtype} {shape}"
+                    f"{_memmap_file(self.path, key)}: {key} is {value.dtype} "
+                    f"{tuple(value.shape[1:])}, expected {dtype} {shape}"
                 )
         known = {int(k) for k in self.manifest["instructions"]}
         stored = set(torch.unique(data["task_id"]).tolist())
         if not stored <= known:
             raise DatasetError(
-                f"{self.path}: stored task_id {sorted(stored - known)} are not in the manifest's "
-                f"instructions (known: {sorted(known)}); the dataset is corrupt"
+                f"{_memmap_file(self.path, 'task_id')}: stored task_id {sorted(stored - known)} "
+                f"are not in the manifest's instructions (known: {sorted(known)}); the dataset "
+                "is corrupt"
             )
         for key in (("observation", "state"), "action"):
             bad = ~torch.isfinite(data.get(key)).all(-1)
             if bad.any():
                 raise DatasetError(
-                    f"{self.path}: non-finite values in {key} at step {int(bad.nonzero()[0])}"
+                    f"{_memmap_file(self.path, key)}: non-finite values in {key} at step "
+                    f"{int(bad.nonzero()[0])}"
                 )
         episode = data["episode"]
         task_ids = data["task_id"]
@@ -330,18 +415,19 @@ class TabletopDemos(DemoSourceMixin):
             a, b = row["start"], row["start"] + row["length"]
             if b > n or not bool((episode[a:b] == row["episode"]).all()):
                 raise DatasetError(
-                    f"{self.path}: episode {row['episode']} does not occupy "
-                    f"steps [{a}, {b}) as the manifest says"
+                    f"{_memmap_file(self.path, 'episode')}: episode {row['episode']} does not "
+                    f"occupy steps [{a}, {b}) as the manifest says"
                 )
             if not bool((task_ids[a:b] == row["task_id"]).all()):
                 raise DatasetError(
-                    f"{self.path}: episode {row['episode']} has task_id {row['task_id']} in the "
-                    f"manifest but {sorted(set(task_ids[a:b].tolist()))} in its stored steps; "
-                    "the dataset is corrupt"
+                    f"{_memmap_file(self.path, 'task_id')}: episode {row['episode']} has task_id "
+                    f"{row['task_id']} in the manifest but {sorted(set(task_ids[a:b].tolist()))} "
+                    "in its stored steps; the dataset is corrupt"
                 )
             if not bool(done[b - 1]) or bool(done[a : b - 1].any()):
                 raise DatasetError(
-                    f"{self.path}: episode {row['episode']} has done flags away from its last step"
+                    f"{_memmap_file(self.path, ('next', 'done'))}: episode {row['episode']} has "
+                    "done flags away from its last step"
                 )
 
     def verify(self) -> None:
@@ -353,9 +439,19 @@ class TabletopDemos(DemoSourceMixin):
             if a != covered or b > len(self):
                 raise DatasetError(f"{self.path}: checksum ranges do not tile the committed steps")
             if content_checksum(self.storage[a:b]) != entry["blake2b"]:
+                per_key = entry.get("keys")  # written since the per-file checksums exist
+                files = (
+                    [
+                        _memmap_file(self.path, tuple(k.split("/")))
+                        for k, v in key_checksums(self.storage[a:b]).items()
+                        if per_key.get(k) != v
+                    ]
+                    if isinstance(per_key, dict)
+                    else [f"one of the memmaps in {self.path / 'storage'}"]
+                )
                 raise DatasetError(
-                    f"{self.path}: steps [{a}, {b}) do not match their checksum; the stored data "
-                    "was modified or is corrupt"
+                    f"{', '.join(files)}: steps [{a}, {b}) do not match their checksum; the "
+                    "stored data was modified or is corrupt"
                 )
             covered = b
         if covered != len(self):

@@ -67,7 +67,9 @@ from torchrl_flowvla.data.tabletop_dataset import (  # noqa: F401  (the names' o
     _read_manifest,
     _write_manifest,
     content_checksum,
+    key_checksums,
     manifest_checksum,
+    norm_stats_checksum,
     norm_stats_of,
     seal_manifest,
 )
@@ -336,7 +338,12 @@ def _commit(out: Path, manifest: dict, storage, cursor: int) -> None:
     if cursor > previous:  # a checksum per committed chunk of steps
         chunk = storage[previous:cursor]
         manifest.setdefault("checksums", []).append(
-            {"start": previous, "stop": cursor, "blake2b": content_checksum(chunk)}
+            {
+                "start": previous,
+                "stop": cursor,
+                "blake2b": content_checksum(chunk),
+                "keys": key_checksums(chunk),  # names the file when the chunk's fails
+            }
         )
     manifest["committed_steps"] = cursor
     _write_manifest(out, manifest)
@@ -352,6 +359,7 @@ def _finalize(out: Path, manifest: dict, storage) -> None:
         "state": norm_stats_of(data["observation", "state"]),
     }
     write_json(out / "norm_stats.json", stats)
+    manifest["norm_stats_blake2b"] = norm_stats_checksum((out / "norm_stats.json").read_bytes())
     table = expert_success_table(manifest)
     write_json(out / "expert_success.json", table)
     atomic_write_text(out / "expert_success.md", expert_success_markdown(table))

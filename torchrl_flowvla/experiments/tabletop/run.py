@@ -147,6 +147,8 @@ def _train_and_profile(cfg, run: Run, demos, policy, policy_cfg, key, run_dir, t
     """Trains (resuming from the last checkpoint), saves the EMA weights, measures the
     held-out profile and writes the run's results and figures. None when stopped early."""
     device, start = run.device, run.start
+    if callable(getattr(demos, "verify", None)):  # every stored byte, before the first step
+        demos.verify()
     source = demos.chunk_loader(
         policy_cfg.H,
         int(cfg.train.batch_size),
