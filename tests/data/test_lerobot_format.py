@@ -15,6 +15,7 @@ import torch
 
 pytest.importorskip("datasets")
 
+from torchrl_flowvla.data.export_seal import SEAL  # noqa: E402
 from torchrl_flowvla.data.lerobot_format import LeRobotDemos, export_lerobot  # noqa: E402
 from torchrl_flowvla.data.tabletop_demos import TabletopDemos, write_demos  # noqa: E402
 from torchrl_flowvla.io import DatasetError  # noqa: E402
@@ -93,6 +94,7 @@ def test_bad_lerobot_datasets_are_refused(datasets_pair, tmp_path):
         LeRobotDemos(tmp_path)
     broken = tmp_path / "broken"
     shutil.copytree(root, broken)
+    (broken / SEAL).unlink()  # as a dataset this package did not export
     (broken / "meta" / "episodes.jsonl").unlink()
     with pytest.raises(DatasetError, match="episodes.jsonl is missing"):
         LeRobotDemos(broken)
@@ -107,14 +109,15 @@ def _edit_jsonl(path: Path, edit) -> None:
 
 
 def test_edited_lerobot_metadata_is_refused(datasets_pair, tmp_path):
-    """meta/ is checked against the parquet columns: an instruction edited in tasks.jsonl,
-    an episode relabelled to another task, a wrong length (each loads silently without the
-    check)."""
+    """A dataset this package did not export (no seal): meta/ is checked against the
+    parquet columns: an instruction edited in tasks.jsonl, an episode relabelled to another
+    task, a wrong length (each loads silently without the check)."""
     _, root = datasets_pair
 
     def copy(name):
         dst = tmp_path / name
         shutil.copytree(root, dst)
+        (dst / SEAL).unlink()
         return dst
 
     letter = copy("letter")  # "lift the blue block" -> "lift the blbe block"
@@ -136,6 +139,40 @@ def test_edited_lerobot_metadata_is_refused(datasets_pair, tmp_path):
     _edit_jsonl(length / "meta" / "episodes.jsonl", lambda rows: rows[1].update(length=3))
     with pytest.raises(DatasetError, match="episode 1 has .* frames but length 3"):
         LeRobotDemos(length)
+
+
+def test_consistent_metadata_edits_of_an_export_are_caught_by_its_seal(datasets_pair, tmp_path):
+    """An export keeps every file's checksum (meta/torchrl_flowvla_files.json), so edits
+    that agree with the frames' columns, which no structural check can see, are refused
+    naming the file: one task's instruction changed in both tasks.jsonl and
+    episodes.jsonl, and an episode relabelled to a task id no other episode uses. Without
+    the seal both load."""
+    _, root = datasets_pair
+    cases = {
+        "instruction": lambda d: (
+            _edit_jsonl(d / "meta" / "tasks.jsonl",
+                        lambda rows: rows[-1].update(task="lift the red block")),
+            _edit_jsonl(d / "meta" / "episodes.jsonl",
+                        lambda rows: [r.update(tasks=["lift the red block"]) for r in rows
+                                      if r["task_id"] == rows[-1]["task_id"]]),
+        ),
+        "new_task_id": lambda d: _edit_jsonl(
+            d / "meta" / "episodes.jsonl", lambda rows: rows[0].update(task_id=999)
+        ),
+    }  # fmt: skip
+    for name, edit in cases.items():
+        sealed = tmp_path / name
+        shutil.copytree(root, sealed)
+        edit(sealed)
+        with pytest.raises(DatasetError, match=r"meta/.*\.jsonl: not as exported"):
+            LeRobotDemos(sealed)
+        (sealed / SEAL).unlink()
+        LeRobotDemos(sealed)  # a foreign dataset: the edit agrees with its frames
+    added = tmp_path / "added"
+    shutil.copytree(root, added)
+    (added / "meta" / "notes.json").write_text("{}")
+    with pytest.raises(DatasetError, match="notes.json: not as exported"):
+        LeRobotDemos(added)
 
 
 # ------------------------------------------------------------------------------ v3.0
@@ -183,9 +220,10 @@ def test_broken_v3_datasets_are_refused(v3_root, tmp_path):
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    def copy(name):
+    def copy(name):  # as a dataset this package did not export (its own checks)
         dst = tmp_path / name
         shutil.copytree(v3_root, dst)
+        (dst / SEAL).unlink()
         return dst
 
     video = Path("videos/image/chunk-000/file-000.mp4")
@@ -210,6 +248,21 @@ def test_broken_v3_datasets_are_refused(v3_root, tmp_path):
     (version / "meta" / "info.json").write_text(json.dumps({**info, "codebase_version": "v4.0"}))
     with pytest.raises(DatasetError, match="LeRobot v4.0 dataset"):
         LeRobotDemos(version)
+
+
+def test_an_edit_of_v3_meta_parquet_is_caught_by_the_seal(v3_root, tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    sealed = tmp_path / "sealed"
+    shutil.copytree(v3_root, sealed)
+    tasks = sealed / "meta" / "tasks.parquet"
+    table = pq.read_table(tasks).to_pydict()
+    column = "task" if "task" in table else "__index_level_0__"
+    table[column][0] = "put the red block in the basket"
+    pq.write_table(pa.Table.from_pydict(table), tasks)
+    with pytest.raises(DatasetError, match="tasks.parquet: not as exported"):
+        LeRobotDemos(sealed)
 
 
 def test_a_codec_the_decoder_lacks_is_named(tmp_path, monkeypatch):

@@ -37,6 +37,7 @@ from torchrl.data import TensorStorage
 from torchrl.data.datasets.lerobot import lerobot_columns_to_tensordict
 
 from torchrl_flowvla._checks import is_int
+from torchrl_flowvla.data.export_seal import check_seal, is_sealed, write_seal
 from torchrl_flowvla.data.lerobot_v3 import (
     export_lerobot_v3,
     export_target,
@@ -204,6 +205,7 @@ def export_lerobot(demos: TabletopDemos, root: str | Path, *, fps: int = 10) -> 
     atomic_write_text(
         tmp / "meta" / "episodes.jsonl", "".join(json.dumps(e) + "\n" for e in episodes)
     )
+    write_seal(tmp)  # every file's checksum, last
     tmp.rename(root)
     return root
 
@@ -212,7 +214,15 @@ def export_lerobot(demos: TabletopDemos, root: str | Path, *, fps: int = 10) -> 
 def _read_jsonl(path: Path) -> list[dict]:
     if not path.exists():
         raise DatasetError(f"{path} is missing: not a LeRobot v2 dataset")
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    try:
+        rows = [
+            json.loads(line) for line in path.read_bytes().decode().splitlines() if line.strip()
+        ]
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise DatasetError(f"{path} is not valid JSON lines ({err}); it is corrupt") from err
+    if not all(isinstance(r, dict) for r in rows):
+        raise DatasetError(f"{path} holds a line that is not a JSON object; it is corrupt")
+    return rows
 
 
 class LeRobotDemos(DemoSourceMixin):
@@ -231,6 +241,9 @@ class LeRobotDemos(DemoSourceMixin):
         image_size: when set, both cameras are resized to ``image_size`` square at load
             time (OpenPI's LIBERO transform resizes the 256x256 frames to the model's size;
             ``cv2.INTER_AREA``). None keeps the stored size.
+        verify: check every file against the seal of a dataset this package exported
+            (:mod:`~torchrl_flowvla.data.export_seal`) before reading it; ``meta/`` is
+            checked at every open.
     """
 
     REQUIRED = (
@@ -248,6 +261,7 @@ class LeRobotDemos(DemoSourceMixin):
         key_map: Mapping[str, NestedKey] | None = None,
         action_dim: int | None = None,
         image_size: int | None = None,
+        verify: bool = False,
     ) -> None:
         self.path = Path(root)
         if image_size is not None and (not is_int(image_size) or image_size < 1):
@@ -256,11 +270,20 @@ class LeRobotDemos(DemoSourceMixin):
         meta = self.path / "meta"
         if not (meta / "info.json").exists():
             raise DatasetError(f"{self.path} is not a LeRobot dataset (no meta/info.json)")
-        self.info = json.loads((meta / "info.json").read_text())
+        self.sealed = is_sealed(self.path)  # exported by this package: every file checked
+        if self.sealed:  # first: a changed byte is named before anything reads it
+            check_seal(self.path, ["meta"] if not verify else None)
+        try:
+            self.info = json.loads((meta / "info.json").read_bytes().decode())
+            if not isinstance(self.info, dict):
+                raise ValueError("not a JSON object")
+        except (UnicodeDecodeError, ValueError) as err:
+            raise DatasetError(f"{meta / 'info.json'} is not valid JSON ({err})") from err
         self.version = str(self.info.get("codebase_version"))
         if self.version not in SUPPORTED_VERSIONS:
             raise DatasetError(
-                f"{self.path} is a LeRobot {self.version} dataset; the readable layouts are "
+                f"{self.path} is a LeRobot {self.version} dataset (its {meta / 'info.json'}); "
+                "the readable layouts are "
                 f"{SUPPORTED_VERSIONS}"
             )
         if isinstance(key_map, str):
@@ -284,7 +307,23 @@ class LeRobotDemos(DemoSourceMixin):
                     f"{self.path} has no column {names[0]!r} (mapped to {target!r}); its "
                     f"columns are {sorted(features)}"
                 )
-        self._load(action_dim)
+        try:
+            self._load(action_dim)
+        except DatasetError:
+            raise
+        except Exception as err:  # noqa: BLE001 - a read failure is a corrupt dataset
+            if self.sealed:
+                check_seal(self.path)  # names the changed file, if one is
+            raise DatasetError(
+                f"cannot read the frames of {self.path} ({type(err).__name__}: {err}); the "
+                "dataset is corrupt"
+            ) from err
+
+    def verify(self) -> None:
+        """Checks every file against the export's seal (``meta/torchrl_flowvla_files.json``);
+        a dataset this package did not export has none, and nothing more is checked."""
+        if self.sealed:
+            check_seal(self.path)
 
     def _column(self, target: NestedKey) -> str:
         return next(k for k, v in self.key_map.items() if v == target)

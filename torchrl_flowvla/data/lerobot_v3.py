@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from torchrl_flowvla.data.export_seal import write_seal
 from torchrl_flowvla.data.lerobot_video import DEFAULT_CODEC, decode_frames, encode_video
 from torchrl_flowvla.io import DatasetError, write_json
 
@@ -152,6 +153,7 @@ def export_lerobot_v3(demos, root: str | Path, *, fps: int = 10, codec: dict | N
         },
     }
     write_json(tmp / "meta" / "info.json", info)
+    write_seal(tmp)  # every file's checksum, last
     tmp.rename(root)
     return root
 

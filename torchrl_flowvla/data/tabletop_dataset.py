@@ -151,7 +151,8 @@ def _read_manifest(path: Path, *, sealed: bool = True) -> dict:
     if version != FORMAT_VERSION:  # before the checksum: another format has its own rules
         newer = is_int(version) and version > FORMAT_VERSION
         raise DatasetError(
-            f"{path} is a format_version {version!r} dataset; this package reads format "
+            f"{path} is a format_version {version!r} dataset (its {file}); this package reads "
+            "format "
             f"{FORMAT_VERSION}: "
             + (
                 "it was written by a newer torchrl_flowvla, upgrade to read it"
