@@ -25,18 +25,17 @@ from pathlib import Path
 import torch
 
 from torchrl_flowvla.cli import script_options
-from torchrl_flowvla.components.encoders import WordTokenizer
 from torchrl_flowvla.envs import suite_tasks
 from torchrl_flowvla.integrations.loadtest import (
     misbehave,
+    report_lines,
     request_pool,
     rss_bytes,
     serve_process,
+    served_checkpoint,
     soak,
 )
 from torchrl_flowvla.integrations.openpi import PolicyAdapter
-from torchrl_flowvla.policies import FlowVLAConfig, FlowVLAPolicy
-from torchrl_flowvla.policies.checkpoint import load_policy
 from torchrl_flowvla.training.recipe import environment_record
 
 
@@ -55,16 +54,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     prompts = [t.instruction for t in suite_tasks("goal")]
     with tempfile.TemporaryDirectory() as tmp:
-        if args.checkpoint:
-            checkpoint = Path(args.checkpoint)
-            policy = load_policy(checkpoint)
-        else:  # the served-policy tests' size: 32x32 cameras, H=6
-            torch.manual_seed(0)
-            policy = FlowVLAPolicy(FlowVLAConfig(
-                d_model=32, depth=2, heads=2, mlp_dim=64, encoder_width=8, image_size=32, H=6,
-                model_action_dim=8, vocab=WordTokenizer.build_vocab(prompts)))  # fmt: skip
-            checkpoint = Path(tmp) / "policy.pt"
-            policy.save(checkpoint)
+        policy, checkpoint = served_checkpoint(args.checkpoint, Path(tmp), prompts)
         cfg = policy.config
         pool = request_pool(16, image_size=cfg.image_size, H=cfg.H, width=cfg.model_action_dim,
                             prompt=prompts[0])  # fmt: skip
@@ -86,15 +76,7 @@ def main() -> None:
         "rss_growth_after_warmup": load["rss_end"] / load["rss_warm"] - 1,
         **environment_record(),
     }  # fmt: skip
-    print(f"quiet (1 client, {args.quiet} requests): p50 {quiet['p50_ms']:.2f} ms, "
-          f"p99 {quiet['p99_ms']:.2f} ms, max {quiet['max_ms']:.2f} ms")  # fmt: skip
-    print(f"soak ({args.clients} clients, {load['requests']} requests): "
-          f"{load['replies']} replies, {load['wrong_or_missing']} wrong or missing, "
-          f"{load['replies_per_s']:.0f} replies/s, p50 {load['p50_ms']:.2f} ms, "
-          f"p99 {load['p99_ms']:.2f} ms, max {load['max_ms']:.2f} ms")  # fmt: skip
-    print(f"server RSS: start {load['rss_start'] * mb:.1f} MB, after 10% "
-          f"{load['rss_warm'] * mb:.1f} MB, end {load['rss_end'] * mb:.1f} MB "
-          f"({100 * report['rss_growth_after_warmup']:+.2f}% after warm-up)")  # fmt: skip
+    print("\n".join(report_lines(quiet, load)))
     print(f"chaos (good client beside idle, half-frame, mid-reply drops, 200 churned): "
           f"p99 {chaos['p99_ms']:.2f} ms = {report['chaos_p99_over_quiet_p99']:.2f}x quiet, "
           f"{chaos['wrong_or_missing']} wrong or missing; RSS after {rss_after * mb:.1f} MB; "

@@ -19,6 +19,7 @@ from torchrl_flowvla.integrations.openpi import PolicyAdapter, packb, serve_in_t
 
 hypothesis = pytest.importorskip("hypothesis")
 websockets_sync = pytest.importorskip("websockets.sync.client")
+from fuzz_strategies import declared, depth_bombs, ints, json_like  # noqa: E402
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 from websockets.exceptions import ConnectionClosed  # noqa: E402
@@ -88,13 +89,6 @@ truncated = st.builds(
     st.integers(0, len(packb(good_request(0))) - 1),
 )
 
-ints = st.integers(-(2**63), 2**64 - 1)  # what msgpack can encode
-json_like = st.recursive(
-    st.none() | st.booleans() | ints | st.floats() | st.text(max_size=20)
-    | st.binary(max_size=20),
-    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner, max_size=4),
-    max_leaves=20,
-)  # fmt: skip
 random_msgpack = json_like.map(packb)
 
 KEYS = ("observation/image", "observation/wrist_image", "observation/state", "noise")
@@ -147,13 +141,6 @@ def mutated(draw) -> bytes:
     return packb(obs)
 
 
-depth_bombs = st.integers(600, 200_000).map(lambda d: b"\x91" * d + b"\xc0")  # [[[...nil]]]
-declared = st.sampled_from([
-    b"\xc6" + struct.pack(">I", 2**30) + b"x" * 16,  # bin32 of 1 GB, 16 bytes sent
-    b"\xdb" + struct.pack(">I", 2**30) + b"y" * 16,  # str32 of 1 GB
-    b"\xdd" + struct.pack(">I", 2**30),  # array32 of 2**30 items, none sent
-    b"\xdf" + struct.pack(">I", 2**30),  # map32 of 2**30 pairs, none sent
-])  # fmt: skip
 other = st.one_of(depth_bombs, declared, random_msgpack)
 
 STRATEGIES = {"random_bytes": random_bytes, "truncated": truncated, "mutated": mutated(),
@@ -209,3 +196,13 @@ def test_a_good_request_still_gets_the_in_process_chunk(server, served_policy):
     kind, reply = send_frame(server.port, packb(obs))
     want = PolicyAdapter(served_policy, fs=1).infer(obs)["actions"]  # the same x0: no draw
     np.testing.assert_allclose(np.asarray(reply["actions"]), want, atol=1e-6)
+
+
+def test_a_state_of_the_right_size_in_another_shape_is_refused(server):
+    """Found by the vla-eval fuzzing: a (2, 4) or (2, 2, 2) state (8 numbers, as the policy
+    reads) was flattened and answered; a state is a vector."""
+    for shape in ((2, 4), (2, 2, 2), (1, 8)):
+        obs = good_request(3)
+        obs["observation/state"] = np.zeros(shape, np.float32)
+        kind, what = send_frame(server.port, packb(obs))
+        assert kind == "error" and "has width" in what, (shape, kind, what)

@@ -32,6 +32,10 @@ from torchrl_flowvla.integrations.openpi import packb, unpackb
 
 __all__ = [
     "HOST",
+    "report_lines",
+    "server_process",
+    "load_report",
+    "served_checkpoint",
     "misbehave",
     "percentiles",
     "request_pool",
@@ -63,20 +67,16 @@ def request_pool(size: int, *, image_size: int, H: int, width: int, prompt: str)
 
 
 @contextlib.contextmanager
-def serve_process(
-    checkpoint: str | Path, *, threads: int = 1, fs: int = 1, timeout: float = 60.0
+def server_process(
+    argv: Callable[[int], list[str]], *, timeout: float = 60.0
 ) -> Iterator[tuple[subprocess.Popen, int]]:
-    """``python -m torchrl_flowvla.serve`` on a free loopback port, in its own process (so
-    its memory is its own): yields ``(process, port)`` once it accepts connections, and
-    stops it on exit."""
+    """The command ``argv(port)`` on a free loopback port, in its own process (so its
+    memory is its own): yields ``(process, port)`` once it accepts connections, and stops
+    it on exit."""
     with socket.socket() as s:
         s.bind((HOST, 0))
         port = s.getsockname()[1]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "torchrl_flowvla.serve", f"checkpoint={checkpoint}",
-         f"host={HOST}", f"port={port}", f"fs={fs}", f"threads={threads}"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )  # fmt: skip
+    proc = subprocess.Popen(argv(port), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + timeout
         while True:
@@ -90,6 +90,36 @@ def serve_process(
     finally:
         proc.terminate()
         proc.wait(30)
+
+
+@contextlib.contextmanager
+def serve_process(
+    checkpoint: str | Path, *, threads: int = 1, fs: int = 1, timeout: float = 60.0
+) -> Iterator[tuple[subprocess.Popen, int]]:
+    """``python -m torchrl_flowvla.serve`` of ``checkpoint`` (:func:`server_process`)."""
+    with server_process(
+        lambda port: [sys.executable, "-m", "torchrl_flowvla.serve", f"checkpoint={checkpoint}",
+                      f"host={HOST}", f"port={port}", f"fs={fs}", f"threads={threads}"],
+        timeout=timeout,
+    ) as served:  # fmt: skip
+        yield served
+
+
+def report_lines(quiet: dict, load: dict) -> list[str]:
+    """A soak's printed summary: the quiet client, the load, the server's memory."""
+    mb = 1 / 2**20
+    growth = load["rss_end"] / load["rss_warm"] - 1
+    return [
+        f"quiet (1 client, {quiet['requests']} requests): p50 {quiet['p50_ms']:.2f} ms, "
+        f"p99 {quiet['p99_ms']:.2f} ms, max {quiet['max_ms']:.2f} ms",
+        f"soak ({load['clients']} clients, {load['requests']} requests): "
+        f"{load['replies']} replies, {load['wrong_or_missing']} wrong or missing, "
+        f"{load['replies_per_s']:.0f} replies/s, p50 {load['p50_ms']:.2f} ms, "
+        f"p99 {load['p99_ms']:.2f} ms, max {load['max_ms']:.2f} ms",
+        f"server RSS: start {load['rss_start'] * mb:.1f} MB, after 10% "
+        f"{load['rss_warm'] * mb:.1f} MB, end {load['rss_end'] * mb:.1f} MB "
+        f"({100 * growth:+.2f}% after warm-up)",
+    ]
 
 
 def rss_bytes(pid: int) -> int | None:
@@ -191,6 +221,21 @@ def soak(
     wall = time.perf_counter() - t0
     if errors:
         raise errors[0]
+    return load_report(clients, requests, lat, bad, wall, rss_start, marks.get("rss_warm"), pid)
+
+
+def load_report(
+    clients: int,
+    requests: int,
+    lat: Sequence[Sequence[float]],
+    bad: Sequence[int],
+    wall: float,
+    rss_start: int | None,
+    rss_warm: int | None,
+    pid: int | None,
+) -> dict:
+    """A load run's counts (a missing reply counts as wrong), latency percentiles, replies
+    per second and the server's resident memory (its end read now)."""
     flat = [x for xs in lat for x in xs]
     return {
         "clients": clients,
@@ -201,9 +246,28 @@ def soak(
         "wall_s": wall,
         **percentiles(flat),
         "rss_start": rss_start,
-        "rss_warm": marks.get("rss_warm"),
+        "rss_warm": rss_warm,
         "rss_end": rss_bytes(pid) if pid is not None else None,
     }
+
+
+def served_checkpoint(checkpoint: str | Path | None, tmp: Path, prompts: Sequence[str]):
+    """``(policy, checkpoint path)``: ``checkpoint`` loaded, or (None) the served-policy
+    tests' small untrained policy (32x32 cameras, H=6) saved under ``tmp``."""
+    import torch
+
+    from torchrl_flowvla.components.encoders import WordTokenizer
+    from torchrl_flowvla.policies import FlowVLAConfig, FlowVLAPolicy
+    from torchrl_flowvla.policies.checkpoint import load_policy
+
+    if checkpoint:
+        return load_policy(checkpoint), Path(checkpoint)
+    torch.manual_seed(0)
+    policy = FlowVLAPolicy(FlowVLAConfig(
+        d_model=32, depth=2, heads=2, mlp_dim=64, encoder_width=8, image_size=32, H=6,
+        model_action_dim=8, vocab=WordTokenizer.build_vocab(list(prompts))))  # fmt: skip
+    policy.save(Path(tmp) / "policy.pt")
+    return policy, Path(tmp) / "policy.pt"
 
 
 # -- slow and broken clients --------------------------------------------------------------

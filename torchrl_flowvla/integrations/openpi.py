@@ -204,10 +204,11 @@ class PolicyAdapter:
                     raise RequestError(f"{name!r} must be a string, got {type(value).__name__}")
                 out.set(key, NonTensorData(value))
             elif key == STATE_KEY:
-                state = _finite(name, value).reshape(-1)
-                if state.shape[0] != cfg.state_dim:
+                state = _finite(name, value)
+                if state.shape != (cfg.state_dim,):  # a vector, not 8 numbers in any shape
+                    width = state.shape[0] if state.ndim == 1 else state.shape
                     raise RequestError(
-                        f"{name!r} has width {state.shape[0]}; the policy expects "
+                        f"{name!r} has width {width}; the policy expects a vector of "
                         f"state_dim={cfg.state_dim}"
                     )
                 out.set(key, torch.from_numpy(state.copy()))
