@@ -24,12 +24,8 @@ import torch
 from torchrl_flowvla.cli import script_options
 from torchrl_flowvla.compat import shutdown_collector
 from torchrl_flowvla.envs.jobs import EpisodeQueue
-from torchrl_flowvla.evaluation.closed_loop import (
-    make_eval_actor,
-    make_eval_env,
-    make_eval_workers,
-    torch_threads,
-)
+from torchrl_flowvla.evaluation.actors import make_eval_actor, make_eval_env, make_eval_workers
+from torchrl_flowvla.evaluation.latency import torch_threads
 from torchrl_flowvla.policies import FlowVLAConfig, FlowVLAPolicy
 
 WARMUP = 50
@@ -92,7 +88,7 @@ def collector_steps_per_s(policy, workers: int, steps: int, *, fs: int | None) -
     from tensordict.nn import TensorDictModule
     from torchrl.collectors import MultiSyncCollector
 
-    from torchrl_flowvla.evaluation.closed_loop import collector_env
+    from torchrl_flowvla.evaluation.actors import collector_env
 
     with tempfile.TemporaryDirectory() as root:
         queue = EpisodeQueue(root, _jobs(10_000))

@@ -23,7 +23,8 @@ from torchrl_flowvla.cli import REQUIRED, script_options
 from torchrl_flowvla.data.chunk_loader import split_episodes
 from torchrl_flowvla.data.tabletop_dataset import TabletopDemos
 from torchrl_flowvla.envs import SUITES, TabletopEnv
-from torchrl_flowvla.evaluation.closed_loop import EvalConfig, Evaluator
+from torchrl_flowvla.evaluation.closed_loop import Evaluator
+from torchrl_flowvla.evaluation.config import EvalConfig
 from torchrl_flowvla.evaluation.statistics import wilson_interval
 from torchrl_flowvla.experiments.tabletop import trained_tasks
 from torchrl_flowvla.policies.checkpoint import load_policy

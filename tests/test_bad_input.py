@@ -220,7 +220,7 @@ def test_linear_path_names_both_shapes():
 def test_one_dataset_error_for_the_package():
     import torchrl_flowvla.io
     from torchrl_flowvla.data.mnist import DatasetError as MnistError
-    from torchrl_flowvla.data.tabletop_demos import DatasetError as DemosError
+    from torchrl_flowvla.io import DatasetError as DemosError
 
     assert MnistError is DemosError is torchrl_flowvla.io.DatasetError
     assert issubclass(DemosError, ValueError)

@@ -135,7 +135,8 @@ def test_vla_eval_runs_its_libero_benchmark_against_our_server():
 def test_the_evaluator_runs_libero_jobs_with_a_random_init_policy(tmp_path):
     """The closed-loop Evaluator on real LIBERO jobs: each episode from its init state,
     paired fs, one JSONL row per episode."""
-    from torchrl_flowvla.evaluation.closed_loop import EvalConfig, Evaluator
+    from torchrl_flowvla.evaluation.closed_loop import Evaluator
+    from torchrl_flowvla.evaluation.config import EvalConfig
 
     torch.manual_seed(0)
     suite = benchmark.get_benchmark_dict()["libero_spatial"]()

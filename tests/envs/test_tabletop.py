@@ -12,7 +12,7 @@ from torchrl.data.vla import validate_vla_tensordict
 from torchrl.envs import ParallelEnv, SerialEnv
 from torchrl.envs.utils import check_env_specs
 
-from torchrl_flowvla.data.tabletop_demos import (
+from torchrl_flowvla.data.tabletop_dataset import (
     MANIFEST_CHECKSUM,
     manifest_checksum,
     seal_manifest,
@@ -335,7 +335,8 @@ def test_success_needs_release_and_contact():
 
 # ------------------------------------------------------------------------------ datasets
 def test_dataset_round_trip_resume_and_chunks(tmp_path):
-    from torchrl_flowvla.data.tabletop_demos import TabletopDemos, write_demos
+    from torchrl_flowvla.data.tabletop_dataset import TabletopDemos
+    from torchrl_flowvla.data.tabletop_demos import write_demos
 
     kwargs = dict(
         suites=["goal"], tasks=[8, 6], n_per_task=3, progress=False, commit_every=1, num_workers=1
@@ -418,7 +419,8 @@ def _copy(src, dst):
 
 
 def test_corrupt_datasets_fail_clearly(small_dataset, tmp_path):
-    from torchrl_flowvla.data.tabletop_demos import DatasetError, TabletopDemos
+    from torchrl_flowvla.data.tabletop_dataset import TabletopDemos
+    from torchrl_flowvla.io import DatasetError
 
     TabletopDemos(small_dataset)  # the intact one loads
     with pytest.raises(DatasetError, match="manifest.json is missing"):
@@ -510,7 +512,8 @@ def test_corrupt_datasets_fail_clearly(small_dataset, tmp_path):
 
 
 def test_writer_refuses_another_config(small_dataset):
-    from torchrl_flowvla.data.tabletop_demos import DatasetError, write_demos
+    from torchrl_flowvla.data.tabletop_demos import write_demos
+    from torchrl_flowvla.io import DatasetError
 
     with pytest.raises(DatasetError, match="another config"):
         write_demos(small_dataset, suites=["goal"], tasks=[8], n_per_task=3, progress=False)
@@ -558,7 +561,9 @@ def test_expert_succeeds_on_every_init_state(suite, version):
 
 
 def test_split_episodes_keeps_only_the_asked_tasks(small_dataset):
-    from torchrl_flowvla.data.tabletop_demos import DatasetError, TabletopDemos, split_episodes
+    from torchrl_flowvla.data.chunk_loader import split_episodes
+    from torchrl_flowvla.data.tabletop_dataset import TabletopDemos
+    from torchrl_flowvla.io import DatasetError
 
     demos = TabletopDemos(small_dataset)
     train, held = split_episodes(demos, 0.5, tasks=[("goal", 8)])
@@ -606,7 +611,8 @@ def test_dart_demos_store_the_clean_expert_action_and_are_seeded(small_dataset, 
     """DART (expert-corrected demos): the executed action carries seeded noise, the stored
     label is the expert's clean action for the perturbed state; the config records it, a
     rerun writes the same data, and plain demos are unchanged (the fixture's)."""
-    from torchrl_flowvla.data.tabletop_demos import TabletopDemos, write_demos
+    from torchrl_flowvla.data.tabletop_dataset import TabletopDemos
+    from torchrl_flowvla.data.tabletop_demos import write_demos
 
     kw = dict(suites=["goal"], tasks=[8], n_per_task=2, progress=False, num_workers=1)
     write_demos(tmp_path / "a", dart_noise=0.2, **kw)
@@ -635,7 +641,8 @@ def test_dart_demos_store_the_clean_expert_action_and_are_seeded(small_dataset, 
 def test_the_demo_writer_cli_takes_key_value_options(tmp_path, capsys):
     """``python -m torchrl_flowvla.data.tabletop_demos out=DIR ...``: the package's one
     dialect; an unknown option or a bad task list is refused before anything is written."""
-    from torchrl_flowvla.data.tabletop_demos import TabletopDemos, main
+    from torchrl_flowvla.data.tabletop_dataset import TabletopDemos
+    from torchrl_flowvla.data.tabletop_demos import main
 
     with pytest.raises(SystemExit, match=r"unknown option\(s\) \['--out'\]"):
         main(["--out=x"])
@@ -657,7 +664,9 @@ def test_the_demo_writer_cli_takes_key_value_options(tmp_path, capsys):
 def test_a_dataset_of_another_format_is_told_its_version_not_to_seal(
     small_dataset, tmp_path, version, needle
 ):
-    from torchrl_flowvla.data.tabletop_demos import DatasetError, TabletopDemos, write_demos
+    from torchrl_flowvla.data.tabletop_dataset import TabletopDemos
+    from torchrl_flowvla.data.tabletop_demos import write_demos
+    from torchrl_flowvla.io import DatasetError
 
     bad = _copy(small_dataset, tmp_path / "other")
     manifest = json.loads((bad / "manifest.json").read_text())

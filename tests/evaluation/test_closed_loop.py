@@ -13,13 +13,9 @@ import torch
 from torchrl_flowvla.components.encoders import WordTokenizer
 from torchrl_flowvla.envs import TabletopEnv, get_task
 from torchrl_flowvla.envs.jobs import EpisodeQueue
-from torchrl_flowvla.evaluation.closed_loop import (
-    EpisodeNoise,
-    EvalConfig,
-    EvaluationError,
-    Evaluator,
-    make_eval_env,
-)
+from torchrl_flowvla.evaluation.actors import EpisodeNoise, make_eval_env
+from torchrl_flowvla.evaluation.closed_loop import Evaluator
+from torchrl_flowvla.evaluation.config import EvalConfig, EvaluationError
 from torchrl_flowvla.evaluation.tables import paired_comparison, paired_table, schedule_table
 from torchrl_flowvla.policies import FlowVLAConfig, FlowVLAPolicy, SchemaError
 

@@ -110,7 +110,7 @@ def test_train_many_trains_in_processes_and_returns_the_run_folders(tmp_path):
     )
     both = tabletop.train_many([first, second], workers=2)
     assert [d for d, _ in both][0] == a
-    from torchrl_flowvla.data.tabletop_demos import TabletopDemos
+    from torchrl_flowvla.data.tabletop_dataset import TabletopDemos
 
     demos = TabletopDemos(tmp_path / "data")
     assert both[1][0].name == tabletop.run_key(second, tabletop.dataset_identity(demos))

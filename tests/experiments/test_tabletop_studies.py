@@ -15,7 +15,7 @@ from recipe_utils import ROOT, recipe_config
 
 from torchrl_flowvla.envs import get_task
 from torchrl_flowvla.envs.perturbations import make_varied_variant, varied_factors
-from torchrl_flowvla.evaluation.closed_loop import EvalConfig
+from torchrl_flowvla.evaluation.config import EvalConfig
 from torchrl_flowvla.experiments.registry import PAPER_ITEMS, STEPS, STUDIES
 
 STUDY = ROOT / "recipes" / "tabletop_studies" / "run.py"

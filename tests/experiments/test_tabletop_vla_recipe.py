@@ -18,8 +18,8 @@ from recipe_utils import recipe_config
 ROOT = Path(__file__).resolve().parents[2]
 RECIPE = ROOT / "recipes" / "tabletop_vla" / "train.py"
 
-from torchrl_flowvla.data.tabletop_demos import DatasetError  # noqa: E402
 from torchrl_flowvla.experiments import tabletop as recipe  # noqa: E402
+from torchrl_flowvla.io import DatasetError  # noqa: E402
 from torchrl_flowvla.policies import FlowVLAPolicy  # noqa: E402
 from torchrl_flowvla.training.trainer import CheckpointError  # noqa: E402
 
@@ -148,7 +148,7 @@ def test_bad_config_fails_before_any_work(override, error, needle):
 
 
 def test_dataset_of_another_image_size_is_refused(ci_run):
-    from torchrl_flowvla.data.tabletop_demos import TabletopDemos
+    from torchrl_flowvla.data.tabletop_dataset import TabletopDemos
 
     demos = TabletopDemos(ci_run / "data")
     with pytest.raises(

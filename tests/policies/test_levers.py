@@ -17,7 +17,7 @@ from torchrl_flowvla.components.encoders import (
     TaskTokenizer,
     WordTokenizer,
 )
-from torchrl_flowvla.data.tabletop_demos import augment_images
+from torchrl_flowvla.data.chunk_loader import augment_images
 from torchrl_flowvla.envs import suite_tasks
 from torchrl_flowvla.policies import FlowVLAConfig, FlowVLAPolicy
 
@@ -68,7 +68,8 @@ def test_levers_off_build_the_same_parameters_and_outputs_as_before():
 
 def test_loader_without_augmentation_draws_what_it_drew_before(tmp_path):
     pytest.importorskip("dm_control")
-    from torchrl_flowvla.data.tabletop_demos import TabletopDemos, write_demos
+    from torchrl_flowvla.data.tabletop_dataset import TabletopDemos
+    from torchrl_flowvla.data.tabletop_demos import write_demos
 
     write_demos(
         tmp_path / "d", suites=["goal"], tasks=[0], n_per_task=2, num_workers=1, progress=False
@@ -100,7 +101,8 @@ def test_decision_step_weighting_draws_the_first_steps_more_often(tmp_path):
     bit); on, the first steps of each episode come ``w`` times as often, the draws are
     seeded and a restored generator state replays them."""
     pytest.importorskip("dm_control")
-    from torchrl_flowvla.data.tabletop_demos import TabletopDemos, write_demos
+    from torchrl_flowvla.data.tabletop_dataset import TabletopDemos
+    from torchrl_flowvla.data.tabletop_demos import write_demos
 
     write_demos(
         tmp_path / "d", suites=["goal"], tasks=[0], n_per_task=2, num_workers=1, progress=False
@@ -284,7 +286,8 @@ def test_privileged_targets_are_the_named_objects_start_positions(tmp_path):
     """The loader's ``("privileged", "target_xy")``: each sampled step's episode's first
     object's (x, y) in the env's own init state; the draws are the plain loader's."""
     pytest.importorskip("dm_control")
-    from torchrl_flowvla.data.tabletop_demos import TabletopDemos, write_demos
+    from torchrl_flowvla.data.tabletop_dataset import TabletopDemos
+    from torchrl_flowvla.data.tabletop_demos import write_demos
     from torchrl_flowvla.envs import make_env
 
     write_demos(
@@ -404,7 +407,8 @@ def test_a_100_demo_set_extends_the_50_demo_set():
     100 is refused before any work."""
     import numpy as np
 
-    from torchrl_flowvla.data.tabletop_demos import MAX_DEMOS_PER_TASK, write_demos
+    from torchrl_flowvla.data.tabletop_dataset import MAX_DEMOS_PER_TASK
+    from torchrl_flowvla.data.tabletop_demos import write_demos
     from torchrl_flowvla.envs import SUITES, get_task
     from torchrl_flowvla.envs.perturbations import init_state_salt
     from torchrl_flowvla.envs.tasks import make_init_states

@@ -48,27 +48,16 @@ from tqdm.auto import tqdm
 
 from torchrl_flowvla._checks import is_int, is_real
 from torchrl_flowvla.cli import parse_options
-from torchrl_flowvla.data.chunk_loader import (  # noqa: F401  (the names' old home)
-    CAMERA_STORAGE_KEYS,
-    SAMPLING_MODES,
-    ChunkLoader,
-    augment_images,
-    split_episodes,
-)
-from torchrl_flowvla.data.tabletop_dataset import (  # noqa: F401  (the names' old home)
-    EPISODE_FIELDS,
+from torchrl_flowvla.data.tabletop_dataset import (
     FORMAT_VERSION,
-    IMAGE_KEYS,
     MANIFEST_CHECKSUM,
     MAX_DEMOS_PER_TASK,
     STEP_KEYS,
     STORE_KEYS,
-    TabletopDemos,
     _read_manifest,
     _write_manifest,
     content_checksum,
     key_checksums,
-    manifest_checksum,
     norm_stats_checksum,
     norm_stats_of,
     seal_manifest,

@@ -28,7 +28,6 @@ from torchrl_flowvla.envs.libero import (
     make_libero_eval_env,
 )
 from torchrl_flowvla.evaluation.actors import (
-    EpisodeNoise,
     collector_env,
     make_eval_actor,
     make_eval_env,
@@ -42,35 +41,16 @@ from torchrl_flowvla.evaluation.backends import (
     video_jobs,
 )
 from torchrl_flowvla.evaluation.config import (
-    EVAL_INIT_INDEX,
-    EVAL_JOB,
-    EVAL_TASK_ID,
     EvalConfig,
     EvaluationError,
 )
-from torchrl_flowvla.evaluation.latency import probe_observation, query_latency, torch_threads
-from torchrl_flowvla.evaluation.store import LEVER_BATCHES, CellStore, policy_digests
+from torchrl_flowvla.evaluation.latency import torch_threads
+from torchrl_flowvla.evaluation.store import CellStore, policy_digests
 from torchrl_flowvla.policies import FlowVLAPolicy
 
-# the evaluator's parts live in evaluation/{config,store,actors,backends,latency}.py; their public
-# names are re-exported here, where the callers have always found them
-__all__ = [
-    "EVAL_TASK_ID",
-    "EVAL_INIT_INDEX",
-    "EVAL_JOB",
-    "LEVER_BATCHES",
-    "EvalConfig",
-    "EvaluationError",
-    "EpisodeNoise",
-    "Evaluator",
-    "collector_env",
-    "make_eval_actor",
-    "make_eval_env",
-    "make_eval_workers",
-    "probe_observation",
-    "query_latency",
-    "torch_threads",
-]
+# the evaluator's parts live in evaluation/{config,store,actors,backends,latency}.py, each
+# imported from there (the public names: torchrl_flowvla.evaluation)
+__all__ = ["Evaluator"]
 
 
 # -- the evaluator ------------------------------------------------------------------------------
