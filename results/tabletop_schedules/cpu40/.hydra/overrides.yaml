@@ -1,0 +1,3 @@
+- preset=cpu40
+- data_path=/tmp/demos_s2_dart01
+- out_dir=results/tabletop_schedules/cpu40
