@@ -13,6 +13,6 @@ ROOT="$1"; ROW="$2"
 DIAG_DATA="${DIAG_DATA:?set DIAG_DATA to the plain version-2 demo set}"
 until ls "$ROOT/$ROW"/runs/*/closed_loop/*/results.json >/dev/null 2>&1; do sleep 60; done
 RUN=$(dirname "$(dirname "$(dirname "$(ls "$ROOT/$ROW"/runs/*/closed_loop/*/results.json | head -1)")")")
-python3 -m torchrl_flowvla.evaluation.curve "run=$RUN" "suites=[spatial,object,goal,long]" \
+python3 -m torchrl_flowvla.training_curve "run=$RUN" "suites=[spatial,object,goal,long]" \
     "tasks=[0,1,2,3,4,5,6,7,8,9]" "init_indices=[40,41]" "fs=[1]" suite_version=2 threads=1
 python3 -m torchrl_flowvla.diagnose_decoder "checkpoint=$RUN/policy.pt" "data=$DIAG_DATA" threads=1

@@ -13,7 +13,7 @@ until ls "$ROOT/$ROW"/runs/*/closed_loop/*/results.json >/dev/null 2>&1; do slee
 RUN=$(dirname "$(dirname "$(dirname "$(ls "$ROOT/$ROW"/runs/*/closed_loop/*/results.json | head -1)")")")
 ALL="[spatial,object,goal,long]"
 TASKS="[0,1,2,3,4,5,6,7,8,9]"
-python3 -m torchrl_flowvla.evaluation.curve "run=$RUN" "suites=$ALL" "tasks=$TASKS" \
+python3 -m torchrl_flowvla.training_curve "run=$RUN" "suites=$ALL" "tasks=$TASKS" \
     "init_indices=[40,41]" "fs=[1]" threads=1
 python3 -m torchrl_flowvla.evaluate "checkpoint=$RUN/policy.pt" "suites=$ALL" "tasks=$TASKS" \
     init_states=10 "fs=[1,10]" replan=10 workers=1 videos=2 threads=1 \

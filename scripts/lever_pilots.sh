@@ -13,7 +13,7 @@
 #
 #     SUITES="[spatial,object,goal,long]" STEPS=20000 KEEP_EVERY=4000 \
 #         ROOT=results/tabletop_levers/full40 bash scripts/lever_pilots.sh DATA base combo
-#     python -m torchrl_flowvla.evaluation.levers root=results/tabletop_levers/dev   # the table
+#     python -m torchrl_flowvla.lever_table root=results/tabletop_levers/dev   # the table
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DATA="$1"; shift

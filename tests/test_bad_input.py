@@ -258,9 +258,10 @@ def test_is_int_is_an_integer_but_not_a_bool():
 @pytest.mark.parametrize(
     "module, argv, message",
     [
-        ("torchrl_flowvla.evaluation.levers", [], "root=DIR is required"),
-        ("torchrl_flowvla.evaluation.levers", ["--baseline", "x"], r"unknown option\(s\)"),
-        ("torchrl_flowvla.evaluation.seeds", ["out=/tmp/x"], r"runs=\[DIR,DIR,...\] is required"),
+        ("torchrl_flowvla.lever_table", [], "root=DIR is required"),
+        ("torchrl_flowvla.lever_table", ["--baseline", "x"], r"unknown option\(s\)"),
+        ("torchrl_flowvla.seed_table", ["out=/tmp/x"], r"runs=\[DIR,DIR,...\] is required"),
+        ("torchrl_flowvla.training_curve", ["--run", "x"], r"unknown option\(s\)"),
         ("torchrl_flowvla.data.lerobot_format", ["out=/tmp/x"], "demos=DIR .* are required"),
         (
             "torchrl_flowvla.data.lerobot_format",
@@ -277,3 +278,22 @@ def test_every_package_command_takes_key_value_options_and_names_a_bad_one(modul
 
     with pytest.raises(SystemExit, match=message):
         importlib.import_module(module).main(argv)
+
+
+@pytest.mark.parametrize(
+    "old, message",
+    [
+        ("torchrl_flowvla.evaluation.levers", "root=DIR is required"),
+        ("torchrl_flowvla.evaluation.seeds", "runs=\\[DIR,DIR,...\\] is required"),
+    ],
+)
+def test_a_command_moved_out_of_the_library_still_runs_from_its_old_path(old, message):
+    """``python -m <old library path>`` runs the command from its home (the library module
+    itself parses no arguments)."""
+    import re
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-m", old], capture_output=True, text=True, timeout=300)
+    assert done.returncode != 0 and re.search(message, done.stderr), done.stderr[-2000:]
+    assert not hasattr(__import__(old, fromlist=["main"]), "main")

@@ -1,6 +1,7 @@
 """The package's import graph has no circle, counting every import a module makes at its
 top level, those under ``if TYPE_CHECKING:`` included (a function's own imports, which run
-on first call, are not counted): each layer imports only the ones below it."""
+on first call, and an ``if __name__ == "__main__":`` block, which runs only as a script,
+are not counted): each layer imports only the ones below it."""
 
 from __future__ import annotations
 
@@ -18,10 +19,21 @@ def _modules() -> dict[str, Path]:
     return out
 
 
+def _is_main_guard(test: ast.expr) -> bool:
+    return (
+        isinstance(test, ast.Compare)
+        and isinstance(test.left, ast.Name)
+        and test.left.id == "__name__"
+        and any(isinstance(c, ast.Constant) and c.value == "__main__" for c in test.comparators)
+    )
+
+
 def _top_level_imports(body: list[ast.stmt]):
     for node in body:
         if isinstance(node, ast.Import | ast.ImportFrom):
             yield node
+        elif isinstance(node, ast.If) and _is_main_guard(node.test):
+            continue  # runs only as a script (a command's old path), never on import
         elif isinstance(node, ast.If | ast.Try):  # TYPE_CHECKING, optional imports
             for block in (node.body, node.orelse, getattr(node, "finalbody", [])):
                 yield from _top_level_imports(block)

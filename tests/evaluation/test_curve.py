@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from torchrl_flowvla.evaluation.curve import flattens_at
-from torchrl_flowvla.evaluation.curve import main as curve_main
+from torchrl_flowvla.training_curve import main as curve_main
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -4,7 +4,7 @@ fs comparison pooled over them (paired within each seed's episodes).
 CPU training is not bit-identical across thread counts and instruction sets, and one run's
 sign is not a finding: the quickstart is reported over its training seeds with this.
 
-    python -m torchrl_flowvla.evaluation.seeds runs=[OUT_DIR,OUT_DIR,...] [out=DIR]
+    python -m torchrl_flowvla.seed_table runs=[OUT_DIR,OUT_DIR,...] [out=DIR]
 
 Each ``OUT_DIR`` is a ``tabletop_vla`` output folder whose finished run has one closed-loop
 cell with two or more fs values. Writes ``DIR/summary.md`` and ``DIR/results.json``
@@ -13,14 +13,11 @@ cell with two or more fs values. Writes ``DIR/summary.md`` and ``DIR/results.jso
 
 from __future__ import annotations
 
-import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from torchrl_flowvla.cli import parse_options
 from torchrl_flowvla.evaluation.levers import read_row
 from torchrl_flowvla.evaluation.tables import EPISODE, paired_comparison, success_rates
-from torchrl_flowvla.io import atomic_write_text, write_json
 
 __all__ = ["seed_rows", "seed_table"]
 
@@ -91,27 +88,7 @@ def seed_table(report: dict) -> str:
     return "\n".join(lines)
 
 
-#: the command line's ``key=value`` options and their defaults
-CLI_OPTIONS = {"runs": [], "out": None}
+if __name__ == "__main__":  # the command's old path: it lives in torchrl_flowvla.seed_table
+    from torchrl_flowvla.seed_table import main
 
-
-def main(argv: Sequence[str] | None = None) -> None:
-    """``python -m torchrl_flowvla.evaluation.seeds runs=[DIR,DIR,...] [out=DIR]``: one
-    tabletop_vla output folder per seed; ``out`` also writes summary.md and results.json."""
-    opts = parse_options(sys.argv[1:] if argv is None else list(argv), CLI_OPTIONS)
-    runs = opts["runs"]
-    if isinstance(runs, str):
-        runs = [runs]
-    if not runs:
-        raise SystemExit("runs=[DIR,DIR,...] is required: one tabletop_vla output folder per seed")
-    report = seed_rows([str(r) for r in runs])
-    text = seed_table(report)
-    if opts["out"]:
-        out = Path(opts["out"])
-        write_json(out / "results.json", report)
-        atomic_write_text(out / "summary.md", text + "\n")
-    print(text)
-
-
-if __name__ == "__main__":
     main()
