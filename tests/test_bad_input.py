@@ -262,13 +262,13 @@ def test_is_int_is_an_integer_but_not_a_bool():
         ("torchrl_flowvla.lever_table", ["--baseline", "x"], r"unknown option\(s\)"),
         ("torchrl_flowvla.seed_table", ["out=/tmp/x"], r"runs=\[DIR,DIR,...\] is required"),
         ("torchrl_flowvla.training_curve", ["--run", "x"], r"unknown option\(s\)"),
-        ("torchrl_flowvla.data.lerobot_format", ["out=/tmp/x"], "demos=DIR .* are required"),
+        ("torchrl_flowvla.export_lerobot", ["out=/tmp/x"], "demos=DIR .* are required"),
         (
-            "torchrl_flowvla.data.lerobot_format",
+            "torchrl_flowvla.export_lerobot",
             ["demos=/tmp/x", "out=/tmp/y", "version=v9"],
             r"version must be one of \('v2.1', 'v3.0'\), got 'v9'",
         ),
-        ("torchrl_flowvla.envs.sheets", ["--out", "x"], r"unknown option\(s\)"),
+        ("torchrl_flowvla.contact_sheets", ["--out", "x"], r"unknown option\(s\)"),
     ],
 )
 def test_every_package_command_takes_key_value_options_and_names_a_bad_one(module, argv, message):
@@ -285,6 +285,7 @@ def test_every_package_command_takes_key_value_options_and_names_a_bad_one(modul
     [
         ("torchrl_flowvla.evaluation.levers", "root=DIR is required"),
         ("torchrl_flowvla.evaluation.seeds", "runs=\\[DIR,DIR,...\\] is required"),
+        ("torchrl_flowvla.data.lerobot_format", "demos=DIR .* are required"),
     ],
 )
 def test_a_command_moved_out_of_the_library_still_runs_from_its_old_path(old, message):

@@ -1,6 +1,6 @@
 """Contact sheets: both cameras for one init state of every task, and one per probe.
 
-``python -m torchrl_flowvla.envs.sheets out=sheets image_size=64`` writes
+``python -m torchrl_flowvla.contact_sheets out=sheets image_size=64`` writes
 ``tasks.png`` (4 suites x 10 tasks, agentview above wrist) and ``probe_<name>.png`` for
 each perturbation (task 1 of each suite: unperturbed beside perturbed, both cameras,
 with the instruction when the probe changes it), and ``probe_varied.png`` (the
@@ -10,12 +10,9 @@ size, upscaled without smoothing, so what you see is what a 64x64 policy sees.
 
 from __future__ import annotations
 
-import sys
 import textwrap
 from pathlib import Path
 
-from torchrl_flowvla.cli import parse_options
-from torchrl_flowvla.envs.perturbations import PERTURBATIONS
 from torchrl_flowvla.envs.suites import SUITES, TASKS_PER_SUITE
 from torchrl_flowvla.envs.tabletop import TabletopEnv
 from torchrl_flowvla.io import save_figure
@@ -136,19 +133,7 @@ def varied_sheet(out: Path, image_size: int = 64, task: int = 1, episodes: int =
     return save_figure(fig, out / "probe_varied.png")
 
 
-#: the command line's ``key=value`` options and their defaults
-CLI_OPTIONS = {"out": "sheets", "image_size": 64}
+if __name__ == "__main__":  # the command's old path: it lives in torchrl_flowvla.contact_sheets
+    from torchrl_flowvla.contact_sheets import main
 
-
-def main(argv=None) -> None:
-    """``python -m torchrl_flowvla.envs.sheets [out=sheets image_size=64]``."""
-    opts = parse_options(sys.argv[1:] if argv is None else list(argv), CLI_OPTIONS)
-    out, size = Path(opts["out"]), int(opts["image_size"])
-    print(task_sheet(out, size))
-    for name in PERTURBATIONS:
-        print(probe_sheet(out, name, size))
-    print(varied_sheet(out, size))
-
-
-if __name__ == "__main__":
     main()
