@@ -108,3 +108,18 @@ def test_the_circle_finder_sees_a_circle_under_type_checking(tmp_path):
         "typing",
         "torchrl_flowvla.x",
     ]
+
+
+LIBRARY = ("components", "data", "envs", "evaluation", "policies", "training", "integrations")
+
+
+def test_the_library_layers_parse_no_arguments():
+    """Only the commands (top-level modules such as ``evaluate``, ``write_demos``) import
+    the CLI parser; a library module's ``__main__`` block may hand over to its command."""
+    graph = import_graph()
+    parsing = sorted(
+        name
+        for name, edges in graph.items()
+        if name.split(".")[1:2] and name.split(".")[1] in LIBRARY and "torchrl_flowvla.cli" in edges
+    )
+    assert parsing == []

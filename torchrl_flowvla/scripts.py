@@ -7,7 +7,7 @@ module that owns it:
 | ``flowvla-evaluate`` | closed-loop evaluation of a checkpoint (:mod:`torchrl_flowvla.evaluate`) | ``checkpoint=... suites=[...]`` |
 | ``flowvla-serve`` | the OpenPI-protocol policy server (:mod:`torchrl_flowvla.serve`) | ``checkpoint=... port=...`` |
 | ``flowvla-reproduce`` | every recipe of the paper, then PAPER.md (:mod:`torchrl_flowvla.reproduce`) | ``preset=cpu root=results`` |
-| ``flowvla-demos`` | the expert demo writer (:mod:`torchrl_flowvla.data.tabletop_demos`) | ``out=DIR n=50`` |
+| ``flowvla-demos`` | the expert demo writer (:mod:`torchrl_flowvla.write_demos`) | ``out=DIR n=50`` |
 | ``flowvla-diagnose`` | the decoder diagnostic of a checkpoint (:mod:`torchrl_flowvla.diagnose_decoder`) | ``checkpoint=... data=DIR`` |
 """
 
@@ -47,6 +47,6 @@ def reproduce() -> None:
 
 
 def demos() -> None:
-    from torchrl_flowvla.data.tabletop_demos import main
+    from torchrl_flowvla.write_demos import main
 
     main()

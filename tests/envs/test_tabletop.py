@@ -642,7 +642,7 @@ def test_the_demo_writer_cli_takes_key_value_options(tmp_path, capsys):
     """``python -m torchrl_flowvla.data.tabletop_demos out=DIR ...``: the package's one
     dialect; an unknown option or a bad task list is refused before anything is written."""
     from torchrl_flowvla.data.tabletop_dataset import TabletopDemos
-    from torchrl_flowvla.data.tabletop_demos import main
+    from torchrl_flowvla.write_demos import main
 
     with pytest.raises(SystemExit, match=r"unknown option\(s\) \['--out'\]"):
         main(["--out=x"])
