@@ -94,10 +94,19 @@ def test_ci_preset_evaluates_closed_loop_at_each_fs(ci_run):
     assert (ev_dir / "figure_success.png").stat().st_size > 0
 
 
-def test_rerun_of_a_finished_run_trains_nothing(ci_run):
+def test_rerun_of_a_finished_run_trains_nothing_and_rewrites_nothing(ci_run):
+    (run_dir,) = (ci_run / "runs").iterdir()
+    files = [run_dir / "results.json", run_dir / "summary.md", ci_run / "results.json"]
+    before = [f.read_bytes() for f in files]
+    (cell,) = (run_dir / "closed_loop").iterdir()
+    latency = json.loads((cell / "latency.json").read_text())["median_ms"]
+    rows = json.loads(before[0])["rows"]
+    assert latency == {str(r["fs"]): r["value"] for r in rows if r["metric"] == "query_latency_ms"}
     again = run("preset=ci", f"out_dir={ci_run}")
     assert again.returncode == 0, again.stderr[-2000:]
     assert "cached: run" in again.stdout
+    # the latency is not measured again, the wall time not rewritten: the files are as written
+    assert [f.read_bytes() for f in files] == before
 
 
 def test_corrupt_checkpoint_is_refused_on_resume(ci_run, tmp_path):

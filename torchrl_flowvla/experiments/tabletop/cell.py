@@ -1,5 +1,8 @@
 """A closed-loop cell of a tabletop run: :func:`evaluate_cell` evaluates (or resumes) it
-under ``<run>/closed_loop/<cell_key>/``, and its rows and summary lines."""
+under ``<run>/closed_loop/<cell_key>/``, and its rows and summary lines.
+
+A cell's per-query latency is measured once and kept beside its episodes
+(``latency.json``), so a cached cell read again gives the same rows."""
 
 from __future__ import annotations
 
@@ -23,18 +26,24 @@ from torchrl_flowvla.experiments.tabletop.run import TrainedRun
 from torchrl_flowvla.io import (
     atomic_write_bytes,
     result_row,
+    write_json,
 )
+
+#: the cell file that keeps its per-query latency (median ms per fs)
+LATENCY = "latency.json"
 
 
 # -- a closed-loop cell ----------------------------------------------------------------------
 @dataclasses.dataclass
 class Cell:
-    """One evaluated cell of a run: its folder, episodes and the latency of each fs."""
+    """One evaluated cell of a run: its folder, episodes and the latency of each fs;
+    ``ran`` counts the episodes this call ran (0: the cell was complete, read from disk)."""
 
     config: EvalConfig
     ev_dir: Path
     episodes: list[dict]
     latency: dict[int, float]
+    ran: int = 0
 
 
 def evaluate_cell(
@@ -43,20 +52,48 @@ def evaluate_cell(
     """Closed-loop success of ``run``'s EMA policy at each fs of ``config``, paired on the
     same init states and decoding noise, resumed per episode under
     ``<run>/closed_loop/<cell_key>/``; then its report and the per-query latency of each fs
-    (batch 1, one thread). ``key_label`` puts ``label`` in the cell's key (a study's cells)."""
+    (batch 1, one thread; measured once, see :data:`LATENCY`). ``key_label`` puts ``label``
+    in the cell's key (a study's cells)."""
     ev_dir = run.run_dir / "closed_loop" / cell_key(config, label if key_label else None)
     say(f"closed-loop evaluation -> {ev_dir}")
-    episodes = Evaluator(run.policy, config, ev_dir, label=dict(label)).run()
-    write_report(
-        episodes,
-        ev_dir,
-        title=f"{NAME} closed loop: {run.schedule}",
-        experiment=NAME,
-    )
-    probe = probe_observation(run.policy, *config.jobs()[0][:2]).to(run.run.device)
-    with torch_threads(1):  # as the evaluator queries
-        latency = {fs: query_latency(run.policy, probe, fs) for fs in config.fs}
-    return Cell(config, ev_dir, episodes, latency)
+    evaluator = Evaluator(run.policy, config, ev_dir, label=dict(label))
+    before = len(evaluator.finished())
+    episodes = evaluator.run()
+    ran = max(0, len(episodes) - before)
+    if ran:
+        write_report(
+            episodes,
+            ev_dir,
+            title=f"{NAME} closed loop: {run.schedule}",
+            experiment=NAME,
+        )
+    return Cell(config, ev_dir, episodes, cell_latency(run, config, ev_dir), ran)
+
+
+def cell_latency(run: TrainedRun, config: EvalConfig, ev_dir: Path) -> dict[int, float]:
+    """The median per-query latency (ms, batch 1, one thread) of each of ``config.fs``:
+    read from the cell's :data:`LATENCY` when it holds them all, else from the rows of the
+    run's ``results.json`` (cells written before the file existed), else measured; kept in
+    :data:`LATENCY` either way."""
+    path = ev_dir / LATENCY
+    known: dict[int, float] = {}
+    if path.exists():
+        known = {int(k): float(v) for k, v in json.loads(path.read_text())["median_ms"].items()}
+    if not set(config.fs) <= set(known):
+        known = {
+            int(r["fs"]): float(r["value"])
+            for r in run.results.get("rows", [])
+            if r.get("metric") == "query_latency_ms" and r.get("r") == config.replan
+        }
+    if not set(config.fs) <= set(known):
+        probe = probe_observation(run.policy, *config.jobs()[0][:2]).to(run.run.device)
+        with torch_threads(1):  # as the evaluator queries
+            known = {fs: query_latency(run.policy, probe, fs) for fs in config.fs}
+    latency = {fs: known[fs] for fs in config.fs}
+    if not path.exists():
+        write_json(path, {"median_ms": {str(fs): ms for fs, ms in latency.items()},
+                          "batch": 1, "threads": 1})  # fmt: skip
+    return latency
 
 
 def cell_rows(run: TrainedRun, cell: Cell) -> list[dict]:
