@@ -5,10 +5,11 @@
   matched to its own request: a lost, duplicated or misrouted reply is counted, not
   missed. Latency percentiles, replies per second, and the server's resident memory when
   the server runs in another process (``pid``).
-- :func:`misbehave`: slow and broken clients in threads beside a well-behaved one: idle
+- :func:`chaos`: slow and broken clients in threads for a ``with`` block: idle
   connections, half frames that stall, clients that drop mid-reply, connections opened and
-  dropped. The well-behaved client's latencies are returned for the caller to compare with
-  its quiet ones.
+  dropped; any protocol's, given its handshake. :func:`misbehave` runs a well-behaved OpenPI
+  client beside them and returns its latencies, for the caller to compare with its quiet
+  ones.
 
 Every request loop is bounded in count and time, and every socket is to ``127.0.0.1``.
 Used by ``tests/integrations/test_server_load.py`` and ``benchmarks/serve_soak.py``.
@@ -36,6 +37,7 @@ __all__ = [
     "server_process",
     "load_report",
     "served_checkpoint",
+    "chaos",
     "misbehave",
     "percentiles",
     "request_pool",
@@ -271,24 +273,27 @@ def served_checkpoint(checkpoint: str | Path | None, tmp: Path, prompts: Sequenc
 
 
 # -- slow and broken clients --------------------------------------------------------------
-def _idle(port: int, stop: threading.Event, timeout: float) -> None:
-    ws = _client(port, timeout)
+Connect = Callable[[int, float], object]  # (port, timeout) -> an open sync websocket
+
+
+def _idle(connect: Connect, port: int, stop: threading.Event, timeout: float) -> None:
+    ws = connect(port, timeout)
     stop.wait(timeout)
     ws.close()
 
 
-def _half_frame(port: int, stop: threading.Event, timeout: float) -> None:
+def _half_frame(connect: Connect, port: int, stop: threading.Event, timeout: float) -> None:
     """A binary frame whose header declares 4096 bytes; 1000 are sent, then nothing."""
-    ws = _client(port, timeout)
+    ws = connect(port, timeout)
     mask = b"\x11\x22\x33\x44"
     ws.socket.sendall(b"\x82\xfe" + struct.pack(">H", 4096) + mask + b"\0" * 1000)
     stop.wait(timeout)
     ws.socket.close()
 
 
-def _drop_mid_reply(port: int, frame: bytes, timeout: float) -> None:
+def _drop_mid_reply(connect: Connect, port: int, frame: bytes, timeout: float) -> None:
     """Sends a good request, then closes the TCP socket before reading the reply."""
-    ws = _client(port, timeout)
+    ws = connect(port, timeout)
     ws.send(frame)
     ws.socket.shutdown(socket.SHUT_RDWR)
     ws.socket.close()
@@ -299,53 +304,75 @@ def _open_and_drop(port: int) -> None:
         pass  # no handshake at all
 
 
+@contextlib.contextmanager
+def chaos(
+    port: int,
+    frame: bytes,
+    *,
+    connect: Connect = _client,
+    idle: int = 20,
+    half: int = 20,
+    drops: int = 20,
+    churn: int = 200,
+    timeout: float = 30.0,
+) -> Iterator[None]:
+    """Slow and broken clients in threads for the ``with`` block: ``idle`` idle connections,
+    ``half`` stalled half frames, ``drops`` clients that send the good request ``frame``
+    and drop the socket before its reply, ``churn`` connections opened and dropped before
+    any handshake. ``connect(port, timeout)`` opens a connection past the protocol's
+    handshake (the OpenPI metadata by default). The stalled clients are connected before
+    the block starts; on exit they are released and every thread is joined."""
+    stop = threading.Event()
+    threads = [threading.Thread(target=_idle, args=(connect, port, stop, timeout), daemon=True)
+               for _ in range(idle)]  # fmt: skip
+    threads += [threading.Thread(target=_half_frame, args=(connect, port, stop, timeout),
+                                 daemon=True) for _ in range(half)]  # fmt: skip
+
+    def churner() -> None:
+        for k in range(max(churn, drops)):
+            if k < drops:
+                _drop_mid_reply(connect, port, frame, timeout)
+            if k < churn:
+                _open_and_drop(port)
+
+    threads.append(threading.Thread(target=churner, daemon=True))
+    for t in threads:
+        t.start()
+    time.sleep(0.2)  # the stalled clients are connected before the timing starts
+    try:
+        yield
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(timeout + 10)
+
+
 def misbehave(
     port: int,
     good: dict,
     expected: np.ndarray,
     *,
     requests: int = 200,
-    idle: int = 20,
-    half: int = 20,
-    drops: int = 20,
-    churn: int = 200,
     timeout: float = 30.0,
+    **clients: int,
 ) -> dict:
-    """A well-behaved client's ``requests`` queries while ``idle`` idle connections,
-    ``half`` stalled half frames, ``drops`` clients that drop mid-reply and ``churn``
-    connections opened and dropped run beside it. Returns its latencies' percentiles and
-    how many of its replies were wrong or missing."""
-    stop = threading.Event()
+    """A well-behaved OpenPI client's ``requests`` queries beside :func:`chaos` (``clients``:
+    its ``idle``, ``half``, ``drops`` and ``churn`` counts). Returns its latencies'
+    percentiles and how many of its replies were wrong or missing."""
     frame = packb(good)
-    chaos = [threading.Thread(target=_idle, args=(port, stop, timeout), daemon=True)
-             for _ in range(idle)]  # fmt: skip
-    chaos += [threading.Thread(target=_half_frame, args=(port, stop, timeout), daemon=True)
-              for _ in range(half)]  # fmt: skip
-
-    def churner() -> None:
-        for k in range(max(churn, drops)):
-            if k < drops:
-                _drop_mid_reply(port, frame, timeout)
-            if k < churn:
-                _open_and_drop(port)
-
-    chaos.append(threading.Thread(target=churner, daemon=True))
-    for t in chaos:
-        t.start()
-    time.sleep(0.2)  # the stalled clients are connected before the timing starts
     lat, wrong = [], 0
-    ws = _client(port, timeout)
-    try:
-        for _ in range(requests):
-            start = time.perf_counter()
-            ws.send(frame)
-            reply = ws.recv(timeout=timeout)
-            lat.append(time.perf_counter() - start)
-            actions = np.asarray(unpackb(reply)["actions"]) if isinstance(reply, bytes) else None
-            wrong += actions is None or not np.allclose(actions, expected, atol=1e-5)
-    finally:
-        ws.close()
-        stop.set()
-        for t in chaos:
-            t.join(timeout + 10)
+    with chaos(port, frame, timeout=timeout, **clients):
+        ws = _client(port, timeout)
+        try:
+            for _ in range(requests):
+                start = time.perf_counter()
+                ws.send(frame)
+                reply = ws.recv(timeout=timeout)
+                lat.append(time.perf_counter() - start)
+                actions = (
+                    np.asarray(unpackb(reply)["actions"]) if isinstance(reply, bytes) else None
+                )
+                wrong += actions is None or not np.allclose(actions, expected, atol=1e-5)
+        finally:
+            ws.close()
     return {"requests": requests, "wrong_or_missing": wrong, **percentiles(lat)}

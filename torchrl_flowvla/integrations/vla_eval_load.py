@@ -8,6 +8,10 @@
   checked against its own observation's (``replan=1``: each observation is one query), so
   a lost or misrouted reply is counted. Latency percentiles, replies per second and the
   server's resident memory after ``warmup`` of the requests and at the end.
+- :func:`vla_eval_misbehave`: one well-behaved vla-eval session beside the slow and broken
+  clients of :func:`~torchrl_flowvla.integrations.loadtest.chaos`, speaking vla-eval's
+  handshake (HELLO, then EPISODE_START): idle sessions, stalled half frames, sessions that
+  drop the socket before their action, connections opened and dropped.
 
 Used by ``tests/integrations/test_vla_eval_load.py`` and ``benchmarks/vla_eval_soak.py``.
 """
@@ -20,12 +24,25 @@ import sys
 import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
+from urllib.parse import urlsplit
 
 import numpy as np
 
-from torchrl_flowvla.integrations.loadtest import HOST, load_report, rss_bytes, server_process
+from torchrl_flowvla.integrations.loadtest import (
+    HOST,
+    chaos,
+    load_report,
+    rss_bytes,
+    server_process,
+)
 
-__all__ = ["observation_pool", "serve_vla_eval_process", "vla_eval_soak"]
+__all__ = [
+    "observation_pool",
+    "serve_vla_eval_process",
+    "vla_eval_client",
+    "vla_eval_misbehave",
+    "vla_eval_soak",
+]
 
 
 def observation_pool(size: int, *, image_size: int, H: int, width: int, task: str) -> list[dict]:
@@ -72,10 +89,12 @@ def vla_eval_soak(
     timeout: float = 30.0,
     pid: int | None = None,
     warmup: float = 0.1,
+    raw: bool = False,
 ) -> dict:
     """``requests`` observations over ``clients`` concurrent vla-eval sessions (one
     connection and episode each); each action is checked against ``expected[k]`` for its
-    observation ``pool[k]`` (``atol`` 1e-5)."""
+    observation ``pool[k]`` (``atol`` 1e-5). With ``raw``, the report keeps every latency
+    (``latencies_ms``), for percentiles pooled over several runs."""
     import anyio
     from vla_eval.connection import Connection
 
@@ -116,4 +135,56 @@ def vla_eval_soak(
     t0 = time.perf_counter()
     anyio.run(run)
     wall = time.perf_counter() - t0
-    return load_report(clients, requests, lat, bad, wall, rss_start, marks.get("rss_warm"), pid)
+    report = load_report(clients, requests, lat, bad, wall, rss_start, marks.get("rss_warm"), pid)
+    if raw:
+        report["latencies_ms"] = [1000 * x for xs in lat for x in xs]
+    return report
+
+
+def vla_eval_client(port: int, timeout: float):
+    """A sync websocket to the vla-eval server on ``port``, past vla-eval's handshake: HELLO
+    sent and answered, then EPISODE_START (which has no reply). The next message it sends
+    may be an OBSERVATION with ``seq`` 2."""
+    from vla_eval.protocol.messages import (
+        Message,
+        MessageType,
+        make_hello_payload,
+        pack_message,
+        unpack_message,
+    )
+    from websockets.sync.client import connect
+
+    ws = connect(f"ws://{HOST}:{port}", max_size=None, open_timeout=timeout).__enter__()
+    ws.send(pack_message(Message(type=MessageType.HELLO, payload=make_hello_payload(), seq=0)))
+    reply = unpack_message(ws.recv(timeout=timeout))
+    if reply.type != MessageType.HELLO:
+        ws.close()
+        raise RuntimeError(f"expected the server's HELLO, got {reply.type}")
+    ws.send(pack_message(Message(type=MessageType.EPISODE_START, payload={}, seq=1)))
+    return ws
+
+
+def vla_eval_misbehave(
+    url: str,
+    good: dict,
+    expected: np.ndarray,
+    *,
+    requests: int = 200,
+    timeout: float = 30.0,
+    raw: bool = False,
+    **clients: int,
+) -> dict:
+    """One well-behaved vla-eval session's ``requests`` observations (``good``, whose action
+    is ``expected``) beside :func:`~torchrl_flowvla.integrations.loadtest.chaos`'s clients
+    in vla-eval's protocol (``clients``: its ``idle`` sessions, ``half`` stalled half
+    frames, ``drops`` sessions that send ``good`` and drop the socket before its action,
+    ``churn`` connections opened and dropped). Returns :func:`vla_eval_soak`'s report of
+    the one session (``raw``: with every latency): its latencies' percentiles and how many actions were wrong or
+    missing."""
+    from vla_eval.protocol.messages import Message, MessageType, pack_message
+
+    port = urlsplit(url).port
+    frame = pack_message(Message(type=MessageType.OBSERVATION, payload=good, seq=2))
+    with chaos(port, frame, connect=vla_eval_client, timeout=timeout, **clients):
+        return vla_eval_soak(url, [good], [expected], clients=1, requests=requests,
+                             timeout=timeout, raw=raw)  # fmt: skip
