@@ -22,7 +22,8 @@ from torchrl_flowvla.cli import REQUIRED, script_options
 from torchrl_flowvla.components.encoders import WordTokenizer
 from torchrl_flowvla.data.tabletop_dataset import TabletopDemos
 from torchrl_flowvla.policies import FlowVLAConfig, FlowVLAPolicy
-from torchrl_flowvla.training.trainer import Trainer, TrainerConfig
+from torchrl_flowvla.training.config import TrainerConfig
+from torchrl_flowvla.training.trainer import Trainer
 
 
 def build(demos: TabletopDemos, seed: int = 0):

@@ -12,7 +12,7 @@ from omegaconf import OmegaConf
 from torchrl_flowvla.evaluation.config import EvalConfig
 from torchrl_flowvla.experiments import schema, tabletop
 from torchrl_flowvla.policies import FlowVLAConfig
-from torchrl_flowvla.training.trainer import TrainerConfig
+from torchrl_flowvla.training.config import TrainerConfig
 
 
 def _defaults(cls) -> dict:

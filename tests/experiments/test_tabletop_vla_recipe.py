@@ -21,7 +21,7 @@ RECIPE = ROOT / "recipes" / "tabletop_vla" / "train.py"
 from torchrl_flowvla.experiments import tabletop as recipe  # noqa: E402
 from torchrl_flowvla.io import DatasetError  # noqa: E402
 from torchrl_flowvla.policies import FlowVLAPolicy  # noqa: E402
-from torchrl_flowvla.training.trainer import CheckpointError  # noqa: E402
+from torchrl_flowvla.training.checkpoint import CheckpointError  # noqa: E402
 
 
 def run(*overrides, timeout=600):
@@ -171,7 +171,8 @@ def test_dataset_of_another_image_size_is_refused(ci_run):
 
 
 def test_resume_without_checkpoint_is_a_clear_error(tmp_path):
-    from torchrl_flowvla.training.trainer import Trainer, TrainerConfig
+    from torchrl_flowvla.training.config import TrainerConfig
+    from torchrl_flowvla.training.trainer import Trainer
 
     trainer = Trainer(
         torch.nn.Linear(1, 1),

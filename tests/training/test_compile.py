@@ -11,7 +11,8 @@ from tensordict import NonTensorStack, TensorDict
 from torchrl_flowvla.components.encoders import WordTokenizer
 from torchrl_flowvla.envs import suite_tasks
 from torchrl_flowvla.policies import FlowVLAConfig, FlowVLAPolicy
-from torchrl_flowvla.training.trainer import Trainer, TrainerConfig
+from torchrl_flowvla.training.config import TrainerConfig
+from torchrl_flowvla.training.trainer import Trainer
 
 INSTRUCTIONS = [s.instruction for s in suite_tasks("goal")]
 SMALL = dict(d_model=32, depth=1, heads=2, mlp_dim=32, encoder_width=4, H=4)

@@ -16,12 +16,9 @@ from torch import nn
 
 from torchrl_flowvla.components import FlowMatchingLoss, MLPVelocityHead
 from torchrl_flowvla.components.keys import FLOW_TIME, SAMPLE, VELOCITY
-from torchrl_flowvla.training.trainer import (
-    CheckpointError,
-    Trainer,
-    TrainerConfig,
-    load_checkpoint,
-)
+from torchrl_flowvla.training.checkpoint import CheckpointError, load_checkpoint
+from torchrl_flowvla.training.config import TrainerConfig
+from torchrl_flowvla.training.trainer import Trainer
 
 
 class Source:
@@ -174,7 +171,8 @@ DDP_SCRIPT = textwrap.dedent(
     from tensordict.nn import TensorDictModule
     from torchrl_flowvla.components import FlowMatchingLoss, MLPVelocityHead
     from torchrl_flowvla.components.keys import FLOW_TIME, SAMPLE, VELOCITY
-    from torchrl_flowvla.training.trainer import Trainer, TrainerConfig
+    from torchrl_flowvla.training.config import TrainerConfig
+    from torchrl_flowvla.training.trainer import Trainer
 
     rank, world = int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
     if world > 1:

@@ -42,9 +42,10 @@ from torchrl_flowvla.io import (
     result_row,
     save_figure,
 )
+from torchrl_flowvla.training.config import TrainerConfig
 from torchrl_flowvla.training.recipe import start_run
 from torchrl_flowvla.training.sources import RandomBatches
-from torchrl_flowvla.training.trainer import Trainer, TrainerConfig
+from torchrl_flowvla.training.trainer import Trainer
 
 
 def validate(cfg: DictConfig) -> None:

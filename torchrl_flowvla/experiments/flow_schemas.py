@@ -19,7 +19,7 @@ from typing import Any, Optional
 from hydra.core.config_store import ConfigStore
 
 from torchrl_flowvla.experiments.schema import mirror
-from torchrl_flowvla.training.trainer import TrainerConfig
+from torchrl_flowvla.training.config import TrainerConfig
 
 __all__ = [
     "FLOW_SCHEMAS",

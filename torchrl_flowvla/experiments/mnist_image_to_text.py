@@ -59,9 +59,10 @@ from torchrl_flowvla.io import (
     save_figure,
     write_json,
 )
+from torchrl_flowvla.training.config import TrainerConfig
 from torchrl_flowvla.training.recipe import start_run
 from torchrl_flowvla.training.sources import EpochBatches
-from torchrl_flowvla.training.trainer import Trainer, TrainerConfig
+from torchrl_flowvla.training.trainer import Trainer
 
 IMAGE = ("observation", "image")
 X1_HAT = ("flow", "x1_hat")

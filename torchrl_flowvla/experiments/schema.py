@@ -38,7 +38,7 @@ from hydra.core.config_store import ConfigStore
 from torchrl_flowvla.envs.perturbations import ROBUSTNESS_PROBES
 from torchrl_flowvla.evaluation.config import EvalConfig
 from torchrl_flowvla.policies.config import FlowVLAConfig, VLMConfig
-from torchrl_flowvla.training.trainer import TrainerConfig
+from torchrl_flowvla.training.config import TrainerConfig
 
 __all__ = [
     "SCHEMAS",

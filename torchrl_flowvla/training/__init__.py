@@ -1,12 +1,9 @@
 """Training: the :class:`Trainer`, its config, batch sources and the recipes' scaffolding."""
 
+from torchrl_flowvla.training.checkpoint import CheckpointError, load_checkpoint
+from torchrl_flowvla.training.config import TrainerConfig
 from torchrl_flowvla.training.sources import EpochBatches, RandomBatches
-from torchrl_flowvla.training.trainer import (
-    CheckpointError,
-    Trainer,
-    TrainerConfig,
-    load_checkpoint,
-)
+from torchrl_flowvla.training.trainer import Trainer
 
 __all__ = [
     "CheckpointError",

@@ -2,12 +2,24 @@
 
 from __future__ import annotations
 
+from typing import Protocol
+
 import torch
 from tensordict import TensorDictBase
 
 from torchrl_flowvla._checks import is_int
 
-__all__ = ["RandomBatches", "EpochBatches"]
+__all__ = ["BatchSource", "RandomBatches", "EpochBatches"]
+
+
+class BatchSource(Protocol):
+    """What the Trainer draws batches from: ``sample()``, plus a checkpointable state."""
+
+    def sample(self): ...
+
+    def state_dict(self) -> dict: ...
+
+    def load_state_dict(self, state: dict) -> None: ...
 
 
 class _InMemory:

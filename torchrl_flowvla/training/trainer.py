@@ -23,247 +23,30 @@ global RNG (model init, dropout) before building the model; the Trainer checkpoi
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import math
 import os
-import pickle
-import random
 import time
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
-from typing import Any, Protocol
 
-import numpy as np
 import torch
 from torch import nn
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 from tqdm.auto import tqdm
 
-from torchrl_flowvla._fields import DictFields
+from torchrl_flowvla.training.checkpoint import (
+    CheckpointError,
+    config_diff,
+    load_checkpoint,
+    rng_state,
+    set_rng_state,
+)
+from torchrl_flowvla.training.config import TrainerConfig
+from torchrl_flowvla.training.prefetch import Prefetcher
 from torchrl_flowvla.training.schedules import warmup_cosine
+from torchrl_flowvla.training.sources import BatchSource
 
-__all__ = [
-    "TrainerConfig",
-    "Trainer",
-    "BatchSource",
-    "CheckpointError",
-    "load_checkpoint",
-]
-
-AMP_MODES = (None, "bf16")
-
-
-class CheckpointError(ValueError):
-    """A checkpoint that is missing, corrupt, unsafe, or from another model or config."""
-
-
-class BatchSource(Protocol):
-    """What the Trainer draws batches from: ``sample()``, plus a checkpointable state."""
-
-    def sample(self): ...
-
-    def state_dict(self) -> dict: ...
-
-    def load_state_dict(self, state: dict) -> None: ...
-
-
-def _positive(name, value, *, integer=False, allow_zero=False):
-    ok_type = isinstance(value, int) if integer else isinstance(value, int | float)
-    if isinstance(value, bool) or not ok_type or not math.isfinite(float(value)):
-        raise ValueError(f"TrainerConfig.{name} must be a finite number, got {name}={value!r}")
-    if value < 0 or (value == 0 and not allow_zero):
-        bound = ">= 0" if allow_zero else "> 0"
-        raise ValueError(f"TrainerConfig.{name} must be {bound}, got {name}={value!r}")
-
-
-@dataclasses.dataclass(frozen=True)
-class TrainerConfig(DictFields):
-    """Optimization, schedule and bookkeeping. Defaults are the paper's VLA values.
-
-    ``lr`` is the peak learning rate; a group's rate is ``lr * lr_mult`` (the encoders use
-    ``backbone_lr_mult``). ``warmup_steps`` linear warmup, then cosine to ``final_lr``
-    (scaled by the same multiplier). ``ema_decay`` None disables the EMA.
-    """
-
-    LIST_FIELDS = ("betas",)  # to_dict's lists (not a field)
-
-    steps: int
-    lr: float = 1e-4
-    final_lr: float = 1e-5
-    warmup_steps: int = 1000
-    backbone_lr_mult: float = 0.1
-    betas: tuple[float, float] = (0.9, 0.95)
-    eps: float = 1e-8
-    weight_decay: float = 1e-10
-    clip_grad: float | None = 1.0
-    ema_decay: float | None = 0.99
-    grad_accum: int = 1
-    amp: str | None = None
-    compile: bool = False
-    log_every: int = 50
-    checkpoint_every: int = 1000
-    keep_last: int = 2
-    seed: int = 0
-    keep_every: int | None = None  # also keep every checkpoint at a multiple of this step
-
-    def __post_init__(self) -> None:
-        _positive("steps", self.steps, integer=True)
-        _positive("lr", self.lr)
-        _positive("final_lr", self.final_lr, allow_zero=True)
-        _positive("warmup_steps", self.warmup_steps, integer=True, allow_zero=True)
-        if self.warmup_steps > self.steps:
-            raise ValueError(
-                f"TrainerConfig.warmup_steps ({self.warmup_steps}) is longer than training "
-                f"(steps={self.steps})"
-            )
-        _positive("backbone_lr_mult", self.backbone_lr_mult)
-        _positive("eps", self.eps)
-        _positive("weight_decay", self.weight_decay, allow_zero=True)
-        if self.clip_grad is not None:
-            _positive("clip_grad", self.clip_grad)
-        if self.ema_decay is not None and not (
-            isinstance(self.ema_decay, int | float) and 0.0 < self.ema_decay < 1.0
-        ):
-            raise ValueError(f"TrainerConfig.ema_decay must be in (0, 1), got {self.ema_decay!r}")
-        if len(self.betas) != 2 or not all(0.0 <= b < 1.0 for b in self.betas):
-            raise ValueError(
-                f"TrainerConfig.betas must be two values in [0, 1), got {self.betas!r}"
-            )
-        object.__setattr__(self, "betas", tuple(float(b) for b in self.betas))
-        for name in ("grad_accum", "log_every", "checkpoint_every", "keep_last"):
-            _positive(name, getattr(self, name), integer=True)
-        if self.keep_every is not None:
-            _positive("keep_every", self.keep_every, integer=True)
-        if self.amp not in AMP_MODES:
-            raise ValueError(f"TrainerConfig.amp must be one of {AMP_MODES}, got {self.amp!r}")
-
-    @classmethod
-    def from_section(cls, section: Mapping, **fields) -> TrainerConfig:
-        """From a recipe's ``train`` section, whose keys are this dataclass's field names
-        (every recipe uses the same ones): the fields it names, then ``fields`` over them;
-        the section's other keys (its batch size, epochs, seeds) are the recipe's own. A
-        field neither names takes its default here."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        values = {k: v for k, v in dict(section).items() if k in names}
-        values.update(fields)
-        if "betas" in values:
-            values["betas"] = tuple(values["betas"])
-        return cls(**values)
-
-    def to_dict(self) -> dict:
-        out = super().to_dict()
-        if out["keep_every"] is None:  # absent while unset: earlier checkpoints still resume
-            out.pop("keep_every")
-        return out
-
-
-# -------------------------------------------------------------------------- RNG states
-def _rng_state() -> dict:
-    np_state = np.random.get_state()
-    py_state = random.getstate()
-    return {
-        "torch": torch.get_rng_state(),
-        "numpy": [np_state[0], torch.from_numpy(np_state[1].astype(np.int64)), *np_state[2:]],
-        "python": [py_state[0], list(py_state[1]), py_state[2]],
-    }
-
-
-def _set_rng_state(state: dict) -> None:
-    torch.set_rng_state(state["torch"])
-    kind, keys, *rest = state["numpy"]
-    np.random.set_state((kind, keys.numpy().astype(np.uint32), *rest))
-    version, internal, gauss = state["python"]
-    random.setstate((version, tuple(internal), gauss))
-
-
-# -------------------------------------------------------------------------- checkpoints
-def load_checkpoint(path: str | Path) -> dict:
-    """Loads a Trainer checkpoint with ``torch.load(weights_only=True)``: never unpickles code.
-    A checkpoint holding a pickled callable (or anything but tensors and plain containers),
-    or a corrupt file, raises :class:`CheckpointError`."""
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"no checkpoint at {path}")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as err:
-        if "global" not in str(err).lower():  # "unsupported GLOBAL": a pickled callable
-            raise CheckpointError(f"{path} is not a readable checkpoint ({err})") from None
-        raise CheckpointError(
-            f"{path} holds objects other than tensors and plain containers (e.g. a pickled "
-            "callable); refusing to unpickle code: "
-            + next((ln for ln in str(err).splitlines() if "GLOBAL" in ln.upper()), "")
-        ) from None
-    except Exception as err:  # noqa: BLE001 - truncated, zeroed, not a zip file, ...
-        raise CheckpointError(f"{path} is not a readable checkpoint ({err})") from None
-    need = {"step", "model", "optimizer", "scheduler", "rng", "config"}
-    if not isinstance(ckpt, dict) or need - set(ckpt):
-        missing = sorted(need - set(ckpt)) if isinstance(ckpt, dict) else sorted(need)
-        raise CheckpointError(f"{path} is not a Trainer checkpoint: it lacks {missing}")
-    return ckpt
-
-
-def _diff(a: Any, b: Any, prefix: str = "") -> list[str]:
-    if isinstance(a, Mapping) and isinstance(b, Mapping):
-        out = []
-        for key in sorted(set(a) | set(b), key=str):
-            out += _diff(a.get(key, "<absent>"), b.get(key, "<absent>"), f"{prefix}{key}.")
-        return out
-    if isinstance(a, list | tuple) and isinstance(b, list | tuple):
-        a, b = list(a), list(b)
-    return [] if a == b else [f"{prefix[:-1]}: checkpoint {a!r} != now {b!r}"]
-
-
-class _Prefetcher:
-    """Draws batches in a background thread, one ahead; each comes with the source's state
-    after it was drawn, so a checkpoint resumes exactly after the last consumed batch."""
-
-    def __init__(self, source, enabled: bool) -> None:
-        import queue
-        import threading
-
-        self.source, self.enabled = source, enabled
-        self._queue: queue.Queue = queue.Queue(maxsize=2)
-        self._stop = threading.Event()
-        self._thread = None
-        if enabled:
-            self._thread = threading.Thread(target=self._run, daemon=True)
-            self._thread.start()
-
-    def _draw(self):
-        batch = self.source.sample()
-        state = self.source.state_dict() if hasattr(self.source, "state_dict") else {}
-        return batch, state
-
-    def _run(self) -> None:
-        import queue
-
-        while not self._stop.is_set():
-            try:
-                item = self._draw()
-            except BaseException as err:  # noqa: BLE001 - re-raised in the consumer
-                item = err
-            while not self._stop.is_set():
-                try:
-                    self._queue.put(item, timeout=0.1)
-                    break
-                except queue.Full:
-                    continue
-            if isinstance(item, BaseException):
-                return
-
-    def next(self):
-        if not self.enabled:
-            return self._draw()
-        item = self._queue.get()
-        if isinstance(item, BaseException):
-            raise item
-        return item
-
-    def close(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=5)
+__all__ = ["Trainer"]
 
 
 class Trainer:
@@ -398,7 +181,7 @@ class Trainer:
             "ema": None if self.ema is None else self.ema.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
-            "rng": {**_rng_state(), "loss": self._loss_generator_state()},
+            "rng": {**rng_state(), "loss": self._loss_generator_state()},
             "source": source_state if source_state is not None else self._source_state(),
             "config": self._identity(),
             "history": self.history,
@@ -452,7 +235,7 @@ class Trainer:
     def resume(self, path: str | Path | None = None) -> int:
         """Restores everything from ``path`` (default: ``last``); returns the step."""
         ckpt = load_checkpoint(self.last_checkpoint() if path is None else path)
-        differences = _diff(ckpt["config"], self._identity())
+        differences = config_diff(ckpt["config"], self._identity())
         if differences:
             raise CheckpointError(
                 "the checkpoint is from another model or config: " + "; ".join(differences)
@@ -467,7 +250,7 @@ class Trainer:
             ) from None
         self.optimizer.load_state_dict(ckpt["optimizer"])
         self.scheduler.load_state_dict(ckpt["scheduler"])
-        _set_rng_state(ckpt["rng"])
+        set_rng_state(ckpt["rng"])
         if self._loss_generator() is not None and ckpt["rng"].get("loss") is not None:
             self._loss_generator().set_state(ckpt["rng"]["loss"])
         if hasattr(self.source, "load_state_dict") and ckpt.get("source") is not None:
@@ -487,7 +270,7 @@ class Trainer:
     def fit(self, *, stop_after: int | None = None) -> list[dict]:
         """Trains until ``config.steps`` (or ``stop_after`` more steps, for tests)."""
         cfg = self.config
-        prefetcher = _Prefetcher(self.source, self.prefetch)
+        prefetcher = Prefetcher(self.source, self.prefetch)
         bar = tqdm(
             total=cfg.steps, initial=self.step, desc="train", unit="step", disable=not self.progress
         )

@@ -23,7 +23,7 @@ from torchrl_flowvla.envs.suites import resolve_suite_version
 from torchrl_flowvla.evaluation.config import EvalConfig
 from torchrl_flowvla.experiments.schema import ClosedLoopSection, TabletopRunConfig
 from torchrl_flowvla.policies import FlowVLAConfig
-from torchrl_flowvla.training.trainer import TrainerConfig
+from torchrl_flowvla.training.config import TrainerConfig
 
 #: the package holding the recipes' Hydra configs (``<recipe>/config.yaml``, ``preset/*.yaml``)
 CONF_MODULE = "torchrl_flowvla.experiments.conf"
