@@ -35,7 +35,7 @@ from torchrl_flowvla.integrations.vla_eval import FlowVLAModelServer  # noqa: E4
 
 S, H, D = 32, 6, 8  # conftest.SERVED
 FUZZ_EXAMPLES = 40
-FUZZ_EXAMPLES_SLOW = 2000  # per strategy: 3 strategies, 6,000 cases
+FUZZ_EXAMPLES_SLOW = 3400  # per strategy: 3 strategies, 10,200 cases
 TIMEOUT = 10.0
 
 
