@@ -12,7 +12,8 @@ from __future__ import annotations
 import sys
 
 from torchrl_flowvla.cli import parse_options
-from torchrl_flowvla.data.lerobot_format import LeRobotDemos, export_lerobot
+from torchrl_flowvla.data.lerobot_export import export_lerobot
+from torchrl_flowvla.data.lerobot_format import LeRobotDemos
 from torchrl_flowvla.data.lerobot_v3 import export_lerobot_v3
 from torchrl_flowvla.data.tabletop_dataset import TabletopDemos
 

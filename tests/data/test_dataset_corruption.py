@@ -58,7 +58,7 @@ def export(fmt: str, demos_root: Path, root: Path) -> Path:
         return demos_root
     pytest.importorskip("datasets")
     from torchrl_flowvla.data.export_seal import write_seal
-    from torchrl_flowvla.data.lerobot_format import export_lerobot
+    from torchrl_flowvla.data.lerobot_export import export_lerobot
 
     demos = TabletopDemos(demos_root)
     if fmt == "v3.0":

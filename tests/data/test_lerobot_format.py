@@ -16,7 +16,8 @@ import torch
 pytest.importorskip("datasets")
 
 from torchrl_flowvla.data.export_seal import SEAL  # noqa: E402
-from torchrl_flowvla.data.lerobot_format import LeRobotDemos, export_lerobot  # noqa: E402
+from torchrl_flowvla.data.lerobot_export import export_lerobot  # noqa: E402
+from torchrl_flowvla.data.lerobot_format import LeRobotDemos  # noqa: E402
 from torchrl_flowvla.data.tabletop_dataset import TabletopDemos  # noqa: E402
 from torchrl_flowvla.data.tabletop_demos import write_demos  # noqa: E402
 from torchrl_flowvla.io import DatasetError  # noqa: E402

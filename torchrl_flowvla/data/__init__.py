@@ -21,7 +21,7 @@ _EXPORTS = {
     "norm_stats_of": "tabletop_dataset",
     "write_demos": "tabletop_demos",
     "LeRobotDemos": "lerobot_format",
-    "export_lerobot": "lerobot_format",
+    "export_lerobot": "lerobot_export",
     "is_lerobot_dataset": "lerobot_format",
     "KEY_MAPS": "lerobot_format",
     "export_lerobot_v3": "lerobot_v3",
