@@ -7,8 +7,10 @@ noisy, so compare the ratios):
   worker), the policy queried in this process, batched across the workers;
 - ``collector``: ``MultiSyncCollector``, each worker runs its env and its own policy copy.
 
-Reported: fs=1 / raw (the target is >= 0.8), fs=10 / fs=1, the scaling from 1 to 2
-workers, and the collector against the batched backend.
+Each policy measure runs twice: rendering every step, and rendering only on the policy's
+query steps (``render_every=10``, the evaluator's ``skip_renders`` default). Reported:
+fs=1 / raw (raw renders every step), fs=10 / fs=1, the same with skipped renders, the
+scaling from 1 to 2 workers, and the collector against the batched backend.
 
     python benchmarks/eval_throughput.py checkpoint=PATH steps=1000 [round_trip=true]
 """
@@ -62,11 +64,14 @@ class _ZeroAction(torch.nn.Module):
         return torch.zeros(*state.shape[:-1], 4)
 
 
-def batched_steps_per_s(policy, workers: int, steps: int, *, fs: int | None) -> float:
+def batched_steps_per_s(
+    policy, workers: int, steps: int, *, fs: int | None, render_every: int | None = None
+) -> float:
     """The batched backend: lockstep workers (``ParallelEnv``; one in-process env for 1),
     the policy in this process. Env steps/s over all workers; ``fs=None``: constant action."""
     with tempfile.TemporaryDirectory() as root:
-        env = make_eval_workers(policy, EpisodeQueue(root, _jobs(10_000)), workers)
+        queue = EpisodeQueue(root, _jobs(10_000))
+        env = make_eval_workers(policy, queue, workers, render_every=render_every)
         actor = make_eval_actor(policy, 10, fs=fs, seed=0)
         td = env.reset()
         zero = torch.zeros(*env.batch_size, 4)
@@ -83,7 +88,9 @@ def batched_steps_per_s(policy, workers: int, steps: int, *, fs: int | None) -> 
     return rate
 
 
-def collector_steps_per_s(policy, workers: int, steps: int, *, fs: int | None) -> float:
+def collector_steps_per_s(
+    policy, workers: int, steps: int, *, fs: int | None, render_every: int | None = None
+) -> float:
     """The collector backend: ``MultiSyncCollector``, env and policy copy in each worker."""
     from tensordict.nn import TensorDictModule
     from torchrl.collectors import MultiSyncCollector
@@ -92,7 +99,8 @@ def collector_steps_per_s(policy, workers: int, steps: int, *, fs: int | None) -
 
     with tempfile.TemporaryDirectory() as root:
         queue = EpisodeQueue(root, _jobs(10_000))
-        make = partial(collector_env, make_eval_env, queue, policy.config.H, 4)
+        make = partial(collector_env, make_eval_env, queue, policy.config.H, 4,
+                       **({"render_every": render_every} if render_every else {}))  # fmt: skip
         if fs is None:
             actor = TensorDictModule(_ZeroAction(), [("observation", "state")], ["action"])
         else:
@@ -152,22 +160,28 @@ def main() -> None:
         raise SystemExit(f"steps must be >= 1, got {args.steps}")
     policy = _policy(args.checkpoint)
     rates = {}
+    measures = [(None, None), (1, None), (10, None), (1, 10), (10, 10)]
     with torch_threads(1):
-        for fs in (None, 1, 10):
-            name = "raw" if fs is None else f"fs={fs}"
-            rates[("batched", 1, name)] = batched_steps_per_s(policy, 1, args.steps, fs=fs)
-            rates[("batched", 2, name)] = batched_steps_per_s(policy, 2, args.steps, fs=fs)
-            rates[("collector", 2, name)] = collector_steps_per_s(policy, 2, args.steps, fs=fs)
+        for fs, every in measures:
+            name = "raw" if fs is None else f"fs={fs}" + (" skip" if every else "")
+            kw = {"fs": fs, "render_every": every}
+            rates[("batched", 1, name)] = batched_steps_per_s(policy, 1, args.steps, **kw)
+            rates[("batched", 2, name)] = batched_steps_per_s(policy, 2, args.steps, **kw)
+            rates[("collector", 2, name)] = collector_steps_per_s(policy, 2, args.steps, **kw)
     print(
         f"policy: {policy.num_parameters() / 1e6:.2f}M parameters, r=10, H={policy.config.H}, "
-        f"{args.steps} steps per worker per measure, jobs ordered as the evaluator's\n"
+        f"{args.steps} steps per worker per measure, jobs ordered as the evaluator's; "
+        "skip: rendering only on query steps (render_every=10)\n"
     )
-    print("| backend | workers | raw | fs=1 | fs=10 | fs=1 / raw | fs=10 / fs=1 |")
-    print("|---|---|---|---|---|---|---|")
+    print("| backend | workers | raw | fs=1 | fs=10 | fs=1 skip | fs=10 skip | fs=1 / raw "
+          "| fs=1 skip / raw | fs=10 / fs=1 | skip / every step (fs=1) |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    names = ("raw", "fs=1", "fs=10", "fs=1 skip", "fs=10 skip")
     for backend, w in (("batched", 1), ("batched", 2), ("collector", 2)):
-        raw, one, ten = (rates[(backend, w, n)] for n in ("raw", "fs=1", "fs=10"))
+        raw, one, ten, one_s, ten_s = (rates[(backend, w, n)] for n in names)
         print(
-            f"| {backend} | {w} | {raw:.0f} | {one:.0f} | {ten:.0f} | {one / raw:.2f} | {ten / one:.2f} |"
+            f"| {backend} | {w} | {raw:.0f} | {one:.0f} | {ten:.0f} | {one_s:.0f} | {ten_s:.0f} "
+            f"| {one / raw:.2f} | {one_s / raw:.2f} | {ten / one:.2f} | {one_s / one:.2f} |"
         )
     b1 = rates[("batched", 1, "fs=1")]
     print(

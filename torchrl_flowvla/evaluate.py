@@ -18,7 +18,9 @@ fs, replan, seed, workers, videos, max_steps, perturbation (a probe of
 (condition components masked at every query, e.g. ``mask=[state]``), out_dir, overwrite, schedule (a label for the
 tables; read from the run's results.json beside the checkpoint when absent), device,
 threads (torch threads of this process; 1 by default during the episodes), backend
-(auto | collector | batched, see docs/evaluation.md), suite_version (the benchmark's version:
+(auto | collector | batched, see docs/evaluation.md), skip_renders (true: render the cameras
+only on the policy's query steps and every step of a video episode; the same episodes),
+suite_version (the benchmark's version:
 by default the one the checkpoint's run was trained on, read from its results.json).
 """
 
@@ -55,6 +57,7 @@ OPTIONS = {
     "device": "cpu",
     "threads": None,
     "backend": "auto",
+    "skip_renders": True,
 }
 
 
@@ -102,6 +105,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         overwrite=opts["overwrite"],
         backend=opts["backend"],
         threads=int(opts["threads"] or 1),
+        skip_renders=bool(opts["skip_renders"]),
     )
     rows = evaluator.run()
     summary = write_report(

@@ -220,6 +220,50 @@ def test_results_do_not_depend_on_the_worker_count(evaluated, tmp_path, backend)
     assert not list(tmp_path.glob("videos/*.mp4"))  # videos=0: none recorded
 
 
+@pytest.mark.parametrize("backend", ["collector", "batched"])
+def test_rendering_only_where_the_policy_reads_changes_no_episode(evaluated, tmp_path, backend):
+    """``skip_renders`` (the default) renders the cameras only on query steps, and every step
+    of a video episode: the rows (end states included, exactly) and the videos are the same
+    as an evaluation that renders every step."""
+    policy, _, _ = evaluated
+    out = {}
+    for skip in (True, False):
+        d = tmp_path / f"skip_{skip}"
+        ev = Evaluator(policy, quick_config(videos=1, replan=3), d, backend=backend,
+                       skip_renders=skip)  # fmt: skip
+        assert ev.render_every == (3 if skip else None)
+        rows = [{k: v for k, v in r.items() if k != "wall_s"} for r in ev.run()]
+        videos = {v.name: v.read_bytes() for v in sorted((d / "videos").glob("*.mp4"))}
+        out[skip] = rows, videos
+    assert out[True][0] == out[False][0]
+    assert len(out[True][1]) == 4 and out[True][1] == out[False][1]
+
+
+def test_the_env_renders_only_every_render_every_steps():
+    """Frames are drawn on reset and after every ``render_every``-th step and repeated in
+    between; the physics and the state do not see the difference."""
+    every, plain = TabletopEnv("goal", 0, render_every=3), TabletopEnv("goal", 0)
+    calls = []
+    render = every.render
+    every.render = lambda camera: calls.append(camera) or render(camera)
+    a, b = every.reset(), plain.reset()
+    actions = torch.rand(7, *every.action_spec.shape, generator=torch.Generator().manual_seed(0))
+    frames = []
+    for k in range(7):
+        assert torch.equal(a["observation", "state"], b["observation", "state"])
+        frames.append(a["observation", "image"])
+        if k % 3 == 0:
+            assert torch.equal(a["observation", "image"], b["observation", "image"])
+            assert torch.equal(a["observation", "wrist_image"], b["observation", "wrist_image"])
+        else:
+            assert torch.equal(a["observation", "image"], frames[k - 1])
+        a = every.step(a.set("action", actions[k] * 2 - 1))["next"]
+        b = plain.step(b.set("action", actions[k] * 2 - 1))["next"]
+    assert len(calls) == 2 * 3  # steps 0, 3 and 6, two cameras each
+    with pytest.raises(ValueError, match="render_every must be None or an int >= 1, got 0"):
+        TabletopEnv("goal", 0, render_every=0)
+
+
 def _crashing_env(queue, **kwargs):
     env = make_eval_env(queue, **kwargs)
     step = env._step

@@ -13,7 +13,7 @@ from __future__ import annotations
 import fcntl
 import json
 import os
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from pathlib import Path
 
 from torchrl_flowvla.envs import suites as T
@@ -53,7 +53,7 @@ class EpisodeQueue:
 
     def __init__(self, root: str | Path, jobs: Sequence | None = None) -> None:
         self.root = Path(root)
-        self._cache: tuple[int, list[Job]] | None = None
+        self._cache: tuple[int, list[Job], frozenset[int]] | None = None
         if jobs is not None:
             self.load(jobs)
         elif not (self.root / "jobs.json").exists():
@@ -65,14 +65,20 @@ class EpisodeQueue:
     def __setstate__(self, state):
         self.root, self._cache = Path(state["root"]), None
 
-    def load(self, jobs: Sequence) -> None:
-        """Replaces the queue's jobs and rewinds the counter (a new generation)."""
+    def load(self, jobs: Sequence, *, every_frame: Collection[int] = ()) -> None:
+        """Replaces the queue's jobs and rewinds the counter (a new generation).
+        ``every_frame``: indices of the jobs whose every frame is used (recorded videos),
+        which an env that renders only where a policy reads must render at every step."""
         jobs = check_jobs(jobs)
+        every = sorted({int(i) for i in every_frame})
+        if every and not (0 <= every[0] and every[-1] < len(jobs)):
+            raise ValueError(f"every_frame indices must be in [0, {len(jobs)}), got {every}")
         self.root.mkdir(parents=True, exist_ok=True)
         with self._locked() as counter:
             generation = self._read(counter)[0] + 1
             tmp = self.root / "jobs.json.tmp"
-            tmp.write_text(json.dumps({"generation": generation, "jobs": jobs}))
+            data = {"generation": generation, "jobs": jobs, "every_frame": every}
+            tmp.write_text(json.dumps(data))
             os.replace(tmp, self.root / "jobs.json")
             self._write(counter, generation, 0)
 
@@ -85,6 +91,11 @@ class EpisodeQueue:
                 return None
             self._write(counter, generation, position + 1)
         return position, jobs[position]
+
+    def every_frame(self, index: int) -> bool:
+        """Whether job ``index`` of the generation last claimed from needs every frame (see
+        :meth:`load`); read from what :meth:`claim` already loaded, without a lock."""
+        return self._cache is not None and index in self._cache[2]
 
     def claimed(self) -> int:
         """How many jobs of the current generation have been claimed."""
@@ -121,7 +132,8 @@ class EpisodeQueue:
     def _jobs(self, generation: int) -> list[Job]:
         if self._cache is None or self._cache[0] != generation:
             data = json.loads((self.root / "jobs.json").read_text())
-            self._cache = (data["generation"], [tuple(j) for j in data["jobs"]])
+            every = frozenset(data.get("every_frame", ()))
+            self._cache = (data["generation"], [tuple(j) for j in data["jobs"]], every)
         return self._cache[1]
 
 

@@ -107,6 +107,13 @@ class TabletopEnv(EnvBase):
             the env may render from any thread (a Ray actor builds it on one thread and
             steps it on another; a context current in one thread fails in the next, and a
             second renderer in the same process draws garbage). Costs about 0.2 ms a frame.
+        render_every: render the cameras only for the reset observation and after every
+            ``render_every``-th step: the observations a policy that replans every
+            ``render_every`` steps reads (TorchRL's ``MultiStepActorWrapper`` queries on the
+            reset observation and then once its ``render_every`` actions are spent). The
+            other steps repeat the last frames; physics, state and success are untouched.
+            Jobs that ``jobs`` marks ``every_frame`` (recorded videos) render every step.
+            None (default): every step.
         device: device of the output tensordicts.
     """
 
@@ -131,6 +138,7 @@ class TabletopEnv(EnvBase):
         schedule: Sequence[tuple[str, int, int]] | None = None,
         jobs: EpisodeQueue | None = None,
         release_render_context: bool = False,
+        render_every: int | None = None,
         device: torch.device | str = "cpu",
     ):
         super().__init__(device=device, batch_size=torch.Size([]))
@@ -167,6 +175,13 @@ class TabletopEnv(EnvBase):
             )
         if max_steps is not None and max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+        if render_every is not None and (
+            isinstance(render_every, bool) or not isinstance(render_every, int) or render_every < 1
+        ):
+            raise ValueError(f"render_every must be None or an int >= 1, got {render_every!r}")
+        self.render_every = render_every
+        self._every_frame = True  # this episode renders every step
+        self._frames: dict[str, torch.Tensor] = {}
         self.image_size = image_size
         self.camera, self.wrist_camera = camera, wrist_camera
         self.init_state_mode, self.init_state_index = init_state_mode, init_state_index
@@ -268,7 +283,17 @@ class TabletopEnv(EnvBase):
         return frame
 
     def _image(self, camera: str) -> torch.Tensor:
-        return torch.from_numpy(self.render(camera)).permute(2, 0, 1).contiguous()
+        """``camera``'s ``[3, S, S]`` frame: rendered, or the last one repeated on a step no
+        policy reads (``render_every``)."""
+        skip = (
+            not self._every_frame
+            and self._elapsed % self.render_every != 0
+            and camera in self._frames
+        )
+        if not skip:
+            frame = torch.from_numpy(self.render(camera)).permute(2, 0, 1).contiguous()
+            self._frames[camera] = frame
+        return self._frames[camera]
 
     def _observe(self, time_step) -> TensorDict:
         """The output tensordict from the dm_control ``TimeStep`` plus the rendered frames.
@@ -355,6 +380,10 @@ class TabletopEnv(EnvBase):
             self._noise_rng = np.random.default_rng([seed, 0xDA27])
         self._episode += 1
         self._elapsed = 0
+        self._every_frame = self.render_every is None or (
+            self.jobs is not None and self._job >= 0 and self.jobs.every_frame(self._job)
+        )
+        self._frames.clear()
         out = self._observe(time_step)
         out.update(self.full_done_spec.zero())
         if self.jobs is not None:

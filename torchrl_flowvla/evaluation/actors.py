@@ -43,12 +43,14 @@ def make_eval_env(
     release_render_context: bool = False,
     perturbation: str | None = None,
     suite_version: int = SUITE_VERSION,
+    render_every: int | None = None,
 ) -> TabletopEnv:
     """One worker's env: a :class:`TabletopEnv` that claims its episodes from ``queue``
     (module-level, so spawned ``ParallelEnv`` workers can import it).
     ``release_render_context``: see :class:`TabletopEnv` (the Ray backend sets it);
     ``perturbation``: a probe, or ``"varied"``; ``suite_version``: the benchmark's version
-    (see :class:`EvalConfig`)."""
+    (see :class:`EvalConfig`); ``render_every``: render only where the policy reads (see
+    :class:`TabletopEnv`)."""
     return TabletopEnv(
         jobs=queue,
         image_size=image_size,
@@ -57,6 +59,7 @@ def make_eval_env(
         release_render_context=release_render_context,
         perturbation=perturbation,
         suite_version=suite_version,
+        render_every=render_every,
     )
 
 
@@ -69,11 +72,12 @@ def make_eval_workers(
     max_steps: int | None = None,
     perturbation: str | None = None,
     suite_version: int | None = None,
+    render_every: int | None = None,
 ) -> TransformedEnv:
     """``workers`` envs claiming from ``queue`` (a spawned ``ParallelEnv``; one in-process
     env for 1), rendered for ``policy``, with ``InitTracker``, the chunk primer and a
-    ``StepCounter``: batch ``[workers]``. ``perturbation`` and ``suite_version`` are passed
-    to ``env_factory`` only when set."""
+    ``StepCounter``: batch ``[workers]``. ``perturbation``, ``suite_version`` and
+    ``render_every`` are passed to ``env_factory`` only when set."""
     cfg = policy.config
     factory = partial(
         env_factory,
@@ -83,6 +87,7 @@ def make_eval_workers(
         max_steps=max_steps,
         **({"perturbation": perturbation} if perturbation is not None else {}),
         **({"suite_version": suite_version} if suite_version is not None else {}),
+        **({"render_every": render_every} if render_every is not None else {}),
     )
     if workers == 1:
         base = SerialEnv(1, factory)

@@ -84,6 +84,11 @@ class Evaluator:
         ray_address: the Ray cluster of the ``"ray"`` backend (``HOST:PORT``,
             ``ray://HOST:PORT`` or ``"auto"``); None starts a local instance. An address
             that does not answer is refused before any episode runs.
+        skip_renders: with the default env (:func:`make_eval_env`) and a local backend,
+            render the cameras only on the steps where the policy queries (every
+            ``replan``-th, ``TabletopEnv(render_every=)``), every step of a video episode;
+            the episodes are the same with it off (tested episode for episode). Off: every
+            step renders.
     """
 
     def __init__(
@@ -99,6 +104,7 @@ class Evaluator:
         backend: str = "auto",
         threads: int | None = 1,
         ray_address: str | None = None,
+        skip_renders: bool = True,
     ) -> None:
         config.check_policy(policy)
         self.policy, self.config = policy, config
@@ -120,6 +126,9 @@ class Evaluator:
             on_cpu = policy.action_low.device.type == "cpu"
             backend = "collector" if config.workers > 1 and on_cpu else "batched"
         self.backend = backend
+        # only our env knows render_every, and the Ray queue keeps no video marks
+        skip = bool(skip_renders) and env_factory is make_eval_env and backend != "ray"
+        self.render_every = config.replan if skip else None
         self.jobs = config.jobs()
         self.store = CellStore(self.out_dir, config)
         self.recorder = EpisodeRecorder(self.store, policy.config.H, self.label)
@@ -138,6 +147,8 @@ class Evaluator:
             out["perturbation"] = self.config.perturbation
         if not self.config.libero:
             out["suite_version"] = self.config.suite_version
+        if self.render_every is not None:
+            out["render_every"] = self.render_every
         return out
 
     def _check_env(self) -> None:
@@ -193,6 +204,7 @@ class Evaluator:
             max_steps=self.config.max_steps,
             perturbation=self.config.perturbation,
             suite_version=None if self.config.libero else self.config.suite_version,
+            render_every=self.render_every,
         )
 
     def _run_pending(self, pending: dict, total: int, already: int) -> None:
@@ -214,8 +226,12 @@ class Evaluator:
             for fs, jobs in pending.items():
                 if not jobs:
                     continue
-                queue.load(jobs)
-                state = PassState(fs, jobs, video_jobs(jobs, self.config.videos), bar, successes)
+                videos = video_jobs(jobs, self.config.videos)
+                if self.render_every is not None:
+                    queue.load(jobs, every_frame=videos)
+                else:
+                    queue.load(jobs)
+                state = PassState(fs, jobs, videos, bar, successes)
                 self._run_pass(queue, env, state)
         except EvaluationError:
             raise
