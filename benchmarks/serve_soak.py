@@ -17,7 +17,6 @@ small untrained policy unless ``checkpoint=``), then, in one run:
 
 from __future__ import annotations
 
-import json
 import tempfile
 import time
 from pathlib import Path
@@ -27,6 +26,8 @@ import torch
 from torchrl_flowvla.cli import script_options
 from torchrl_flowvla.envs import suite_tasks
 from torchrl_flowvla.integrations.loadtest import (
+    chaos_line,
+    chaos_report,
     misbehave,
     report_lines,
     request_pool,
@@ -36,6 +37,7 @@ from torchrl_flowvla.integrations.loadtest import (
     soak,
 )
 from torchrl_flowvla.integrations.openpi import PolicyAdapter
+from torchrl_flowvla.io import write_json
 from torchrl_flowvla.training.recipe import environment_record
 
 
@@ -68,21 +70,11 @@ def main() -> None:
             time.sleep(1.0)
             rss_after = rss_bytes(proc.pid)
             again = soak(port, pool, expected, clients=1, requests=50)
-    mb = 1 / 2**20
-    report = {
-        "quiet": quiet, "soak": load, "chaos": chaos, "after_chaos_rss": rss_after,
-        "serves_after": again["wrong_or_missing"] == 0 and again["replies"] == 50,
-        "chaos_p99_over_quiet_p99": chaos["p99_ms"] / quiet["p99_ms"],
-        "rss_growth_after_warmup": load["rss_end"] / load["rss_warm"] - 1,
-        **environment_record(),
-    }  # fmt: skip
+    report = {**chaos_report(quiet, load, chaos, rss_after, again), **environment_record()}
     print("\n".join(report_lines(quiet, load)))
-    print(f"chaos (good client beside idle, half-frame, mid-reply drops, 200 churned): "
-          f"p99 {chaos['p99_ms']:.2f} ms = {report['chaos_p99_over_quiet_p99']:.2f}x quiet, "
-          f"{chaos['wrong_or_missing']} wrong or missing; RSS after {rss_after * mb:.1f} MB; "
-          f"serves after: {report['serves_after']}")  # fmt: skip
+    print(chaos_line(report, "good client"))
     if args.out:
-        Path(args.out).write_text(json.dumps(report, indent=2))
+        write_json(args.out, report)
 
 
 if __name__ == "__main__":

@@ -28,6 +28,8 @@ from pathlib import Path
 from torchrl_flowvla.cli import script_options
 from torchrl_flowvla.envs import suite_tasks
 from torchrl_flowvla.integrations.loadtest import (
+    chaos_line,
+    chaos_report,
     percentiles,
     report_lines,
     rss_bytes,
@@ -90,20 +92,13 @@ def main() -> None:
             time.sleep(1.0)
             rss_after = rss_bytes(proc.pid)
             again = vla_eval_soak(url, pool, expected, clients=1, requests=50)
-    mb = 1 / 2**20
     report = {
-        "quiet": quiet, "soak": load, "chaos": chaos, "rounds": args.rounds, "after_chaos_rss": rss_after,
-        "serves_after": again["wrong_or_missing"] == 0 and again["replies"] == 50,
-        "chaos_p99_over_quiet_p99": chaos["p99_ms"] / quiet["p99_ms"],
-        "rss_growth_after_warmup": load["rss_end"] / load["rss_warm"] - 1,
+        **chaos_report(quiet, load, chaos, rss_after, again),
+        "rounds": args.rounds,
         **environment_record(),
-    }  # fmt: skip
+    }
     print("\n".join(report_lines(quiet, load)))
-    print(f"chaos (good session beside idle, half-frame, mid-reply drops, 200 churned; "
-          f"{args.rounds} rounds interleaved with quiet ones): "
-          f"p99 {chaos['p99_ms']:.2f} ms = {report['chaos_p99_over_quiet_p99']:.2f}x quiet, "
-          f"{chaos['wrong_or_missing']} wrong or missing; RSS after {rss_after * mb:.1f} MB; "
-          f"serves after: {report['serves_after']}")  # fmt: skip
+    print(chaos_line(report, "good session", rounds=args.rounds))
     if args.out:
         write_json(args.out, report)
 

@@ -38,7 +38,10 @@ __all__ = [
     "load_report",
     "served_checkpoint",
     "chaos",
+    "chaos_line",
+    "chaos_report",
     "misbehave",
+    "per_client",
     "percentiles",
     "request_pool",
     "rss_bytes",
@@ -124,6 +127,38 @@ def report_lines(quiet: dict, load: dict) -> list[str]:
     ]
 
 
+def per_client(requests: int, clients: int) -> list[int]:
+    """``requests`` split over ``clients`` (the first ones take the remainder); refused unless
+    every client gets at least one."""
+    if clients < 1 or requests < clients:
+        raise ValueError(f"need clients >= 1 and requests >= clients, got {clients}, {requests}")
+    return [requests // clients + (i < requests % clients) for i in range(clients)]
+
+
+def chaos_report(quiet: dict, load: dict, chaos: dict, rss_after: int | None, again: dict) -> dict:
+    """A soak benchmark's report: the quiet, soak and chaos runs, the server's memory after
+    the chaos, whether it still served (``again``: a 50-request run after), and the ratios."""
+    return {
+        "quiet": quiet, "soak": load, "chaos": chaos, "after_chaos_rss": rss_after,
+        "serves_after": again["wrong_or_missing"] == 0 and again["replies"] == again["requests"],
+        "chaos_p99_over_quiet_p99": chaos["p99_ms"] / quiet["p99_ms"],
+        "rss_growth_after_warmup": load["rss_end"] / load["rss_warm"] - 1,
+    }  # fmt: skip
+
+
+def chaos_line(report: dict, who: str, rounds: int | None = None) -> str:
+    """The printed line of :func:`chaos_report`'s chaos run (``who``: the good client;
+    ``rounds``: how many chaos rounds alternated with quiet ones)."""
+    chaos, mb = report["chaos"], 1 / 2**20
+    how = f"; {rounds} rounds alternating with quiet ones" if rounds else ""
+    return (
+        f"chaos ({who} beside idle, half-frame, mid-reply drops, 200 churned{how}): "
+        f"p99 {chaos['p99_ms']:.2f} ms = {report['chaos_p99_over_quiet_p99']:.2f}x quiet, "
+        f"{chaos['wrong_or_missing']} wrong or missing; RSS after "
+        f"{report['after_chaos_rss'] * mb:.1f} MB; serves after: {report['serves_after']}"
+    )
+
+
 def rss_bytes(pid: int) -> int | None:
     """Resident memory of process ``pid`` (Linux ``/proc``), or None where unreadable."""
     try:
@@ -172,10 +207,8 @@ def soak(
     against ``expected[k]`` for its request ``pool[k]`` (``atol`` 1e-5). Returns counts,
     latency percentiles, replies per second and, with ``pid``, the server's resident memory
     after ``warmup`` of the requests and at the end."""
-    if clients < 1 or requests < clients:
-        raise ValueError(f"need clients >= 1 and requests >= clients, got {clients}, {requests}")
+    per = per_client(requests, clients)
     frames = [packb(obs) for obs in pool]
-    per = [requests // clients + (i < requests % clients) for i in range(clients)]
     lat: list[list[float]] = [[] for _ in range(clients)]
     bad = [0] * clients  # wrong or missing replies
     errors: list[BaseException] = []

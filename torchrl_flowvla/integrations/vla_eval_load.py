@@ -32,6 +32,7 @@ from torchrl_flowvla.integrations.loadtest import (
     HOST,
     chaos,
     load_report,
+    per_client,
     rss_bytes,
     server_process,
 )
@@ -98,9 +99,7 @@ def vla_eval_soak(
     import anyio
     from vla_eval.connection import Connection
 
-    if clients < 1 or requests < clients:
-        raise ValueError(f"need clients >= 1 and requests >= clients, got {clients}, {requests}")
-    per = [requests // clients + (i < requests % clients) for i in range(clients)]
+    per = per_client(requests, clients)
     lat: list[list[float]] = [[] for _ in range(clients)]
     bad = [0] * clients
     done, marks = [0], {}
