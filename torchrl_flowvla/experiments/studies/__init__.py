@@ -2,36 +2,16 @@
 ``validate(cfg)`` and ``run(cfg, run) -> report``); ``recipes/tabletop_studies/run.py`` is
 their Hydra main. :mod:`~torchrl_flowvla.experiments.studies.common` holds what they share:
 cached policies (through :mod:`torchrl_flowvla.experiments.tabletop`), cached cells and the
-tables."""
+tables.
 
-from torchrl_flowvla.experiments.studies import (
-    conditions,
-    horizon,
-    padded,
-    profiles,
-    replan,
-    robustness,
-    shift_sweep,
-)
+The studies are named once, in the registry (:data:`~torchrl_flowvla.experiments.registry.
+STUDIES`); each name is its module here."""
 
-#: study name -> its module (the names are the registry's ``STUDIES``)
-MODULES = {
-    "conditions": conditions,
-    "horizon": horizon,
-    "replan": replan,
-    "padded": padded,
-    "robustness": robustness,
-    "shift_sweep": shift_sweep,
-    "profiles": profiles,
-}
+import importlib
 
-__all__ = [
-    "MODULES",
-    "conditions",
-    "horizon",
-    "padded",
-    "profiles",
-    "replan",
-    "robustness",
-    "shift_sweep",
-]
+from torchrl_flowvla.experiments.registry import STUDIES
+
+#: study name -> its module, for every study the registry names
+MODULES = {name: importlib.import_module(f"{__name__}.{name}") for name in STUDIES}
+
+__all__ = ["MODULES", *STUDIES]
