@@ -36,14 +36,12 @@ LATENCY = "latency.json"
 # -- a closed-loop cell ----------------------------------------------------------------------
 @dataclasses.dataclass
 class Cell:
-    """One evaluated cell of a run: its folder, episodes and the latency of each fs;
-    ``ran`` counts the episodes this call ran (0: the cell was complete, read from disk)."""
+    """One evaluated cell of a run: its folder, episodes and the latency of each fs."""
 
     config: EvalConfig
     ev_dir: Path
     episodes: list[dict]
     latency: dict[int, float]
-    ran: int = 0
 
 
 def evaluate_cell(
@@ -60,14 +58,14 @@ def evaluate_cell(
     before = len(evaluator.finished())
     episodes = evaluator.run()
     ran = max(0, len(episodes) - before)
-    if ran:
+    if ran or not (ev_dir / "summary.md").exists():  # a run killed before its report
         write_report(
             episodes,
             ev_dir,
             title=f"{NAME} closed loop: {run.schedule}",
             experiment=NAME,
         )
-    return Cell(config, ev_dir, episodes, cell_latency(run, config, ev_dir), ran)
+    return Cell(config, ev_dir, episodes, cell_latency(run, config, ev_dir))
 
 
 def cell_latency(run: TrainedRun, config: EvalConfig, ev_dir: Path) -> dict[int, float]:

@@ -26,7 +26,7 @@ def train_and_evaluate(cfg: DictConfig) -> tuple[TrainedRun, Cell | None] | None
     """The recipe: :func:`train_policy`, then with ``closed_loop`` set its cell
     (:func:`evaluate_cell`, rows labelled with the schedule), the run's ``results.json``
     rows, one success video and ``summary.md``. None when stopped early. A cached run whose
-    cell was already complete keeps its ``results.json`` and ``summary.md`` as written."""
+    rows come out as already recorded keeps its ``results.json`` and ``summary.md`` as written."""
     run = train_policy(cfg)
     if run is None:  # train.stop_after: rerun to resume
         return None
@@ -34,13 +34,14 @@ def train_and_evaluate(cfg: DictConfig) -> tuple[TrainedRun, Cell | None] | None
     if cfg.closed_loop is not None:
         config = eval_config(cfg, run.suite_version)
         cell = evaluate_cell(run, config, label={"schedule": run.schedule})
+        profile_rows = [r for r in run.results["rows"] if r["metric"] == "heldout_v_mse"]
+        rows = profile_rows + cell_rows(run, cell)
         summary = run.run_dir / "summary.md"
-        if run.cached and not cell.ran and summary.exists():
+        if run.cached and rows == run.results["rows"] and summary.exists():
             run.write_results()  # as read: only the out_dir copy can change
             print(run.write_summary([summary.read_text()]))
             return run, cell
-        profile_rows = [r for r in run.results["rows"] if r["metric"] == "heldout_v_mse"]
-        run.results["rows"] = profile_rows + cell_rows(run, cell)
+        run.results["rows"] = rows
         run.write_results()
         lines += cell_lines(run, cell, copy_success_video(cell.ev_dir, run.out_dir))
     elif run.cached:  # a cache read: keep the summaries as written
