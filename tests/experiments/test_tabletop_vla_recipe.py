@@ -94,6 +94,28 @@ def test_ci_preset_evaluates_closed_loop_at_each_fs(ci_run):
     assert (ev_dir / "figure_success.png").stat().st_size > 0
 
 
+def test_the_schedule_is_parsed_once_per_training_run(ci_run, tmp_path, monkeypatch):
+    """The config boundary (``validate``) parses the schedule and writes back its canonical
+    spec; the run key, the policy's config, its loss and the result rows take that value,
+    so one training parses its schedule text exactly once."""
+    from torchrl_flowvla.components import time_samplers
+
+    monkeypatch.setattr(time_samplers, "_PARSED", {})  # as in a fresh process
+    parsed, parse = [], time_samplers._parse_spec
+    monkeypatch.setattr(
+        time_samplers, "_parse_spec", lambda text: parsed.append(text) or parse(text)
+    )
+    cfg = config(
+        f"out_dir={tmp_path}", f"data.path={ci_run}/data", "schedule=' shift( 3 )'",
+        "train.steps=6", "train.checkpoint_every=3", "closed_loop=null",
+    )  # fmt: skip
+    recipe.train_and_evaluate(cfg)
+    assert parsed == [" shift( 3 )"]
+    results = json.loads((tmp_path / "results.json").read_text())
+    spec = "shift(3.0, uniform)"  # the canonical spec
+    assert results["schedule"] == spec and {r["schedule"] for r in results["rows"]} == {spec}
+
+
 def test_rerun_of_a_finished_run_trains_nothing_and_rewrites_nothing(ci_run):
     (run_dir,) = (ci_run / "runs").iterdir()
     files = [run_dir / "results.json", run_dir / "summary.md", ci_run / "results.json"]

@@ -30,6 +30,7 @@ from torchrl_flowvla.components.time_samplers import (
     UniformTime,
     from_openpi_time,
     make_time_sampler,
+    schedule_spec,
     to_openpi_time,
 )
 from torchrl_flowvla.components.tokens import TokenEmbedding
@@ -48,6 +49,7 @@ __all__ = [
     "LinearPath",
     "LogitNormalTime",
     "make_time_sampler",
+    "schedule_spec",
     "mixture_trace_variance",
     "mixture_velocity_variance",
     "MLPVelocityHead",

@@ -15,6 +15,7 @@ config: a string such as ``"shift(4, beta(1, 1.5))"`` or a mapping
 from __future__ import annotations
 
 import ast
+import copy
 import math
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -37,6 +38,7 @@ __all__ = [
     "OpenPITime",
     "TIME_SAMPLERS",
     "make_time_sampler",
+    "schedule_spec",
     "to_openpi_time",
     "from_openpi_time",
     "check_sample_shape",
@@ -238,7 +240,7 @@ class ShiftedTime(TimeSampler):
     ) -> None:
         super().__init__(out_key=out_key)
         self.alpha = _positive("alpha", alpha, "shift")
-        self.base = _base_sampler("uniform" if base is None else base, "shift")
+        self.base = _base_sampler(UniformTime() if base is None else base, "shift")
         self.has_density = self.base.has_density
 
     def _forward_map(self, u: torch.Tensor) -> torch.Tensor:
@@ -443,6 +445,34 @@ def _parse_spec(text: str) -> dict:
     return out
 
 
+#: a schedule's text -> (its parsed mapping, its canonical spec): each text is parsed once per
+#: process; the canonical spec maps to the same entry, so passing a spec on re-parses nothing
+_PARSED: dict[str, tuple[dict, str]] = {}
+_PARSED_MAX = 4096  # distinct texts kept (a sweep over more starts the table afresh)
+
+
+def _parsed(text: str) -> tuple[dict, str]:
+    """``(mapping, canonical spec)`` of a schedule's text, parsed (and checked, by building
+    the sampler once) on its first sight only."""
+    hit = _PARSED.get(text)
+    if hit is None:
+        tree = _parse_spec(text)
+        spec = _build(copy.deepcopy(tree), FLOW_TIME).spec
+        if len(_PARSED) >= _PARSED_MAX:
+            _PARSED.clear()
+        hit = _PARSED[text] = _PARSED.setdefault(spec, (tree, spec))
+    return copy.deepcopy(hit[0]), hit[1]
+
+
+def schedule_spec(config: TimeSampler | str | Mapping) -> str:
+    """The canonical spec of a schedule config (``" shift( 4 )"`` -> ``"shift(4)"``), the
+    one form every config, run key and result row holds. Raises ``ValueError`` naming a bad
+    schedule. A string is parsed once per process (see :func:`make_time_sampler`)."""
+    if isinstance(config, str):
+        return _parsed(config)[1]
+    return make_time_sampler(config).spec
+
+
 def make_time_sampler(
     config: TimeSampler | str | Mapping, *, out_key: NestedKey = FLOW_TIME
 ) -> TimeSampler:
@@ -451,12 +481,18 @@ def make_time_sampler(
     ``config`` is a :class:`TimeSampler` (returned as is), a string
     (``"uniform"``, ``"beta(0.5, 1.0)"``, ``"shift(3)"``, ``"shift(4, beta(1, 1.5))"``,
     ``"logit_normal(0, 1)"``, ``"pure_noise"``, ``"openpi(beta(1.5, 1))"``) or a mapping with
-    ``name`` and the parameters (a ``base`` may itself be a string or mapping).
+    ``name`` and the parameters (a ``base`` may itself be a string or mapping). A string is
+    parsed on its first sight in the process only: the config boundary's
+    :func:`schedule_spec` and every later build of the same schedule share that parse.
     """
     if isinstance(config, TimeSampler):
         return config
     if isinstance(config, str):
-        config = _parse_spec(config)
+        config = _parsed(config)[0]
+    return _build(config, out_key)
+
+
+def _build(config: Any, out_key: NestedKey) -> TimeSampler:
     if not isinstance(config, Mapping):
         raise TypeError(
             f"time schedule config must be a str or mapping, got {type(config).__name__}"

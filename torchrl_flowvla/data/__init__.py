@@ -13,6 +13,7 @@ from torchrl_flowvla._lazy import lazy_exports
 #: public name -> the module that defines it
 _EXPORTS = {
     "ChunkLoader": "chunk_loader",
+    "LoaderOptions": "chunk_loader",
     "split_episodes": "chunk_loader",
     "augment_images": "chunk_loader",
     "DemoSource": "source",

@@ -3,6 +3,7 @@ training-time image augmentation), and the held-out episode split (:func:`split_
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Protocol, runtime_checkable
@@ -41,31 +42,46 @@ SAMPLING_MODES = ("steps", "episodes")
 CAMERA_STORAGE_KEYS = (("observation", "image"), ("observation", "wrist_image"))
 
 
-def check_loader_options(
-    *,
-    sampling: str = "steps",
-    random_shift: int = 0,
-    color_jitter: float = 0.0,
-    early_steps: int = 0,
-    early_weight: float = 1.0,
-) -> None:
-    """Raises ``ValueError`` naming the first bad :class:`ChunkLoader` option (the recipe
-    calls it on its config before any data is opened)."""
-    if sampling not in SAMPLING_MODES:
-        raise ValueError(f"sampling must be one of {SAMPLING_MODES}, got {sampling!r}")
-    if not is_int(random_shift) or random_shift < 0:
-        raise ValueError(f"random_shift must be an integer >= 0, got {random_shift!r}")
-    if not is_real(color_jitter) or not 0.0 <= color_jitter < 1.0:
-        raise ValueError(f"color_jitter must be a number in [0, 1), got {color_jitter!r}")
-    if not is_int(early_steps) or early_steps < 0:
-        raise ValueError(f"early_steps must be an integer >= 0, got {early_steps!r}")
-    if not is_real(early_weight) or not 1.0 <= early_weight < float("inf"):
-        raise ValueError(f"early_weight must be a finite number >= 1, got {early_weight!r}")
-    if early_steps > 0 and early_weight != 1.0 and sampling != "steps":
-        raise ValueError(
-            f"early_steps={early_steps}, early_weight={early_weight} need sampling='steps', "
-            f"got {sampling!r}"
-        )
+@dataclasses.dataclass
+class LoaderOptions:
+    """The :class:`ChunkLoader`'s sampling and augmentation options: the one list of them
+    (the recipe's ``data`` section inherits these fields; :data:`LOADER_OPTIONS` names
+    them). See :class:`ChunkLoader` for what each does."""
+
+    #: training-time DrQ random shift, pixels (0: off); never at evaluation
+    random_shift: int = 0
+    #: training-time brightness/contrast jitter, ``U(1 - j, 1 + j)`` (0: off)
+    color_jitter: float = 0.0
+    #: decision-step weighting: each episode's first ``early_steps`` steps are drawn
+    #: ``early_weight`` times as often (0 or 1: off)
+    early_steps: int = 0
+    early_weight: float = 1.0
+
+    def check(self, sampling: str = "steps") -> None:
+        """Raises ``ValueError`` naming the first bad option (the recipe calls it on its
+        config before any data is opened)."""
+        if sampling not in SAMPLING_MODES:
+            raise ValueError(f"sampling must be one of {SAMPLING_MODES}, got {sampling!r}")
+        shift, jitter, steps, weight = (
+            self.random_shift, self.color_jitter, self.early_steps, self.early_weight
+        )  # fmt: skip
+        if not is_int(shift) or shift < 0:
+            raise ValueError(f"random_shift must be an integer >= 0, got {shift!r}")
+        if not is_real(jitter) or not 0.0 <= jitter < 1.0:
+            raise ValueError(f"color_jitter must be a number in [0, 1), got {jitter!r}")
+        if not is_int(steps) or steps < 0:
+            raise ValueError(f"early_steps must be an integer >= 0, got {steps!r}")
+        if not is_real(weight) or not 1.0 <= weight < float("inf"):
+            raise ValueError(f"early_weight must be a finite number >= 1, got {weight!r}")
+        if steps > 0 and weight != 1.0 and sampling != "steps":
+            raise ValueError(
+                f"early_steps={steps}, early_weight={weight} need sampling='steps', "
+                f"got {sampling!r}"
+            )
+
+
+#: the option names, in :class:`LoaderOptions`' order
+LOADER_OPTIONS = tuple(f.name for f in dataclasses.fields(LoaderOptions))
 
 
 def augment_images(
@@ -159,13 +175,7 @@ class ChunkLoader:
             raise ValueError(
                 f"horizon and batch_size must be integers >= 1, got {horizon!r}, {batch_size!r}"
             )
-        check_loader_options(
-            sampling=sampling,
-            random_shift=random_shift,
-            color_jitter=color_jitter,
-            early_steps=early_steps,
-            early_weight=early_weight,
-        )
+        LoaderOptions(random_shift, color_jitter, early_steps, early_weight).check(sampling)
         self.random_shift, self.color_jitter = int(random_shift), float(color_jitter)
         weighted = early_steps > 0 and early_weight != 1.0
         self.horizon, self.batch_size, self.sampling = int(horizon), int(batch_size), sampling

@@ -45,6 +45,6 @@ class DemoSourceMixin:
 
     def chunk_loader(self, horizon: int, batch_size: int, **options) -> ChunkLoader:
         """A :class:`ChunkLoader` of ``horizon``-step action chunks, ``batch_size`` a batch;
-        ``options`` are its keyword arguments (``seed``, ``sampling``, ``episodes``,
-        ``random_shift``, ``color_jitter``, ``early_steps``, ``early_weight``)."""
+        ``options`` are its keyword arguments (``seed``, ``sampling``, ``episodes``, and
+        the :class:`~torchrl_flowvla.data.chunk_loader.LoaderOptions` fields)."""
         return ChunkLoader(self, horizon, batch_size, **options)

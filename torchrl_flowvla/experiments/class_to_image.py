@@ -31,7 +31,7 @@ from torchrl_flowvla.components import (
     FlowMatchingLoss,
     MLPVelocityHead,
     check_flow_steps,
-    make_time_sampler,
+    schedule_spec,
     velocity_profile,
 )
 from torchrl_flowvla.components.keys import CONDITION, FLOW_TIME, NOISE, SAMPLE, VELOCITY
@@ -51,7 +51,7 @@ from torchrl_flowvla.training.trainer import Trainer
 def validate(cfg: DictConfig) -> None:
     """Fails before any work on a bad config value, naming it."""
     for s in cfg.schedules:
-        make_time_sampler(s)
+        schedule_spec(s)
     for fs in cfg.eval.flow_steps:
         check_flow_steps(fs)
     for section, key in (
@@ -240,7 +240,7 @@ def main(cfg: DictConfig) -> None:
     rows = [result_row("class_to_image", "classifier_test_accuracy", clf_acc, dataset=dataset)]
     profiles, quality = {}, {}
     for schedule in cfg.schedules:
-        spec = make_time_sampler(schedule).spec
+        spec = schedule_spec(schedule)
         loss_module, encoder, velocity = train_flow(cfg, schedule, train, device, logger)
         prof = velocity_profile(
             loss_module, test.to(device), t_grid, generator=torch.Generator().manual_seed(7)

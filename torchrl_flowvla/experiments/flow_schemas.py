@@ -122,7 +122,7 @@ class ToyRingConfig(_FlowRun):
     out_dir: str = "runs/toy_ring"
     toy: ToySection = field(default_factory=ToySection)
     conditions: list[str] = field(default_factory=lambda: ["none", "group", "mode"])
-    #: any make_time_sampler spec (a string, e.g. "beta(0.5, 1.0)", or a mapping)
+    #: any time schedule: a string (e.g. "beta(0.5, 1.0)") or a mapping (see schedule_spec)
     schedule: Any = "uniform"
     model: ToyModelSection = field(default_factory=ToyModelSection)
     train: ToyTrainSection = field(default_factory=ToyTrainSection)  # type: ignore[valid-type]

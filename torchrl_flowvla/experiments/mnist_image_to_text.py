@@ -35,7 +35,7 @@ from torchrl_flowvla.components import (
     TokenFlowMatchingLoss,
     TransformerVelocityHead,
     check_flow_steps,
-    make_time_sampler,
+    schedule_spec,
     velocity_profile,
 )
 from torchrl_flowvla.components.keys import CONDITION, FLOW_TIME, NOISE, SAMPLE, VELOCITY
@@ -69,7 +69,7 @@ X1_HAT = ("flow", "x1_hat")
 def validate(cfg: DictConfig) -> None:
     """Fails before any work on a bad config value, naming it."""
     for s in list(cfg.schedules) + [cfg.ablation.schedule]:
-        make_time_sampler(s)
+        schedule_spec(s)
     for fs in cfg.eval.flow_steps:
         check_flow_steps(fs)
     for key in ("n_train", "n_test"):
@@ -151,7 +151,7 @@ def plan_runs(cfg) -> list[dict]:
     m, runs = cfg.model, {}
 
     def add(schedule, width, depth, mlp_dim, role):
-        spec = make_time_sampler(schedule).spec
+        spec = schedule_spec(schedule)
         key = (spec, int(width), int(depth), int(mlp_dim))
         run = runs.setdefault(
             key,

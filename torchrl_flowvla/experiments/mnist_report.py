@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from torchrl_flowvla.components import make_time_sampler
+from torchrl_flowvla.components import schedule_spec
 from torchrl_flowvla.io import atomic_write_text, save_figure
 
 __all__ = ["plot_figures", "write_summary"]
@@ -52,7 +52,7 @@ def plot_figures(cfg, runs, results, t_grid, out_dir):
     save_figure(fig, out_dir / "figure_schedules.png", dpi=120)
     plt.close(fig)
     # ablations: (a) encoder width, (b) decoder compensation
-    spec = make_time_sampler(cfg.ablation.schedule).spec
+    spec = schedule_spec(cfg.ablation.schedule)
     width_runs = sorted(
         [r for r in runs if "encoder_width" in r["roles"]], key=lambda r: r["encoder_width"]
     )
@@ -124,7 +124,7 @@ def write_summary(cfg, runs, results, t_grid, path, elapsed):
         "",
         "Pure noise trains only at t=0, so its fs>1 rows query the network off its training times.",
         "",
-        f"## (a) CNN encoder scale ({make_time_sampler(cfg.ablation.schedule).spec})",
+        f"## (a) CNN encoder scale ({schedule_spec(cfg.ablation.schedule)})",
         "",
         *table(
             [
@@ -147,7 +147,7 @@ def write_summary(cfg, runs, results, t_grid, path, elapsed):
                         r
                         for r in runs
                         if r["encoder_width"] == min(cfg.ablation.encoder_widths)
-                        and r["schedule"] == make_time_sampler(cfg.ablation.schedule).spec
+                        and r["schedule"] == schedule_spec(cfg.ablation.schedule)
                     ],
                     key=lambda r: r["depth"],
                 )

@@ -35,6 +35,7 @@ from typing import Any, Optional
 
 from hydra.core.config_store import ConfigStore
 
+from torchrl_flowvla.data.chunk_loader import LoaderOptions
 from torchrl_flowvla.envs.perturbations import ROBUSTNESS_PROBES
 from torchrl_flowvla.evaluation.config import EvalConfig
 from torchrl_flowvla.policies.config import FlowVLAConfig, VLMConfig
@@ -168,8 +169,9 @@ ClosedLoopSection = mirror(
 
 
 @dataclasses.dataclass
-class DataSection:
-    """The recipe's ``data``: which demos, how they are split and how they are drawn."""
+class DataSection(LoaderOptions):
+    """The recipe's ``data``: which demos, how they are split, and how they are drawn (the
+    fields of :class:`~torchrl_flowvla.data.chunk_loader.LoaderOptions`, inherited)."""
 
     #: the demo dataset (``python -m torchrl_flowvla.data.tabletop_demos``), or a
     #: LeRobot-format root (``meta/info.json``; :mod:`torchrl_flowvla.data.lerobot_format`)
@@ -200,14 +202,6 @@ class DataSection:
     dart_noise: Optional[float] = None  # noqa: UP045
     holdout: float = 0.1  # fraction of each task's episodes held out (whole episodes)
     split_seed: int = 0
-    #: training-time DrQ random shift, pixels (0: off); never at evaluation
-    random_shift: int = 0
-    #: training-time brightness/contrast jitter, ``U(1 - j, 1 + j)`` (0: off)
-    color_jitter: float = 0.0
-    #: decision-step weighting: each episode's first ``early_steps`` steps are drawn
-    #: ``early_weight`` times as often (0 or 1: off)
-    early_steps: int = 0
-    early_weight: float = 1.0
 
 
 @dataclasses.dataclass
@@ -231,7 +225,8 @@ class TabletopRunConfig:
     threads: Optional[int] = None  # noqa: UP045
     resume: bool = True  # continue a cached run of the same config from its last checkpoint
     data: DataSection = dataclasses.field(default_factory=DataSection)
-    schedule: str = "shift(4)"  # any time schedule: uniform, "shift(3)", pure_noise, ...
+    #: any time schedule: uniform, "shift(3)", pure_noise, ... (the policy's default)
+    schedule: str = FlowVLAConfig.schedule
     policy: PolicySection = dataclasses.field(default_factory=PolicySection)  # type: ignore[valid-type]
     train: TrainSection = dataclasses.field(default_factory=TrainSection)  # type: ignore[valid-type]
     #: a ClosedLoopSection (checked against it when the run reads it: a None node cannot

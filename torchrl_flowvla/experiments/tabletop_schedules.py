@@ -25,7 +25,7 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from torchrl_flowvla._checks import is_int
-from torchrl_flowvla.components import make_time_sampler
+from torchrl_flowvla.components import schedule_spec
 from torchrl_flowvla.data.tabletop_dataset import dataset_suite_version
 from torchrl_flowvla.envs import SUITES
 from torchrl_flowvla.envs.suites import resolve_suite_version
@@ -62,7 +62,7 @@ PAPER = {
 
 
 def eval_fields(cfg: DictConfig, schedule: str) -> dict:
-    fs = [1] if schedule in {make_time_sampler(s).spec for s in cfg.one_step_only} else cfg.fs
+    fs = [1] if schedule in cfg.one_step_only else cfg.fs
     c = OmegaConf.to_container(cfg.closed_loop, resolve=True)
     unset = {"suite_version": None, "noise_scale": 1.0}  # left to the run (its demos' version)
     c = {k: v for k, v in c.items() if not (k in unset and v == unset[k])}
@@ -70,12 +70,19 @@ def eval_fields(cfg: DictConfig, schedule: str) -> dict:
 
 
 def validate(cfg: DictConfig) -> None:
-    """Every schedule and the evaluation are checked before any training starts."""
+    """Every schedule and the evaluation are checked before any training starts. The
+    config boundary: ``schedules``, ``seed_schedules`` and ``one_step_only`` hold their
+    canonical specs after (each parsed here, once)."""
     if not cfg.schedules:
         raise ValueError("schedules is empty")
     if not is_int(cfg.parallel_runs) or cfg.parallel_runs < 1:
         raise ValueError(f"parallel_runs must be an integer >= 1, got {cfg.parallel_runs!r}")
-    specs = [make_time_sampler(s).spec for s in cfg.schedules]
+    for name in ("schedules", "seed_schedules", "one_step_only"):
+        try:
+            cfg[name] = [schedule_spec(s) for s in cfg[name]]
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"{name}={list(cfg[name])!r}: {err}") from None
+    specs = list(cfg.schedules)
     if len(set(specs)) != len(specs):
         raise ValueError(f"schedules lists one schedule twice: {specs}")
     for schedule in specs:
@@ -108,8 +115,7 @@ def seed_specs(cfg: DictConfig) -> list[tuple[str, int]]:
         raise ValueError(f"extra_seeds must be distinct integers >= 0, got {seeds}")
     if not seeds:
         return []
-    specs = [make_time_sampler(s).spec for s in cfg.schedules]
-    mine = [make_time_sampler(s).spec for s in cfg.seed_schedules]
+    specs, mine = list(cfg.schedules), list(cfg.seed_schedules)
     missing = [s for s in mine if s not in specs]
     if missing or not mine:
         raise ValueError(
@@ -125,13 +131,13 @@ def seed_specs(cfg: DictConfig) -> list[tuple[str, int]]:
 def headline_cells(cfg: DictConfig) -> dict[str, list[int]]:
     """``headline`` (``schedule@fs`` entries) as ``{schedule spec: [fs, ...]}``: each
     schedule's fs share one cell, so its fs pair on the same episodes."""
-    specs = [make_time_sampler(s).spec for s in cfg.schedules]
+    specs = list(cfg.schedules)
     out: dict[str, list[int]] = {}
     for entry in cfg.headline:
         schedule, at, fs = str(entry).rpartition("@")
         if not at or not fs.isdigit():
             raise ValueError(f"headline entries are schedule@fs, e.g. shift(4)@1, got {entry!r}")
-        spec = make_time_sampler(schedule).spec
+        spec = schedule_spec(schedule)
         if spec not in specs or int(fs) not in eval_fields(cfg, spec)["fs"]:
             raise ValueError(
                 f"headline cell {entry!r} is not a cell of the study (schedules {specs}, "
@@ -401,7 +407,7 @@ def main(cfg: DictConfig) -> None:
     out_dir = run.out_dir
 
     # 1-2. one policy per schedule and its closed-loop cells (each cached and resumable)
-    specs = [make_time_sampler(s).spec for s in cfg.schedules]
+    specs = list(cfg.schedules)
     seeds = seed_specs(cfg)
     cfgs = [run_config(cfg, spec, out_dir) for spec in specs]
     cfgs += [run_config(cfg, spec, out_dir, seed) for spec, seed in seeds]

@@ -28,7 +28,7 @@ from torchrl_flowvla.components import (
     MLPVelocityHead,
     check_flow_steps,
     gaussian_mixture_velocity_loss,
-    make_time_sampler,
+    schedule_spec,
     velocity_profile,
 )
 from torchrl_flowvla.components.keys import CONDITION, FLOW_TIME, NOISE, SAMPLE, VELOCITY
@@ -61,7 +61,7 @@ def validate(cfg: DictConfig) -> None:
     for c in cfg.conditions:
         if c not in RING_CONDITIONS:
             raise ValueError(f"conditions: unknown condition {c!r}; known: {list(RING_CONDITIONS)}")
-    make_time_sampler(cfg.schedule)
+    schedule_spec(cfg.schedule)
     for fs in cfg.eval.flow_steps:
         check_flow_steps(fs)
     RingToy("none", n_modes=cfg.toy.n_modes, radius=cfg.toy.radius, std=cfg.toy.std)
@@ -166,7 +166,7 @@ def plot_figure(cfg, toys, heldouts, t_grid, oracle, learned, path):
         ax.set_ylabel("velocity loss")
         ax.axvspan(0, 0.05, color="grey", alpha=0.15)
         ax.legend(fontsize=8)
-    fig.suptitle(f"8-mode ring, schedule {make_time_sampler(cfg.schedule).spec}")
+    fig.suptitle(f"8-mode ring, schedule {schedule_spec(cfg.schedule)}")
     fig.tight_layout()
     save_figure(fig, path, dpi=120)
     plt.close(fig)
@@ -202,7 +202,7 @@ def plot_samples(cfg, samples, heldouts, path):
 
 
 def write_summary(cfg, rows_by_cond, path, elapsed):
-    sched = make_time_sampler(cfg.schedule).spec
+    sched = schedule_spec(cfg.schedule)
     seeds = list(cfg.train.seeds)
     lines = [
         "# 8-mode ring toy: oracle vs learned velocity-loss profiles",
@@ -271,7 +271,7 @@ def main(cfg: DictConfig) -> None:
     run = start_run(cfg, "toy_ring", validate)
     device, out_dir, logger = run.device, run.out_dir, run.logger
     t_grid = torch.linspace(0, 1, int(cfg.eval.t_points))
-    schedule = make_time_sampler(cfg.schedule).spec
+    schedule = schedule_spec(cfg.schedule)
     rows, summary_rows = [], {}
     toys, heldouts, oracles, learned, samples = {}, {}, {}, {}, {}
 

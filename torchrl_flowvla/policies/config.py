@@ -15,7 +15,7 @@ from typing import Any
 from torchrl_flowvla._checks import is_int, is_real
 from torchrl_flowvla._fields import DictFields
 from torchrl_flowvla.components.encoders import POOLINGS
-from torchrl_flowvla.components.time_samplers import make_time_sampler
+from torchrl_flowvla.components.time_samplers import schedule_spec
 
 __all__ = [
     "FlowVLAConfig",
@@ -264,7 +264,7 @@ class FlowVLAConfig(DictFields):
         if not isinstance(self.dropout, numbers.Real) or not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"FlowVLAConfig.dropout must be in [0, 1), got {self.dropout!r}")
         try:
-            set_(self, "schedule", make_time_sampler(self.schedule).spec)
+            set_(self, "schedule", schedule_spec(self.schedule))
         except (TypeError, ValueError) as err:
             raise ValueError(f"FlowVLAConfig.schedule={self.schedule!r}: {err}") from None
         if not float(self.action_low) < float(self.action_high):

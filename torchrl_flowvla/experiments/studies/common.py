@@ -21,7 +21,7 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 from torchrl_flowvla._checks import is_int
-from torchrl_flowvla.components import make_time_sampler
+from torchrl_flowvla.components import schedule_spec
 from torchrl_flowvla.data.tabletop_dataset import dataset_suite_version
 from torchrl_flowvla.envs import SUITES
 from torchrl_flowvla.envs.suites import resolve_suite_version
@@ -64,7 +64,7 @@ def schedule_study_policy(cfg: DictConfig, schedule: str) -> PolicySpec:
     train_preset = preset.get("train_preset", base.train_preset)
     overrides = list(preset.get("train_overrides", base.train_overrides))
     return PolicySpec(
-        make_time_sampler(schedule).spec,
+        schedule_spec(schedule),
         str(Path(cfg.schedules_dir) / "train"),
         tuple(str(o) for o in overrides),
         str(train_preset),
@@ -316,7 +316,7 @@ def long_policy(cfg: DictConfig, schedule: str, H: int, *, padded: bool = False)
     if padded:
         overrides.append("policy.supervise_padded=true")
     return PolicySpec(
-        make_time_sampler(schedule).spec,
+        schedule_spec(schedule),
         str(cfg.long_train_dir),
         tuple(overrides),
         str(cfg.long.train_preset),

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
-from torchrl_flowvla.components import make_time_sampler
+from torchrl_flowvla.components import schedule_spec
 from torchrl_flowvla.evaluation.tables import (
     paired_table,
     schedule_table,
@@ -28,15 +28,13 @@ def validate(cfg: DictConfig) -> None:
         raise ValueError(f"horizon.H must list distinct horizons, got {list(h.H)}")
     common.check_horizons(cfg, Hs)
     for s in h.schedules:
-        make_time_sampler(s)
+        schedule_spec(s)
     for H in Hs:
         common.check_eval(cfg, H, **common.long_cell(cfg, H))
 
 
 def cells(cfg: DictConfig) -> list[tuple[int, str]]:
-    return [
-        (int(H), make_time_sampler(s).spec) for H in cfg.horizon.H for s in cfg.horizon.schedules
-    ]
+    return [(int(H), schedule_spec(s)) for H in cfg.horizon.H for s in cfg.horizon.schedules]
 
 
 def run(cfg: DictConfig, run, ledger: common.Ledger) -> dict:
@@ -108,7 +106,7 @@ def check_claims(rows: list[dict], cfg: DictConfig) -> list[Claim]:
                 sep=" ",
             )
         )
-    uniform = make_time_sampler("uniform").spec
+    uniform = schedule_spec("uniform")
     if uniform in schedules:
         c, text = common.paired_text(
             _pick(rows, Hs[-1], uniform, hi), _pick(rows, Hs[-1], uniform, lo)

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
-from torchrl_flowvla.components import make_time_sampler
+from torchrl_flowvla.components import schedule_spec
 from torchrl_flowvla.evaluation.tables import (
     paired_table,
     plot_suite_trends,
@@ -30,13 +30,13 @@ def validate(cfg: DictConfig) -> None:
     H = int(cfg.padded.H)
     common.check_horizons(cfg, [H])
     for s in cfg.padded.schedules:
-        make_time_sampler(s)
+        schedule_spec(s)
     common.check_eval(cfg, H, **common.long_cell(cfg, H))
 
 
 def run(cfg: DictConfig, run, ledger: common.Ledger) -> dict:
     H = int(cfg.padded.H)
-    grid = [(make_time_sampler(s).spec, p) for s in cfg.padded.schedules for p in (False, True)]
+    grid = [(schedule_spec(s), p) for s in cfg.padded.schedules for p in (False, True)]
     specs = [common.long_policy(cfg, s, H, padded=p) for s, p in grid]
     run_dirs = common.train_all(cfg, ledger, specs)
     rows = []

@@ -21,7 +21,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
-from torchrl_flowvla.components import make_time_sampler
+from torchrl_flowvla.components import schedule_spec
 from torchrl_flowvla.experiments.claims import Claim
 from torchrl_flowvla.experiments.studies.common import (
     Ledger,
@@ -60,7 +60,7 @@ def tabletop_profiles(cfg: DictConfig, ledger: Ledger) -> list[dict]:
     h10 = [schedule_study_policy(cfg, s) for s in cfg.replan.schedules]
     specs = [(f"H{trained_H(p)} {p.schedule}", p) for p in h10]
     specs += [
-        (f"H{int(H)} {make_time_sampler(s).spec} ({cfg.long.suite})", long_policy(cfg, s, int(H)))
+        (f"H{int(H)} {schedule_spec(s)} ({cfg.long.suite})", long_policy(cfg, s, int(H)))
         for H in cfg.horizon.H
         for s in cfg.horizon.schedules
     ]

@@ -9,7 +9,7 @@ from pathlib import Path
 from omegaconf import DictConfig
 
 from torchrl_flowvla._checks import is_int
-from torchrl_flowvla.components import make_time_sampler
+from torchrl_flowvla.components import schedule_spec
 from torchrl_flowvla.evaluation.tables import paired_table, rate_cell, result_rows, success_rates
 from torchrl_flowvla.experiments.claims import Claim, untestable
 from torchrl_flowvla.experiments.studies.common import (
@@ -52,7 +52,7 @@ def _rs(cfg) -> list[int]:
 
 
 def _fs(cfg, spec: str) -> list[int]:
-    one = {make_time_sampler(s).spec for s in cfg.replan.one_step_only}
+    one = {schedule_spec(s) for s in cfg.replan.one_step_only}
     return [1] if spec in one else list(cfg.fs)
 
 

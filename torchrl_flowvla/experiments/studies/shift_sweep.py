@@ -11,7 +11,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
-from torchrl_flowvla.components import make_time_sampler
+from torchrl_flowvla.components import schedule_spec
 from torchrl_flowvla.evaluation.tables import schedule_table
 from torchrl_flowvla.experiments.claims import Claim, untestable
 from torchrl_flowvla.experiments.studies.common import (
@@ -101,7 +101,7 @@ def scatter_points(rows: list[dict]) -> tuple[list[dict], list[str]]:
     fss = sorted({r["fs"] for r in rows})
     lo, hi = fss[0], fss[-1]
     points = []
-    pure = make_time_sampler("pure_noise").spec
+    pure = schedule_spec("pure_noise")
     for recipe in dict.fromkeys(r["recipe"] for r in rows):
         mine = [r for r in rows if r["recipe"] == recipe]
         a = [r for r in mine if r["fs"] == hi]

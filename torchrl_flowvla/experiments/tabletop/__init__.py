@@ -23,7 +23,6 @@ Paper coordinate: ``t = 0`` is noise, ``t = 1`` is data.
 from torchrl_flowvla.experiments.tabletop.cell import Cell, evaluate_cell
 from torchrl_flowvla.experiments.tabletop.config import (
     CONF_MODULE,
-    LOADER_OPTIONS,
     NAME,
     TRAINER_FIELDS,
     compose_config,
@@ -43,7 +42,6 @@ from torchrl_flowvla.experiments.tabletop.run import TrainedRun, finished_run_di
 __all__ = [
     "CONF_MODULE",
     "HASHED_SINCE_THE_FIRST_RUNS",
-    "LOADER_OPTIONS",
     "NAME",
     "TRAINER_FIELDS",
     "Cell",

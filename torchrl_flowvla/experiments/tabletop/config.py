@@ -13,9 +13,9 @@ import omegaconf
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from torchrl_flowvla.components import make_time_sampler
+from torchrl_flowvla.components import schedule_spec
 from torchrl_flowvla.components.backbones import check_vlm_paths
-from torchrl_flowvla.data.chunk_loader import check_loader_options
+from torchrl_flowvla.data.chunk_loader import LOADER_OPTIONS, LoaderOptions
 from torchrl_flowvla.data.lerobot_format import is_lerobot_dataset
 from torchrl_flowvla.envs import get_task
 from torchrl_flowvla.envs.libero import LIBERO_SUITES, check_libero_job
@@ -27,8 +27,6 @@ from torchrl_flowvla.training.config import TrainerConfig
 
 #: the package holding the recipes' Hydra configs (``<recipe>/config.yaml``, ``preset/*.yaml``)
 CONF_MODULE = "torchrl_flowvla.experiments.conf"
-#: the ``data`` keys that are :class:`ChunkLoader` options (checked by ``validate``)
-LOADER_OPTIONS = ("random_shift", "color_jitter", "early_steps", "early_weight")
 #: the ``train`` keys that are the Trainer's (the others are the batch and the loader's)
 TRAINER_FIELDS = tuple(f.name for f in dataclasses.fields(TrainerConfig))
 NAME = "tabletop_vla"
@@ -103,7 +101,7 @@ def policy_config(
     fields = OmegaConf.to_container(cfg.policy, resolve=True, throw_on_missing=True)
     return FlowVLAConfig(
         **fields,
-        schedule=make_time_sampler(cfg.schedule).spec,
+        schedule=cfg.schedule,
         image_size=image_size,
         action_dim=action_dim,
         state_dim=state_dim,
@@ -146,10 +144,14 @@ def eval_config(cfg: DictConfig, data_version: int | None = None) -> EvalConfig:
 
 def validate(cfg: DictConfig) -> None:
     """Fails before any work on a bad config value, naming it (the policy's config is
-    checked with placeholder data widths; no model is built)."""
+    checked with placeholder data widths; no model is built). The config boundary: the
+    schedule is parsed here, once, and ``cfg.schedule`` holds its canonical spec after."""
     if cfg.data.path is None:
         raise ValueError("data.path is null: name the dataset's root (data.path=DIR)")
-    make_time_sampler(cfg.schedule)
+    try:
+        cfg.schedule = schedule_spec(cfg.schedule)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"schedule={cfg.schedule!r}: {err}") from None
     trainer_config(cfg)
     policy_cfg = policy_config(cfg, image_size=64, action_dim=4, state_dim=8, vocab=("put",))
     if policy_cfg.backbone == "siglip_gemma":
@@ -175,7 +177,7 @@ def validate(cfg: DictConfig) -> None:
     if int(cfg.train.batch_size) < 1:
         raise ValueError(f"train.batch_size must be >= 1, got {cfg.train.batch_size!r}")
     try:
-        check_loader_options(**{k: cfg.data[k] for k in LOADER_OPTIONS})
+        LoaderOptions(**{k: cfg.data[k] for k in LOADER_OPTIONS}).check()
     except ValueError as err:
         raise ValueError(f"data.{err}") from None
     if int(cfg.eval.t_points) < 2 or int(cfg.eval.heldout_samples) < 1:

@@ -7,7 +7,7 @@ from collections.abc import Mapping
 
 from omegaconf import DictConfig, OmegaConf
 
-from torchrl_flowvla.components import make_time_sampler
+from torchrl_flowvla.components import schedule_spec
 from torchrl_flowvla.evaluation.config import EvalConfig
 from torchrl_flowvla.experiments.schema import TabletopRunConfig
 from torchrl_flowvla.io import (
@@ -34,7 +34,7 @@ HASHED_SINCE_THE_FIRST_RUNS = {
 def run_key(cfg: DictConfig, dataset: Mapping) -> str:
     """Config hash of everything that changes the trained weights."""
     keep = {k: OmegaConf.to_container(cfg[k], resolve=True) for k in ("policy", "train", "data")}
-    keep["schedule"] = make_time_sampler(cfg.schedule).spec
+    keep["schedule"] = schedule_spec(cfg.schedule)
     for name in ("path", "write_if_missing", "image_size", "action_dim"):
         keep["data"].pop(name)
     keep["data"].pop("suite_version", None)  # the dataset's config records both

@@ -15,9 +15,8 @@ from omegaconf import DictConfig
 
 from torchrl_flowvla.components import velocity_profile
 from torchrl_flowvla.components.encoders import TaskTokenizer, WordTokenizer
-from torchrl_flowvla.data.chunk_loader import split_episodes
+from torchrl_flowvla.data.chunk_loader import LOADER_OPTIONS, split_episodes
 from torchrl_flowvla.experiments.tabletop.config import (
-    LOADER_OPTIONS,
     NAME,
     policy_config,
     say,
