@@ -22,6 +22,7 @@ from pathlib import Path
 
 from torchrl_flowvla.cli import REQUIRED, script_options
 from torchrl_flowvla.evaluation.tables import paired_comparison
+from torchrl_flowvla.experiments.claims import Claim
 from torchrl_flowvla.io import atomic_write_text, write_json
 
 FS = (1, 2, 3, 5, 10)
@@ -103,6 +104,19 @@ def policy_lines(name: str, cells: dict, diag: dict) -> tuple[list[str], list[di
     return lines + [""], records
 
 
+def judged(text: str, c: dict, alpha: float = 0.05) -> Claim:
+    """``text`` (b beats a) judged on a paired comparison: holds or does not at p < alpha,
+    else the direction, not significant."""
+    diff, p = c["rate_b"] - c["rate_a"], c["p_value"]
+    why = f"{points(c)} points, exact McNemar p = {fmt_p(p)}, n = {c['n']}"
+    if diff == 0:
+        why = f"a tie, {why}"
+    if p < alpha and diff != 0:
+        return Claim.judged(text, diff > 0, "holds" if diff > 0 else "does not hold", why)
+    verdict = "holds (not significant)" if diff > 0 else "does not hold (not significant)"
+    return Claim.judged(text, None, verdict, why)
+
+
 def main() -> None:
     args = script_options({"spec": REQUIRED, "out": REQUIRED}, __doc__)
     spec = json.loads(Path(args.spec).read_text())
@@ -113,11 +127,18 @@ def main() -> None:
              " from the committed cells (400 episodes per cell: init states 0-9 of all 40 "
              "tasks, the same episodes and paired noise in every cell; noise scale 1 is the "
              "paper's x0 ~ N(0, I)).", ""]  # fmt: skip
-    records, claims = [], []
+    lines += ["## Ours: success over fs at each noise scale, beside the decoder diagnostic", ""]
+    records, claims, sentences = [], [], []
     for p in spec["policies"]:
         more, rec = policy_lines(p["name"], cells[p["name"]], diagnostic(p["decoder"], pending))
         lines += more
         records += rec
+        for sc in sorted({sc for sc, _ in cells[p["name"]]}, reverse=True):
+            if (sc, 1) in cells[p["name"]] and (sc, 10) in cells[p["name"]]:
+                c = paired_comparison(cells[p["name"]][(sc, 10)], cells[p["name"]][(sc, 1)])
+                sentences.append(
+                    judged(f"{p['name']}: one step beats ten at noise scale {sc:g}", c)
+                )
     lines += ["## The schedule claims at each noise scale", "",
               "| claim | noise scale | n | a | b | b - a | p |", "|---|---|---|---|---|---|---|"]  # fmt: skip
     for a, fa, b, fb in spec["claims"]:
@@ -126,6 +147,7 @@ def main() -> None:
                 continue
             c = paired_comparison(cells[a][(s, fa)], cells[b][(s, fb)])
             claims.append({"a": f"{a}@{fa}", "b": f"{b}@{fb}", "noise_scale": s, **c})
+            sentences.append(judged(f"{b}@fs={fb} beats {a}@fs={fa} at noise scale {s:g}", c))
             lines.append(f"| {b}@fs={fb} vs {a}@fs={fa} | {s:g} | {c['n']} | {100 * c['rate_a']:.1f} "
                          f"| {100 * c['rate_b']:.1f} | {points(c)} | {fmt_p(c['p_value'])} |")  # fmt: skip
     if pending:
@@ -134,6 +156,8 @@ def main() -> None:
     out = Path(args.out)
     write_json(out / "noise_scale.json",
                {"cells": records, "claims": claims, "pending": pending, "spec": spec})  # fmt: skip
+    lines += ["", "## Claims", "", *[f"- {c}" for c in sentences]]
+    write_json(out / "results.json", {"claims": [str(c) for c in sentences], "pending": pending})
     atomic_write_text(out / "summary.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
 
