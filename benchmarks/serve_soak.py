@@ -38,7 +38,7 @@ from torchrl_flowvla.integrations.loadtest import (
 )
 from torchrl_flowvla.integrations.openpi import PolicyAdapter
 from torchrl_flowvla.io import write_json
-from torchrl_flowvla.training.recipe import environment_record
+from torchrl_flowvla.training.records import environment_record
 
 
 def main() -> None:

@@ -43,7 +43,7 @@ from torchrl_flowvla.integrations.vla_eval_load import (
     vla_eval_soak,
 )
 from torchrl_flowvla.io import write_json
-from torchrl_flowvla.training.recipe import environment_record
+from torchrl_flowvla.training.records import environment_record
 
 
 def pooled(reports: list[dict]) -> dict:

@@ -27,7 +27,7 @@ from torchrl_flowvla.evaluation.latency import torch_threads
 from torchrl_flowvla.evaluation.tables import EPISODE, paired_comparison
 from torchrl_flowvla.io import atomic_write_text, save_figure, write_json
 from torchrl_flowvla.policies.checkpoint import load_policy
-from torchrl_flowvla.training.recipe import environment_record
+from torchrl_flowvla.training.records import environment_record
 
 
 def read_cell(path: Path) -> list[dict]:

@@ -17,7 +17,7 @@ from torchrl_flowvla._checks import is_int
 from torchrl_flowvla.cli import parse_options
 from torchrl_flowvla.evaluation.levers import lever_rows, lever_table
 from torchrl_flowvla.io import atomic_write_text, write_json
-from torchrl_flowvla.training.recipe import environment_record
+from torchrl_flowvla.training.records import environment_record
 
 __all__ = ["CLI_OPTIONS", "main"]
 

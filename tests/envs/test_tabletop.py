@@ -20,17 +20,10 @@ from torchrl_flowvla.data.tabletop_dataset import (
 from torchrl_flowvla.envs import SUITES, TabletopEnv, make_env, suite_tasks, task_id
 from torchrl_flowvla.envs.experts import ScriptedExpert
 from torchrl_flowvla.envs.perturbations import ROBUSTNESS_PROBES, make_variant
+from torchrl_flowvla.envs.predicates import SETTLE_STEPS, subgoal_pose_done
+from torchrl_flowvla.envs.suites import get_task, in_zone, make_init_states
 from torchrl_flowvla.envs.tabletop import expert_episode_seed
-from torchrl_flowvla.envs.tasks import (
-    SETTLE_STEPS,
-    TabletopTask,
-    get_task,
-    in_zone,
-    make_control_env,
-    make_init_states,
-    make_physics,
-    subgoal_pose_done,
-)
+from torchrl_flowvla.envs.task import TabletopTask, make_control_env, make_physics
 
 LIBERO_KEYS = {
     ("observation", "image"),

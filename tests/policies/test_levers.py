@@ -411,7 +411,7 @@ def test_a_100_demo_set_extends_the_50_demo_set():
     from torchrl_flowvla.data.tabletop_demos import write_demos
     from torchrl_flowvla.envs import SUITES, get_task
     from torchrl_flowvla.envs.perturbations import init_state_salt
-    from torchrl_flowvla.envs.tasks import make_init_states
+    from torchrl_flowvla.envs.suites import make_init_states
 
     assert MAX_DEMOS_PER_TASK == 100
     salt = init_state_salt("demo")

@@ -20,7 +20,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from torchrl_flowvla.evaluation.tables import EPISODE, paired_comparison, success_rates
-from torchrl_flowvla.training.recipe import training_seconds
+from torchrl_flowvla.training.records import training_seconds
 
 __all__ = ["lever_rows", "lever_table", "read_row"]
 

@@ -16,7 +16,6 @@ Paper coordinate: t = 0 is noise, t = 1 is data. r and H do not apply (null in r
 
 from __future__ import annotations
 
-import hydra
 import matplotlib.pyplot as plt  # headless machines fall back to the Agg backend
 import torch
 from omegaconf import DictConfig
@@ -37,13 +36,13 @@ from torchrl_flowvla.components import (
 from torchrl_flowvla.components.keys import CONDITION, FLOW_TIME, NOISE, SAMPLE, VELOCITY
 from torchrl_flowvla.data.mnist import load_cifar10, load_mnist, split_digit_pool
 from torchrl_flowvla.evaluation.statistics import mean_pairwise_distance
+from torchrl_flowvla.experiments.recipe import Run, recipe_main
 from torchrl_flowvla.io import (
     atomic_write_text,
     result_row,
     save_figure,
 )
 from torchrl_flowvla.training.config import TrainerConfig
-from torchrl_flowvla.training.recipe import start_run
 from torchrl_flowvla.training.sources import RandomBatches
 from torchrl_flowvla.training.trainer import Trainer
 
@@ -226,13 +225,8 @@ def plot(cfg, t_grid, profiles, quality, out_dir, dataset):
     plt.close(fig)
 
 
-@hydra.main(
-    config_path="pkg://torchrl_flowvla.experiments.conf.class_to_image",
-    config_name="config",
-    version_base="1.3",
-)
-def main(cfg: DictConfig) -> None:
-    run = start_run(cfg, "class_to_image", validate)
+@recipe_main("class_to_image", validate)
+def main(cfg: DictConfig, run: Run) -> None:
     device, out_dir, logger = run.device, run.out_dir, run.logger
     train, test, dataset = make_data(cfg)
     clf, clf_acc = train_classifier(cfg, train, test, device)

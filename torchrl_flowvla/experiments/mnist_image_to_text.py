@@ -22,7 +22,6 @@ from __future__ import annotations
 import json
 import time
 
-import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict.nn import TensorDictModule
@@ -51,13 +50,13 @@ from torchrl_flowvla.data.mnist import (
 )
 from torchrl_flowvla.evaluation.statistics import sequence_accuracy
 from torchrl_flowvla.experiments.mnist_report import plot_figures, write_summary
+from torchrl_flowvla.experiments.recipe import Run, recipe_main
 from torchrl_flowvla.io import (
     digest,
     result_row,
     write_json,
 )
 from torchrl_flowvla.training.config import TrainerConfig
-from torchrl_flowvla.training.recipe import start_run
 from torchrl_flowvla.training.sources import EpochBatches
 from torchrl_flowvla.training.trainer import Trainer
 
@@ -269,13 +268,8 @@ def config_hash(cfg, run) -> str:
     return digest(keep, 16)
 
 
-@hydra.main(
-    config_path="pkg://torchrl_flowvla.experiments.conf.mnist_image_to_text",
-    config_name="config",
-    version_base="1.3",
-)
-def main(cfg: DictConfig) -> None:
-    recipe_run = start_run(cfg, "mnist_image_to_text", validate)
+@recipe_main("mnist_image_to_text", validate)
+def main(cfg: DictConfig, recipe_run: Run) -> None:
     device, out_dir, logger = recipe_run.device, recipe_run.out_dir, recipe_run.logger
     (out_dir / "runs").mkdir(parents=True, exist_ok=True)
     train, test = make_data(cfg)

@@ -21,7 +21,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from torchrl_flowvla._checks import is_int
@@ -42,10 +41,11 @@ from torchrl_flowvla.evaluation.tables import (
 )
 from torchrl_flowvla.experiments import tabletop
 from torchrl_flowvla.experiments.claims import Claim
+from torchrl_flowvla.experiments.recipe import Run, recipe_main
 from torchrl_flowvla.experiments.tabletop.keys import cell_key
 from torchrl_flowvla.io import atomic_write_text
 from torchrl_flowvla.policies.checkpoint import load_policy
-from torchrl_flowvla.training.recipe import start_run, training_seconds
+from torchrl_flowvla.training.records import training_seconds
 
 # The paper's H10 time-schedule table (standard LIBERO, success %), for comparison only.
 PAPER = {
@@ -397,13 +397,8 @@ def headline_lines(headline: list[dict]) -> list[str]:
     return [*lines, "", *[f"- {c}" for c in headline_claims(headline)], ""]
 
 
-@hydra.main(
-    config_path="pkg://torchrl_flowvla.experiments.conf.tabletop_schedules",
-    config_name="config",
-    version_base="1.3",
-)
-def main(cfg: DictConfig) -> None:
-    run = start_run(cfg, "tabletop_schedules", validate)
+@recipe_main("tabletop_schedules", validate)
+def main(cfg: DictConfig, run: Run) -> None:
     out_dir = run.out_dir
 
     # 1-2. one policy per schedule and its closed-loop cells (each cached and resumable)

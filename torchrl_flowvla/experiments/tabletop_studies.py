@@ -28,10 +28,10 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 from torchrl_flowvla._checks import is_int
+from torchrl_flowvla.experiments.recipe import start_run
 from torchrl_flowvla.experiments.studies import MODULES as STUDIES
-from torchrl_flowvla.experiments.studies.common import Ledger
+from torchrl_flowvla.experiments.studies.policies import Ledger
 from torchrl_flowvla.io import atomic_write_text
-from torchrl_flowvla.training.recipe import start_run
 
 MIN_CELL = 20  # episodes per (recipe, fs, suite) cell below which no claim is judged
 

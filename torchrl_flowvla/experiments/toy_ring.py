@@ -15,7 +15,6 @@ execution knobs r and H do not apply (written as null in results.json).
 
 from __future__ import annotations
 
-import hydra
 import matplotlib.pyplot as plt  # headless machines fall back to the Agg backend
 import torch
 from omegaconf import DictConfig
@@ -39,13 +38,13 @@ from torchrl_flowvla.evaluation.statistics import (
     mode_hit_rate,
     profile_follows,
 )
+from torchrl_flowvla.experiments.recipe import Run, recipe_main
 from torchrl_flowvla.io import (
     atomic_write_text,
     result_row,
     save_figure,
 )
 from torchrl_flowvla.training.config import TrainerConfig
-from torchrl_flowvla.training.recipe import start_run
 from torchrl_flowvla.training.sources import RandomBatches
 from torchrl_flowvla.training.trainer import Trainer
 
@@ -262,13 +261,8 @@ def write_summary(cfg, rows_by_cond, path, elapsed):
     atomic_write_text(path, "\n".join(lines))
 
 
-@hydra.main(
-    config_path="pkg://torchrl_flowvla.experiments.conf.toy_ring",
-    config_name="config",
-    version_base="1.3",
-)
-def main(cfg: DictConfig) -> None:
-    run = start_run(cfg, "toy_ring", validate)
+@recipe_main("toy_ring", validate)
+def main(cfg: DictConfig, run: Run) -> None:
     device, out_dir, logger = run.device, run.out_dir, run.logger
     t_grid = torch.linspace(0, 1, int(cfg.eval.t_points))
     schedule = schedule_spec(cfg.schedule)

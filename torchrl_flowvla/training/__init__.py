@@ -1,4 +1,4 @@
-"""Training: the :class:`Trainer`, its config, batch sources and the recipes' scaffolding."""
+"""Training: the :class:`Trainer`, its config, batch sources, checkpoints and what a result records."""
 
 from torchrl_flowvla.training.checkpoint import CheckpointError, load_checkpoint
 from torchrl_flowvla.training.config import TrainerConfig

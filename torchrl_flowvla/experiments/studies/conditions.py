@@ -16,20 +16,20 @@ from torchrl_flowvla.evaluation.tables import (
     success_rates,
 )
 from torchrl_flowvla.experiments.claims import Claim
-from torchrl_flowvla.experiments.studies.common import (
+from torchrl_flowvla.experiments.studies.cells import check_eval, evaluate, study_report
+from torchrl_flowvla.experiments.studies.policies import (
     Ledger,
     PolicySpec,
-    check_eval,
-    evaluate,
     load,
+    schedule_study_policy,
+    train_all,
+    trained_H,
+)
+from torchrl_flowvla.experiments.studies.tables import (
     mean_over_suites,
     paired_text,
     paper_rows,
-    schedule_study_policy,
-    study_report,
     suites_of,
-    train_all,
-    trained_H,
 )
 from torchrl_flowvla.policies.config import COMPONENTS
 

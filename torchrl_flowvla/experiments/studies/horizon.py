@@ -13,7 +13,15 @@ from torchrl_flowvla.evaluation.tables import (
     schedule_table,
 )
 from torchrl_flowvla.experiments.claims import Claim, untestable
-from torchrl_flowvla.experiments.studies import common
+from torchrl_flowvla.experiments.studies.cells import check_eval, evaluate, long_cell, study_report
+from torchrl_flowvla.experiments.studies.policies import (
+    Ledger,
+    check_horizons,
+    load,
+    long_policy,
+    train_all,
+)
+from torchrl_flowvla.experiments.studies.tables import paired_text, plot_rate_lines
 
 # The paper's horizon trend is a figure without numbers; its text: "As the horizon grows ...
 # the one-step advantage shrinks. Under uniform ... multi-step decoding gradually
@@ -26,29 +34,27 @@ def validate(cfg: DictConfig) -> None:
     Hs = [int(x) for x in h.H]
     if not Hs or len(set(Hs)) != len(Hs):
         raise ValueError(f"horizon.H must list distinct horizons, got {list(h.H)}")
-    common.check_horizons(cfg, Hs)
+    check_horizons(cfg, Hs)
     for s in h.schedules:
         schedule_spec(s)
     for H in Hs:
-        common.check_eval(cfg, H, **common.long_cell(cfg, H))
+        check_eval(cfg, H, **long_cell(cfg, H))
 
 
 def cells(cfg: DictConfig) -> list[tuple[int, str]]:
     return [(int(H), schedule_spec(s)) for H in cfg.horizon.H for s in cfg.horizon.schedules]
 
 
-def run(cfg: DictConfig, run, ledger: common.Ledger) -> dict:
+def run(cfg: DictConfig, run, ledger: Ledger) -> dict:
     grid = cells(cfg)
-    specs = [common.long_policy(cfg, s, H) for H, s in grid]
-    run_dirs = common.train_all(cfg, ledger, specs)
+    specs = [long_policy(cfg, s, H) for H, s in grid]
+    run_dirs = train_all(cfg, ledger, specs)
     rows = []
     for (H, s), spec, d in zip(grid, specs, run_dirs, strict=True):
         label = {"recipe": f"H{H} {s}", "schedule": s}
-        rows += common.evaluate(
-            cfg, ledger, common.load(cfg, spec, d), d, label, **common.long_cell(cfg, H)
-        )
+        rows += evaluate(cfg, ledger, load(cfg, spec, d), d, label, **long_cell(cfg, H))
     claims = check_claims(rows, cfg)
-    common.plot_rate_lines(
+    plot_rate_lines(
         rows,
         "H",
         Path(cfg.out_dir) / "figure_horizon.png",
@@ -78,7 +84,7 @@ def run(cfg: DictConfig, run, ledger: common.Ledger) -> dict:
         "outperforms one-step; high noise still improves one-step over uniform at each H.",
         "",
     ]
-    return common.study_report("tabletop_horizon", rows, claims, summary)
+    return study_report("tabletop_horizon", rows, claims, summary)
 
 
 def _pick(rows, H, schedule, fs):
@@ -94,7 +100,7 @@ def check_claims(rows: list[dict], cfg: DictConfig) -> list[Claim]:
         return [untestable("needs two fs and two horizons")]
     lo, hi = fss[0], fss[-1]
     for s in schedules:
-        adv = {H: common.paired_text(_pick(rows, H, s, hi), _pick(rows, H, s, lo)) for H in Hs}
+        adv = {H: paired_text(_pick(rows, H, s, hi), _pick(rows, H, s, lo)) for H in Hs}
         first, last = adv[Hs[0]][0]["diff"], adv[Hs[-1]][0]["diff"]
         out.append(
             Claim.judged(
@@ -108,9 +114,7 @@ def check_claims(rows: list[dict], cfg: DictConfig) -> list[Claim]:
         )
     uniform = schedule_spec("uniform")
     if uniform in schedules:
-        c, text = common.paired_text(
-            _pick(rows, Hs[-1], uniform, hi), _pick(rows, Hs[-1], uniform, lo)
-        )
+        c, text = paired_text(_pick(rows, Hs[-1], uniform, hi), _pick(rows, Hs[-1], uniform, lo))
         out.append(
             Claim.judged(
                 f"under uniform, fs={hi} outperforms fs={lo} at H{Hs[-1]}",
@@ -122,7 +126,7 @@ def check_claims(rows: list[dict], cfg: DictConfig) -> list[Claim]:
     for s in [x for x in schedules if x != uniform and uniform in schedules]:
         wins, parts = 0, []
         for H in Hs:
-            c, text = common.paired_text(_pick(rows, H, uniform, lo), _pick(rows, H, s, lo))
+            c, text = paired_text(_pick(rows, H, uniform, lo), _pick(rows, H, s, lo))
             wins += c["diff"] >= 0
             parts.append(f"H{H}: {text}")
         every = wins == len(Hs)

@@ -16,7 +16,15 @@ from torchrl_flowvla.evaluation.tables import (
     success_rates,
 )
 from torchrl_flowvla.experiments.claims import Claim
-from torchrl_flowvla.experiments.studies import common
+from torchrl_flowvla.experiments.studies.cells import check_eval, evaluate, long_cell, study_report
+from torchrl_flowvla.experiments.studies.policies import (
+    Ledger,
+    check_horizons,
+    load,
+    long_policy,
+    train_all,
+)
+from torchrl_flowvla.experiments.studies.tables import paired_text, paper_rows
 
 # The paper's table (LIBERO-Long, success %): recipe -> fs=1 Mask7, Full32, fs=10 Mask7, Full32.
 PAPER = {
@@ -28,23 +36,21 @@ SUPERVISION = {False: "Mask4", True: "Full32"}
 
 def validate(cfg: DictConfig) -> None:
     H = int(cfg.padded.H)
-    common.check_horizons(cfg, [H])
+    check_horizons(cfg, [H])
     for s in cfg.padded.schedules:
         schedule_spec(s)
-    common.check_eval(cfg, H, **common.long_cell(cfg, H))
+    check_eval(cfg, H, **long_cell(cfg, H))
 
 
-def run(cfg: DictConfig, run, ledger: common.Ledger) -> dict:
+def run(cfg: DictConfig, run, ledger: Ledger) -> dict:
     H = int(cfg.padded.H)
     grid = [(schedule_spec(s), p) for s in cfg.padded.schedules for p in (False, True)]
-    specs = [common.long_policy(cfg, s, H, padded=p) for s, p in grid]
-    run_dirs = common.train_all(cfg, ledger, specs)
+    specs = [long_policy(cfg, s, H, padded=p) for s, p in grid]
+    run_dirs = train_all(cfg, ledger, specs)
     rows = []
     for (s, p), spec, d in zip(grid, specs, run_dirs, strict=True):
         label = {"schedule": s, "supervision": SUPERVISION[p], "recipe": f"{s} {SUPERVISION[p]}"}
-        rows += common.evaluate(
-            cfg, ledger, common.load(cfg, spec, d), d, label, **common.long_cell(cfg, H)
-        )
+        rows += evaluate(cfg, ledger, load(cfg, spec, d), d, label, **long_cell(cfg, H))
     fss = sorted({r["fs"] for r in rows})
     cells = success_rates(rows, lambda r: (r["schedule"], r["fs"], r["supervision"]))
     head = [f"fs={fs} {sup}" for fs in fss for sup in SUPERVISION.values()]
@@ -81,13 +87,13 @@ def run(cfg: DictConfig, run, ledger: common.Ledger) -> dict:
         "",
         "## The paper (LIBERO-Long, its padded-action control; Mask7 there)",
         "",
-        common.paper_rows(
+        paper_rows(
             ["schedule", "fs=1 Mask7", "fs=1 Full32", "fs=10 Mask7", "fs=10 Full32"],
             [(s, *v) for s, v in PAPER.items()],
         ),
         "",
     ]
-    return common.study_report("tabletop_padded", rows, claims, summary)
+    return study_report("tabletop_padded", rows, claims, summary)
 
 
 def check_claims(rows: list[dict]) -> list[Claim]:
@@ -112,7 +118,7 @@ def check_claims(rows: list[dict]) -> list[Claim]:
             ]
             if not (mask and full):
                 continue
-            c, text = common.paired_text(full, mask)
+            c, text = paired_text(full, mask)
             paper = PAPER.get(s)
             if paper is None or fs not in (1, 10):
                 out.append(

@@ -23,7 +23,7 @@ from omegaconf import DictConfig
 
 from torchrl_flowvla.components import schedule_spec
 from torchrl_flowvla.experiments.claims import Claim
-from torchrl_flowvla.experiments.studies.common import (
+from torchrl_flowvla.experiments.studies.policies import (
     Ledger,
     cached_run,
     long_policy,

@@ -14,17 +14,15 @@ from torchrl_flowvla.envs import PERTURBATIONS, get_task
 from torchrl_flowvla.envs.perturbations import check_perturbation
 from torchrl_flowvla.evaluation.tables import EPISODE, result_rows, success_rates
 from torchrl_flowvla.experiments.claims import Claim
-from torchrl_flowvla.experiments.studies.common import (
+from torchrl_flowvla.experiments.studies.cells import check_eval, evaluate, study_report
+from torchrl_flowvla.experiments.studies.policies import (
     Ledger,
-    check_eval,
-    evaluate,
     load,
-    paired_text,
     schedule_study_policy,
-    study_report,
     train_all,
     trained_H,
 )
+from torchrl_flowvla.experiments.studies.tables import paired_text
 from torchrl_flowvla.io import save_figure
 
 # The paper's LIBERO-Pro cells (full-encoder policy, one-step success %): base suite ->

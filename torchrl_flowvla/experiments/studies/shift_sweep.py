@@ -14,21 +14,17 @@ from omegaconf import DictConfig
 from torchrl_flowvla.components import schedule_spec
 from torchrl_flowvla.evaluation.tables import schedule_table
 from torchrl_flowvla.experiments.claims import Claim, untestable
-from torchrl_flowvla.experiments.studies.common import (
+from torchrl_flowvla.experiments.studies.cells import check_eval, evaluate, long_cell, study_report
+from torchrl_flowvla.experiments.studies.policies import (
     Ledger,
-    check_eval,
     check_horizons,
-    evaluate,
     load,
-    long_cell,
     long_policy,
-    mean_over_suites,
-    paired_text,
     schedule_study_policy,
-    study_report,
     train_all,
     trained_H,
 )
+from torchrl_flowvla.experiments.studies.tables import mean_over_suites, paired_text
 from torchrl_flowvla.io import save_figure
 
 VARIED = "varied"

@@ -16,6 +16,7 @@ from omegaconf import DictConfig
 from torchrl_flowvla.components import velocity_profile
 from torchrl_flowvla.components.encoders import TaskTokenizer, WordTokenizer
 from torchrl_flowvla.data.chunk_loader import LOADER_OPTIONS, split_episodes
+from torchrl_flowvla.experiments.recipe import Run, start_run
 from torchrl_flowvla.experiments.tabletop.config import (
     NAME,
     policy_config,
@@ -34,7 +35,7 @@ from torchrl_flowvla.io import (
 )
 from torchrl_flowvla.policies import FlowVLAPolicy
 from torchrl_flowvla.policies.modules import SchemaError
-from torchrl_flowvla.training.recipe import Run, environment_record, start_run
+from torchrl_flowvla.training.records import environment_record
 from torchrl_flowvla.training.trainer import Trainer
 
 
