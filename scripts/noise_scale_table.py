@@ -11,8 +11,9 @@ the paired comparisons of the paper's schedule claims at every scale both ran:
     python scripts/noise_scale_table.py spec=scripts/noise_scale_cpu40.json \\
         out=results/tabletop_decoder/cpu40
 
-The spec: ``{"policies": [{"name", "decoder", "cells": [...]}], "claims": [[name_a, fs_a,
-name_b, fs_b], ...]}``; paths relative to the repository root.
+The spec: ``{"reading": "...", "policies": [{"name", "decoder", "cells": [...]}], "claims":
+[[name_a, fs_a, name_b, fs_b], ...]}``; paths relative to the repository root; the optional
+``reading`` is printed under the table's heading.
 """
 
 from __future__ import annotations
@@ -128,6 +129,8 @@ def main() -> None:
              "tasks, the same episodes and paired noise in every cell; noise scale 1 is the "
              "paper's x0 ~ N(0, I)).", ""]  # fmt: skip
     lines += ["## Ours: success over fs at each noise scale, beside the decoder diagnostic", ""]
+    if spec.get("reading"):
+        lines += [spec["reading"], ""]
     records, claims, sentences = [], [], []
     for p in spec["policies"]:
         more, rec = policy_lines(p["name"], cells[p["name"]], diagnostic(p["decoder"], pending))

@@ -18,7 +18,7 @@ from pathlib import Path
 from torchrl_flowvla.experiments.claims import Claim
 from torchrl_flowvla.experiments.registry import PAPER_ITEMS, STEPS
 from torchrl_flowvla.io import atomic_write_text
-from torchrl_flowvla.training.recipe import training_seconds
+from torchrl_flowvla.training.records import training_seconds
 
 __all__ = ["write_paper"]
 
@@ -131,19 +131,23 @@ def write_paper(root: str | Path, preset: str) -> Path:
     total += sum(seen.values())
     lines += ["", f"Total compute so far: {total:.0f} s ({total / 3600:.1f} h).", ""]
     for item in PAPER_ITEMS:
-        step = item.name if item.runnable else None
+        step = item.name if item.reported else None
         lines += [f"## {item.section}", "", f"**The paper:** {item.finding}.", ""]
         if step is None:
             lines += ["- not testable here (see above)", ""]
             continue
-        folder = root / step / preset
+        folder = root / step / (item.preset or preset)
         summary = folder / "summary.md"
         if not summary.exists():
-            lines += [f"- not run yet at preset `{preset}`: `{folder}` has no summary.md", ""]
+            lines += [
+                f"- not run yet at preset `{item.preset or preset}`: `{folder}` has no summary.md",
+                "",
+            ]
             continue
         rel = folder.relative_to(root)
         figures = sorted(p.name for p in folder.glob("figure*.png"))
-        lines += [f"**Ours:** [{rel}/summary.md]({rel}/summary.md)", ""]
+        at = f" (at preset `{item.preset}`, whatever this page's)" if item.preset else ""
+        lines += [f"**Ours{at}:** [{rel}/summary.md]({rel}/summary.md)", ""]
         lines += [f"![{f}]({rel}/{f})" for f in figures[:1]] + [""]
         text = summary.read_text()
         results = folder / "results.json"
@@ -159,7 +163,7 @@ def write_paper(root: str | Path, preset: str) -> Path:
                 if x.startswith("- ")
             ]
         claims = [f"- {c}" for c in found]
-        if preset == "ci":  # seconds-long runs: the pipeline, never a result
+        if (item.preset or preset) == "ci":  # seconds-long runs: the pipeline, never a result
             claims = [
                 f"- not testable at the ci preset (the pipeline only): {c[2:]}" for c in claims
             ]

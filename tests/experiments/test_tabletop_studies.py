@@ -70,6 +70,9 @@ def test_reproduce_runs_every_recipe_in_order_and_writes_paper_md(paper):
             assert f"({item.name}/ci/summary.md)" in text
     assert text.count("not testable here") >= 2  # the full encoder and the real robot
     claims = [line for line in text.splitlines() if line.startswith("- ")]
+    reports = [e for e in PAPER_ITEMS if e.kind == "report"]  # measured at their own preset
+    assert reports and all(f"not run yet at preset `{e.preset}`" in text for e in reports)
+    claims = [c for c in claims if "not run yet" not in c]
     assert claims and all("not testable" in c for c in claims)  # ci never claims a result
 
 

@@ -41,10 +41,14 @@ class Experiment:
         finding: what the paper found there.
         kind: how it runs: ``train`` (its own experiment module, ``recipes/<name>/train.py``),
             ``schedules`` (``recipes/tabletop_schedules/run.py``), ``study`` (a mode of
-            ``recipes/tabletop_studies/run.py``), or ``none`` (not runnable here).
+            ``recipes/tabletop_studies/run.py``), ``report`` (a table of committed cells that
+            a script writes, which PAPER.md shows and ``reproduce`` does not run), or
+            ``none`` (not runnable here).
         claims: reads the step's folder and returns its claims; None: the claims the
             experiment wrote itself (``results.json["claims"]``, else its summary's claims).
         paper_rank: its place in the paper's order (PAPER.md's sections).
+        preset: the preset PAPER.md reads its results at, whatever PAPER.md's own (a
+            ``report`` measured at one preset only); None: PAPER.md's.
     """
 
     name: str
@@ -54,6 +58,7 @@ class Experiment:
     kind: str = "train"
     claims: Callable[[Path], list[Claim]] | None = None
     paper_rank: int | None = None
+    preset: str | None = None
 
     def read_claims(self, folder: Path) -> list[Claim] | None:
         """Its claims on the results in ``folder``: its checker's, or the sentences it wrote
@@ -69,6 +74,12 @@ class Experiment:
 
     @property
     def runnable(self) -> bool:
+        """Whether ``reproduce`` runs it (a step)."""
+        return self.kind not in ("none", "report")
+
+    @property
+    def reported(self) -> bool:
+        """Whether PAPER.md reads results for it (a step, or a report)."""
         return self.kind != "none"
 
     @property
@@ -123,13 +134,23 @@ EXPERIMENTS: tuple[Experiment, ...] = (
         paper_rank=3,
     ),
     Experiment(
+        "tabletop_decoder",
+        section="Beyond the paper: when one step beats ten here, and the decoding noise",
+        finding="a uniform-trained policy decodes better in ten Euler steps than in one "
+        "(91.7% against 85.5% over the LIBERO suites), at the decoding noise x0 ~ N(0, I); "
+        "the paper does not vary the noise",
+        kind="report",
+        paper_rank=4,
+        preset="cpu40",
+    ),
+    Experiment(
         "tabletop_conditions",
         depends=(_TABLE,),
         section="Section 5, Table: condition ablations",
         finding="no state is catastrophic, no image keeps non-trivial success, no prompt hurts "
         "Goal most",
         kind="study",
-        paper_rank=6,
+        paper_rank=7,
     ),
     Experiment(
         "tabletop_horizon",
@@ -138,7 +159,7 @@ EXPERIMENTS: tuple[Experiment, ...] = (
         finding="the one-step advantage shrinks as H grows; high noise still beats uniform at "
         "each H",
         kind="study",
-        paper_rank=5,
+        paper_rank=6,
     ),
     Experiment(
         "tabletop_replan",
@@ -146,7 +167,7 @@ EXPERIMENTS: tuple[Experiment, ...] = (
         section="Appendix, Table: H10 replanning sensitivity",
         finding="a checkpoint looks much worse under r=1 or 2 than r=5 or 10",
         kind="study",
-        paper_rank=12,
+        paper_rank=13,
     ),
     Experiment(
         "tabletop_robustness",
@@ -154,7 +175,7 @@ EXPERIMENTS: tuple[Experiment, ...] = (
         section="Section 6, Fig.: LIBERO-Pro robustness probe",
         finding="one step is not more brittle: 15 of 16 cells within 5 points of ten steps",
         kind="study",
-        paper_rank=9,
+        paper_rank=10,
     ),
     Experiment(
         "tabletop_padded",
@@ -162,7 +183,7 @@ EXPERIMENTS: tuple[Experiment, ...] = (
         section="Appendix, Table: padded-action supervision",
         finding="masking the loss to the physical dims beats supervising all 32 at one step",
         kind="study",
-        paper_rank=11,
+        paper_rank=12,
     ),
     Experiment(
         "tabletop_shift_sweep",
@@ -171,7 +192,7 @@ EXPERIMENTS: tuple[Experiment, ...] = (
         finding="all 18 comparable recipes on or above the one-step = ten-step diagonal, mean "
         "margin +5.4",
         kind="study",
-        paper_rank=8,
+        paper_rank=9,
     ),
     Experiment(
         "tabletop_profiles",
@@ -188,7 +209,7 @@ EXPERIMENTS: tuple[Experiment, ...] = (
         finding="VLA v-MSE profiles are lowest at the noise end and rise toward data; "
         "class-to-image is U-shaped",
         kind="study",
-        paper_rank=4,
+        paper_rank=5,
     ),
     Experiment(
         "full_encoder",
@@ -197,7 +218,7 @@ EXPERIMENTS: tuple[Experiment, ...] = (
         "steps) needs a GPU; tabletop_vla's paper preset is our closest, on a GPU "
         "(device=cuda)",
         kind="none",
-        paper_rank=7,
+        paper_rank=8,
     ),
     Experiment(
         "real_robot",
@@ -205,7 +226,7 @@ EXPERIMENTS: tuple[Experiment, ...] = (
         finding="not testable here: it needs the Yam robot and pi0.5 fine-tunes; no simulator "
         "stands in",
         kind="none",
-        paper_rank=10,
+        paper_rank=11,
     ),
 )
 _BY_NAME = {e.name: e for e in EXPERIMENTS}
