@@ -1,0 +1,4 @@
+- study=robustness
+- preset=cpu40
+- root=results
+- data_path=/tmp/demos_s2_dart01
