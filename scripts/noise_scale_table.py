@@ -160,7 +160,11 @@ def main() -> None:
     write_json(out / "noise_scale.json",
                {"cells": records, "claims": claims, "pending": pending, "spec": spec})  # fmt: skip
     lines += ["", "## Claims", "", *[f"- {c}" for c in sentences]]
-    write_json(out / "results.json", {"claims": [str(c) for c in sentences], "pending": pending})
+    # the run directories (each decoder diagnostic's parent's parent): PAPER.md names the
+    # preset and suite version it ran at from them
+    policies = [str(Path(p["decoder"]).parent.parent) for p in spec["policies"]]
+    write_json(out / "results.json",
+               {"claims": [str(c) for c in sentences], "pending": pending, "policies": policies})  # fmt: skip
     atomic_write_text(out / "summary.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
 

@@ -15,8 +15,9 @@ import json
 import time
 from pathlib import Path
 
+from torchrl_flowvla.evaluation.curve import run_suite_version
 from torchrl_flowvla.experiments.claims import Claim
-from torchrl_flowvla.experiments.registry import PAPER_ITEMS, STEPS
+from torchrl_flowvla.experiments.registry import EXPERIMENTS, PAPER_ITEMS, STEPS
 from torchrl_flowvla.io import atomic_write_text
 from torchrl_flowvla.training.records import training_seconds
 
@@ -78,31 +79,57 @@ def _training_s(run_dir: Path) -> float:
         return 0.0
 
 
-def write_paper(root: str | Path, preset: str) -> Path:
-    root = Path(root)
-    record_path = root / f"reproduce_{preset}.json"
-    record = json.loads(record_path.read_text()) if record_path.exists() else {}
-    lines = [
-        f"# The paper, rebuilt at preset `{preset}`",
-        "",
-        f"Written by `python -m torchrl_flowvla.reproduce preset={preset} root={root}` on "
-        f"{time.strftime('%Y-%m-%d %H:%M')}. Each section: the paper's finding, ours (the "
-        "recipe's summary and figure), and a line per claim. Paper coordinate: t=0 noise, "
-        "t=1 data.",
-        "",
-        "## Compute per step",
-        "",
-        "Compute counts cached work: for the tabletop steps, the training wall time of every "
-        "policy the step used (each run's results.json) plus its episodes' wall time over the "
-        "evaluation workers; for the others, the recipe's recorded wall time. The total counts "
-        "a policy shared by several steps once.",
-        "",
-        "| step | compute (s) | last invocation (s) | status |",
-        "|---|---|---|---|",
-    ]
+def _ran_at(preset: str, data: dict | None) -> str:
+    """Where a section ran: its preset and the tabletop suite version of the policies it
+    used (each run's results.json), e.g. ``preset `cpu40`, suite version 2``."""
+    out = f"preset `{preset}`"
+    runs = data.get("policies") if isinstance(data, dict) else None
+    versions = sorted({v for p in runs or () if (v := run_suite_version(Path(p))) is not None})
+    if versions:
+        out += f", suite version {', '.join(map(str, versions))}"
+    return out
+
+
+def _ours(root: Path, item, preset: str, *, pinned: bool) -> list[str]:
+    """The section's lines for our result at ``preset``: where it ran, its summary, first
+    figure and table, and its claims; ``pinned``: the preset is the item's, not the page's."""
+    folder = root / item.name / preset
+    summary = folder / "summary.md"
+    if not summary.exists():
+        return [f"- not run yet at preset `{preset}`: `{folder}` has no summary.md", ""]
+    rel = folder.relative_to(root)
+    figures = sorted(p.name for p in folder.glob("figure*.png"))
+    text = summary.read_text()
+    results = folder / "results.json"
+    data = json.loads(results.read_text()) if results.exists() else None
+    at = _ran_at(preset, data) + (", whatever this page's" if pinned else "")
+    lines = [f"**Ours ({at}):** [{rel}/summary.md]({rel}/summary.md)", ""]
+    lines += [f"![{f}]({rel}/{f})" for f in figures[:1]] + [""]
+    table = _section(text, lambda h: h.startswith("ours"))
+    if table:
+        lines += [*table, ""]
+    found = item.read_claims(folder)
+    if found is None:  # results written before the experiment recorded its claims
+        found = [
+            Claim.parse(x[2:])
+            for x in _section(text, lambda h: "claims" in h)
+            if x.startswith("- ")
+        ]
+    claims = [f"- {c}" for c in found]
+    if preset == "ci":  # seconds-long runs: the pipeline, never a result
+        claims = [f"- not testable at the ci preset (the pipeline only): {c[2:]}" for c in claims]
+    return [*lines, "**Claims:**", "", *(claims or ["- none checked"]), ""]
+
+
+def _compute(
+    root: Path, steps, preset: str, record: dict, label: str = ""
+) -> tuple[list[str], float]:
+    """The compute table's rows for ``steps`` at ``preset``, and their total, counting a
+    policy shared by several steps once."""
+    lines = []
     seen: dict[str, float] = {}
     total = 0.0
-    for step in STEPS:
+    for step in steps:
         folder = root / step / preset
         rec = record.get(step, {})
         compute = None
@@ -127,45 +154,49 @@ def write_paper(root: str | Path, preset: str) -> Path:
         if rec.get("exit"):
             status = f"failed (exit {rec['exit']})"
         shown = "-" if compute is None else f"{compute:.0f}"
-        lines.append(f"| {step} | {shown} | {rec.get('wall_s', '-')} | {status} |")
-    total += sum(seen.values())
-    lines += ["", f"Total compute so far: {total:.0f} s ({total / 3600:.1f} h).", ""]
+        lines.append(f"| {step}{label} | {shown} | {rec.get('wall_s', '-')} | {status} |")
+    return lines, total + sum(seen.values())
+
+
+def write_paper(root: str | Path, preset: str) -> Path:
+    root = Path(root)
+    record_path = root / f"reproduce_{preset}.json"
+    record = json.loads(record_path.read_text()) if record_path.exists() else {}
+    lines = [
+        f"# The paper, rebuilt at preset `{preset}`",
+        "",
+        f"Written by `python -m torchrl_flowvla.reproduce preset={preset} root={root}` on "
+        f"{time.strftime('%Y-%m-%d %H:%M')}. Each section: the paper's finding, ours (the "
+        "recipe's summary and figure), and a line per claim. Paper coordinate: t=0 noise, "
+        "t=1 data.",
+        "",
+        "## Compute per step",
+        "",
+        "Compute counts cached work: for the tabletop steps, the training wall time of every "
+        "policy the step used (each run's results.json) plus its episodes' wall time over the "
+        "evaluation workers; for the others, the recipe's recorded wall time. The total counts "
+        "a policy shared by several steps once.",
+        "",
+        "| step | compute (s) | last invocation (s) | status |",
+        "|---|---|---|---|",
+    ]
+    rows, total = _compute(root, STEPS, preset, record)
+    totals = [f"Total compute so far: {total:.0f} s ({total / 3600:.1f} h)."]
+    for other in dict.fromkeys(p for e in EXPERIMENTS for p in e.also_at if p != preset):
+        steps = [e.name for e in EXPERIMENTS if other in e.also_at]
+        more, total = _compute(root, steps, other, {}, label=f" at `{other}`")
+        if total:  # the sections shown at another preset too
+            rows += more
+            totals.append(f"At preset `{other}`: {total:.0f} s ({total / 3600:.1f} h) more.")
+    lines += [*rows, "", " ".join(totals), ""]
     for item in PAPER_ITEMS:
-        step = item.name if item.reported else None
         lines += [f"## {item.section}", "", f"**The paper:** {item.finding}.", ""]
-        if step is None:
+        if not item.reported:
             lines += ["- not testable here (see above)", ""]
             continue
-        folder = root / step / (item.preset or preset)
-        summary = folder / "summary.md"
-        if not summary.exists():
-            lines += [
-                f"- not run yet at preset `{item.preset or preset}`: `{folder}` has no summary.md",
-                "",
-            ]
-            continue
-        rel = folder.relative_to(root)
-        figures = sorted(p.name for p in folder.glob("figure*.png"))
-        at = f" (at preset `{item.preset}`, whatever this page's)" if item.preset else ""
-        lines += [f"**Ours{at}:** [{rel}/summary.md]({rel}/summary.md)", ""]
-        lines += [f"![{f}]({rel}/{f})" for f in figures[:1]] + [""]
-        text = summary.read_text()
-        results = folder / "results.json"
-        data = json.loads(results.read_text()) if results.exists() else None
-        table = _section(text, lambda h: h.startswith("ours"))
-        if table:
-            lines += [*table, ""]
-        found = item.read_claims(folder)
-        if found is None:  # results written before the experiment recorded its claims
-            found = [
-                Claim.parse(x[2:])
-                for x in _section(text, lambda h: "claims" in h)
-                if x.startswith("- ")
-            ]
-        claims = [f"- {c}" for c in found]
-        if (item.preset or preset) == "ci":  # seconds-long runs: the pipeline, never a result
-            claims = [
-                f"- not testable at the ci preset (the pipeline only): {c[2:]}" for c in claims
-            ]
-        lines += ["**Claims:**", "", *(claims or ["- none checked"]), ""]
+        own = item.preset or preset
+        lines += _ours(root, item, own, pinned=item.preset is not None)
+        for other in (p for p in item.also_at if p != own):
+            if (root / item.name / other / "summary.md").exists():
+                lines += _ours(root, item, other, pinned=True)
     return atomic_write_text(root / "PAPER.md", "\n".join(lines))

@@ -373,3 +373,31 @@ def test_paper_md_marks_a_step_partial_from_its_results_not_a_later_killed_run(t
     assert "| tabletop_conditions | 0 | - | partial (pending: image (drop)) |" in table
     assert "| tabletop_horizon | 0 | - | partial (horizon.H=[10,20]) |" in table
     assert "| tabletop_padded | 0 | - | done |" in table
+
+
+def test_paper_md_names_each_sections_preset_and_suite_version(tmp_path):
+    """Each section names the preset and the suite version of the policies it used; a
+    section the registry also shows at cpu40 gets its cpu40 result after the page's, and a
+    compute row of its own."""
+    from torchrl_flowvla.paper_report import write_paper
+
+    def step(preset, version, train_s):
+        run = tmp_path / "runs" / f"{preset}_run"
+        run.mkdir(parents=True)
+        record = {"suite_version": version} if version > 1 else {}
+        (run / "results.json").write_text(json.dumps({"train_seconds": train_s, **record}))
+        folder = tmp_path / "tabletop_schedules" / preset
+        folder.mkdir(parents=True)
+        (folder / "summary.md").write_text(f"# s\n\n## Ours\n\n| {preset} table |\n")
+        results = {"policies": [str(run)], "compute_s": 7.0, "episodes_s": 3.0}
+        (folder / "results.json").write_text(json.dumps(results))
+
+    step("cpu", 1, 10.0)
+    step("cpu40", 2, 20.0)
+    text = write_paper(tmp_path, "cpu").read_text()
+    own = text.index("**Ours (preset `cpu`, suite version 1):** [tabletop_schedules/cpu/")
+    other = text.index("**Ours (preset `cpu40`, suite version 2, whatever this page's):**")
+    assert own < text.index("| cpu table |") < other < text.index("| cpu40 table |")
+    assert "| tabletop_schedules at `cpu40` | 7 | - | done |" in text
+    assert "At preset `cpu40`: 23 s (0.0 h) more." in text
+    assert "| tabletop_robustness at `cpu40`" in text  # listed, not run

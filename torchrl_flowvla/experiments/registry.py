@@ -49,6 +49,8 @@ class Experiment:
         paper_rank: its place in the paper's order (PAPER.md's sections).
         preset: the preset PAPER.md reads its results at, whatever PAPER.md's own (a
             ``report`` measured at one preset only); None: PAPER.md's.
+        also_at: more presets PAPER.md shows the section at, after its own, where they have
+            results (the 40-task ``cpu40`` beside the 8-task ``cpu``).
     """
 
     name: str
@@ -59,6 +61,7 @@ class Experiment:
     claims: Callable[[Path], list[Claim]] | None = None
     paper_rank: int | None = None
     preset: str | None = None
+    also_at: tuple[str, ...] = ()
 
     def read_claims(self, folder: Path) -> list[Claim] | None:
         """Its claims on the results in ``folder``: its checker's, or the sentences it wrote
@@ -132,6 +135,7 @@ EXPERIMENTS: tuple[Experiment, ...] = (
         "beats ten; shift(8) hurts ten-step most; pure noise is competitive at one step",
         kind="schedules",
         paper_rank=3,
+        also_at=("cpu40",),
     ),
     Experiment(
         "tabletop_decoder",
@@ -176,6 +180,7 @@ EXPERIMENTS: tuple[Experiment, ...] = (
         finding="one step is not more brittle: 15 of 16 cells within 5 points of ten steps",
         kind="study",
         paper_rank=10,
+        also_at=("cpu40",),
     ),
     Experiment(
         "tabletop_padded",
