@@ -10,9 +10,17 @@ from hydra import compose, initialize_config_dir
 ROOT = Path(__file__).resolve().parents[1]
 
 
+#: the experiment modules of the recipes whose module is not the recipe's name
+MODULES = {
+    "tabletop_vla": "tabletop.main",
+    "tabletop_schedules": "tabletop.schedules",
+    "tabletop_studies": "tabletop.studies.main",
+}
+
+
 def load_recipe(name: str):
-    """The experiment module behind ``recipes/<name>/`` (``torchrl_flowvla.experiments.<name>``)."""
-    return importlib.import_module(f"torchrl_flowvla.experiments.{name}")
+    """The experiment module behind ``recipes/<name>/`` (what its script imports)."""
+    return importlib.import_module(f"torchrl_flowvla.experiments.{MODULES.get(name, name)}")
 
 
 def recipe_config(name: str, *overrides: str, preset: str = "ci"):

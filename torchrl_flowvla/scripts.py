@@ -17,7 +17,7 @@ __all__ = ["demos", "diagnose", "evaluate", "reproduce", "serve", "train"]
 
 
 def train() -> None:
-    from torchrl_flowvla.experiments.tabletop_main import main
+    from torchrl_flowvla.experiments.tabletop.main import main
 
     main()
 

@@ -25,7 +25,7 @@ the two with the run's rows, video and summary.
 
 from __future__ import annotations
 
-from torchrl_flowvla.experiments.tabletop_main import main
+from torchrl_flowvla.experiments.tabletop.main import main
 
 if __name__ == "__main__":
     main()

@@ -65,8 +65,11 @@ def test_compose_config_is_hydras_composition(preset):
         "workers:1,videos:0}",
     ]
     ours = OmegaConf.to_container(tabletop.compose_config(preset, overrides), resolve=True)
-    assert ours.pop("_preset") == preset
-    assert ours == hydra_compose(preset, overrides)
+    theirs = hydra_compose(preset, overrides)
+    assert (
+        ours.pop("preset_name") == preset and theirs.pop("preset_name") is None
+    )  # Hydra's: its choice
+    assert ours == theirs
 
 
 def test_compose_config_refuses_an_unknown_preset():
@@ -161,7 +164,7 @@ def test_console_commands_point_at_functions_that_exist():
 
 def test_the_registry_orders_every_experiment_after_what_it_reads():
     from torchrl_flowvla.experiments import registry
-    from torchrl_flowvla.experiments.studies import MODULES
+    from torchrl_flowvla.experiments.tabletop.studies import MODULES
 
     stages = [[e.name for e in stage] for stage in registry.stages()]
     assert stages == [

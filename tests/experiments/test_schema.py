@@ -156,8 +156,25 @@ def test_a_config_crossing_a_process_boundary_is_checked_against_the_schema_agai
     cfg = tabletop.compose_config("ci", ["train.steps=7"])
     container = OmegaConf.to_container(cfg, resolve=True)
     back = config_from_container(container)
-    assert OmegaConf.to_container(back, resolve=True) == container and back._preset == "ci"
+    assert OmegaConf.to_container(back, resolve=True) == container and back.preset_name == "ci"
     assert tabletop.run_key(back, {"d": 1}) == tabletop.run_key(cfg, {"d": 1})
     container["train"]["stepz"] = 3
     with pytest.raises(Exception, match="Key 'stepz' not in 'TrainSection'"):
         config_from_container(container)
+
+
+def test_a_composed_config_carries_no_key_outside_its_schema():
+    """The preset a config was composed at is the schema's ``preset_name``, not a hidden
+    key: every top-level key of a composed config (and of one rebuilt across a process
+    boundary) is a field of TabletopRunConfig."""
+    import dataclasses
+
+    from torchrl_flowvla.experiments.schema import TabletopRunConfig
+    from torchrl_flowvla.experiments.tabletop import config_from_container
+
+    fields = {f.name for f in dataclasses.fields(TabletopRunConfig)}
+    cfg = tabletop.compose_config("ci")
+    back = config_from_container(OmegaConf.to_container(cfg, resolve=True))
+    for c in (cfg, back):
+        assert set(c.keys()) <= fields, set(c.keys()) - fields
+        assert c.preset_name == "ci"

@@ -322,7 +322,9 @@ def main(cfg: DictConfig, recipe_run: Run) -> None:
                 rows.append(result_row("mnist_image_to_text", metric, value, fs=int(fs), **fields))
     elapsed = recipe_run.elapsed
     recipe_run.write_results(rows)
-    write_summary(cfg, runs, results, t_grid.tolist(), out_dir / "summary.md", elapsed)
+    write_summary(
+        cfg, runs, results, t_grid.tolist(), out_dir / "summary.md", elapsed, recipe_run.preset
+    )
     plot_figures(cfg, runs, results, t_grid.tolist(), out_dir)
     print(f"wrote {out_dir}/results.json, summary.md and figures in {elapsed:.0f} s")
 

@@ -91,7 +91,7 @@ def plot_figures(cfg, runs, results, t_grid, out_dir):
     plt.close(fig)
 
 
-def write_summary(cfg, runs, results, t_grid, path, elapsed):
+def write_summary(cfg, runs, results, t_grid, path, elapsed, preset):
     fss = [int(f) for f in cfg.eval.flow_steps]
     head = " | ".join(f"exact fs={fs} | token fs={fs}" for fs in fss)
     sep = "|---|" + "---|" * (2 * len(fss))
@@ -111,7 +111,7 @@ def write_summary(cfg, runs, results, t_grid, path, elapsed):
     lines = [
         "# Image-to-text MNIST",
         "",
-        f"Preset `{cfg._preset}`. {cfg.data.n_train} train / {cfg.data.n_test} test grids from disjoint "
+        f"Preset `{preset}`. {cfg.data.n_train} train / {cfg.data.n_test} test grids from disjoint "
         f"digit pools (test_fraction {cfg.data.test_fraction}); d_model {m.d_model}, {m.depth} layers, "
         f"{m.heads} heads, mlp {m.mlp_dim}; {cfg.train.epochs} epochs at batch {cfg.train.batch_size}, "
         f"lr {cfg.train.lr} (warmup {cfg.train.warmup_epochs} epochs + cosine), CE weight "

@@ -64,15 +64,13 @@ def start_run(cfg: DictConfig, name: str, validate: Callable[[DictConfig], None]
     threads when given, then makes ``out_dir``, the device and the logger (CSV by default,
     wandb offline when asked)."""
     OmegaConf.set_struct(cfg, False)
-    preset = str(cfg.get("_preset", "?"))  # a config composed in-process names its preset
-    try:
+    preset = cfg.get("preset_name")  # a config composed in-process names its preset
+    if preset is None:
         from hydra.core.hydra_config import HydraConfig
 
-        if HydraConfig.initialized():
-            preset = HydraConfig.get().runtime.choices.get("preset", "?")
-    except ImportError:  # pragma: no cover - hydra is a dependency
-        pass
-    cfg._preset = preset
+        choices = HydraConfig.get().runtime.choices if HydraConfig.initialized() else {}
+        preset = choices.get("preset", "?")
+    preset = str(preset)
     validate(cfg)
     threads = cfg.get("threads")
     if threads is not None:

@@ -26,7 +26,7 @@ from torchrl_flowvla.experiments.claims import (
 __all__ = ["EXPERIMENTS", "Experiment", "PAPER_ITEMS", "STEPS", "STUDIES", "get", "stages"]
 
 #: the tabletop studies (modes of ``recipes/tabletop_studies/run.py``, modules of
-#: :mod:`torchrl_flowvla.experiments.studies`)
+#: :mod:`torchrl_flowvla.experiments.tabletop.studies`)
 STUDIES = ("conditions", "horizon", "replan", "padded", "robustness", "shift_sweep", "profiles")
 
 
@@ -92,8 +92,10 @@ class Experiment:
         if not self.runnable:
             return None
         if self.kind == "train" and self.name == "tabletop_vla":
-            return "tabletop_main"
-        return "tabletop_studies" if self.kind == "study" else self.name
+            return "tabletop.main"
+        if self.kind == "schedules":
+            return "tabletop.schedules"
+        return "tabletop.studies.main" if self.kind == "study" else self.name
 
     @property
     def study(self) -> str | None:

@@ -224,6 +224,9 @@ class TabletopRunConfig:
     #: ~10x slower on 2 cores). Not part of the run's hash.
     threads: Optional[int] = None  # noqa: UP045
     resume: bool = True  # continue a cached run of the same config from its last checkpoint
+    #: the preset it was composed at, recorded in its results (null: the Hydra app's
+    #: ``preset`` choice, or "?"); names where it ran, never part of the run's hash
+    preset_name: Optional[str] = None  # noqa: UP045
     data: DataSection = dataclasses.field(default_factory=DataSection)
     #: any time schedule: uniform, "shift(3)", pure_noise, ... (the policy's default)
     schedule: str = FlowVLAConfig.schedule

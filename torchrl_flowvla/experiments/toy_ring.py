@@ -200,13 +200,13 @@ def plot_samples(cfg, samples, heldouts, path):
     plt.close(fig)
 
 
-def write_summary(cfg, rows_by_cond, path, elapsed):
+def write_summary(cfg, rows_by_cond, path, elapsed, preset):
     sched = schedule_spec(cfg.schedule)
     seeds = list(cfg.train.seeds)
     lines = [
         "# 8-mode ring toy: oracle vs learned velocity-loss profiles",
         "",
-        f"Preset `{cfg.get('_preset', '?')}`; schedule `{sched}`; seeds {seeds}; "
+        f"Preset `{preset}`; schedule `{sched}`; seeds {seeds}; "
         f"{cfg.train.steps} steps at batch {cfg.train.batch_size} on {cfg.train.n_train} training "
         f"samples; {cfg.eval.n_heldout} held-out samples; oracle Monte Carlo n_mc={cfg.eval.n_mc} "
         f"draws of x_t per condition value and t; t grid of {cfg.eval.t_points} points.",
@@ -376,7 +376,7 @@ def main(cfg: DictConfig, run: Run) -> None:
 
     elapsed = run.elapsed
     run.write_results(rows)
-    write_summary(cfg, summary_rows, out_dir / "summary.md", elapsed)
+    write_summary(cfg, summary_rows, out_dir / "summary.md", elapsed, run.preset)
     plot_figure(cfg, toys, heldouts, t_grid, oracles, learned, out_dir / "figure_profiles.png")
     plot_samples(cfg, samples, heldouts, out_dir / "figure_samples.png")
     print(

@@ -17,6 +17,10 @@
   (:class:`~concurrent.futures.ProcessPoolExecutor`); results come back as values, never
   through printed lines.
 
+The tabletop experiments live here too, each with its Hydra main: :mod:`.main` (the
+``tabletop_vla`` recipe), :mod:`.schedules` (the paper's H10 schedule table) and
+:mod:`.studies` (the Section 5 studies; :mod:`.studies.main`).
+
 Paper coordinate: ``t = 0`` is noise, ``t = 1`` is data.
 """
 

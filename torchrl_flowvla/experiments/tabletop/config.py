@@ -49,11 +49,8 @@ def conf_dir(recipe: str = NAME) -> Path:
 def config_from_container(container: Mapping) -> DictConfig:
     """A composed config (a plain container, as it crosses a process boundary) checked
     against the schema again: typed, and a key outside it refused by name."""
-    container = dict(container)
-    preset = container.pop("_preset", "?")
-    cfg = OmegaConf.merge(OmegaConf.structured(TabletopRunConfig), container)
+    cfg = OmegaConf.merge(OmegaConf.structured(TabletopRunConfig), dict(container))
     OmegaConf.set_struct(cfg, False)
-    cfg._preset = preset
     return cfg
 
 
@@ -86,8 +83,8 @@ def compose_config(
         OmegaConf.update(cfg, key, value)
     for override in OverridesParser.create().parse_overrides([str(o) for o in overrides]):
         OmegaConf.update(cfg, override.key_or_group, override.value())
+    cfg.preset_name = preset
     OmegaConf.set_struct(cfg, False)
-    cfg._preset = preset
     return cfg
 
 

@@ -75,11 +75,7 @@ def train_many(
     order; the results come back as values, never through printed lines."""
     if not is_int(workers) or workers < 1:
         raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
-    containers = []
-    for cfg in cfgs:
-        container = OmegaConf.to_container(cfg, resolve=True)
-        container["_preset"] = cfg.get("_preset", "?")
-        containers.append(container)
+    containers = [OmegaConf.to_container(cfg, resolve=True) for cfg in cfgs]
     context = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(workers, mp_context=context, max_tasks_per_child=1) as pool:
         done = list(pool.map(_job, containers, [evaluate] * len(containers)))

@@ -14,4 +14,5 @@ hydra:
   run:
     dir: ${out_dir}
   job:
+    name: tabletop_schedules  # the log's name (<out_dir>/tabletop_schedules.log), not the module's
     chdir: false

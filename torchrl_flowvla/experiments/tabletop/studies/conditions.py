@@ -16,22 +16,11 @@ from torchrl_flowvla.evaluation.tables import (
     success_rates,
 )
 from torchrl_flowvla.experiments.claims import Claim
-from torchrl_flowvla.experiments.studies.cells import check_eval, evaluate, study_report
-from torchrl_flowvla.experiments.studies.policies import (
-    Ledger,
-    PolicySpec,
-    load,
-    schedule_study_policy,
-    train_all,
-    trained_H,
-)
-from torchrl_flowvla.experiments.studies.tables import (
-    mean_over_suites,
-    paired_text,
-    paper_rows,
-    suites_of,
-)
 from torchrl_flowvla.policies.config import COMPONENTS
+
+from .cells import check_eval, evaluate, study_report
+from .policies import Ledger, PolicySpec, load, schedule_study_policy, train_all, trained_H
+from .tables import mean_over_suites, paired_text, paper_rows, suites_of
 
 NAMES = {"image": "no image", "language": "no prompt", "wrist": "no wrist", "state": "no state"}
 WAYS = ("drop", "mask")

@@ -23,14 +23,9 @@ from omegaconf import DictConfig
 
 from torchrl_flowvla.components import schedule_spec
 from torchrl_flowvla.experiments.claims import Claim
-from torchrl_flowvla.experiments.studies.policies import (
-    Ledger,
-    cached_run,
-    long_policy,
-    schedule_study_policy,
-    trained_H,
-)
 from torchrl_flowvla.io import result_row, save_figure
+
+from .policies import Ledger, cached_run, long_policy, schedule_study_policy, trained_H
 
 #: the quality metric whose fs=1 against many-step gap each recipe reports
 GAP_METRIC = {

@@ -14,8 +14,10 @@ from omegaconf import DictConfig
 from torchrl_flowvla.components import schedule_spec
 from torchrl_flowvla.evaluation.tables import schedule_table
 from torchrl_flowvla.experiments.claims import Claim, untestable
-from torchrl_flowvla.experiments.studies.cells import check_eval, evaluate, long_cell, study_report
-from torchrl_flowvla.experiments.studies.policies import (
+from torchrl_flowvla.io import save_figure
+
+from .cells import check_eval, evaluate, long_cell, study_report
+from .policies import (
     Ledger,
     check_horizons,
     load,
@@ -24,8 +26,7 @@ from torchrl_flowvla.experiments.studies.policies import (
     train_all,
     trained_H,
 )
-from torchrl_flowvla.experiments.studies.tables import mean_over_suites, paired_text
-from torchrl_flowvla.io import save_figure
+from .tables import mean_over_suites, paired_text
 
 VARIED = "varied"
 PAPER_SUMMARY = (

@@ -18,8 +18,9 @@ from torchrl_flowvla.evaluation.config import EvalConfig
 from torchrl_flowvla.evaluation.tables import result_rows
 from torchrl_flowvla.experiments import tabletop
 from torchrl_flowvla.experiments.claims import Claim
-from torchrl_flowvla.experiments.studies.policies import Ledger
 from torchrl_flowvla.policies import FlowVLAPolicy
+
+from .policies import Ledger
 
 
 def cell_key(config: EvalConfig, label: dict) -> str:

@@ -13,7 +13,7 @@ controls), with paired one-step against ten-step comparisons.
 Paper coordinate: ``t = 0`` is noise, ``t = 1`` is data.
 
     python recipes/tabletop_schedules/run.py preset=ci|cpu|paper data_path=... out_dir=...
-    python -m torchrl_flowvla.experiments.tabletop_schedules preset=ci|cpu|paper data_path=... out_dir=...   # the same
+    python -m torchrl_flowvla.experiments.tabletop.schedules preset=ci|cpu|paper data_path=... out_dir=...   # the same
 """
 
 from __future__ import annotations

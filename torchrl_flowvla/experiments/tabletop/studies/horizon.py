@@ -13,15 +13,10 @@ from torchrl_flowvla.evaluation.tables import (
     schedule_table,
 )
 from torchrl_flowvla.experiments.claims import Claim, untestable
-from torchrl_flowvla.experiments.studies.cells import check_eval, evaluate, long_cell, study_report
-from torchrl_flowvla.experiments.studies.policies import (
-    Ledger,
-    check_horizons,
-    load,
-    long_policy,
-    train_all,
-)
-from torchrl_flowvla.experiments.studies.tables import paired_text, plot_rate_lines
+
+from .cells import check_eval, evaluate, long_cell, study_report
+from .policies import Ledger, check_horizons, load, long_policy, train_all
+from .tables import paired_text, plot_rate_lines
 
 # The paper's horizon trend is a figure without numbers; its text: "As the horizon grows ...
 # the one-step advantage shrinks. Under uniform ... multi-step decoding gradually

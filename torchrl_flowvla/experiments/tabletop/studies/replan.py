@@ -12,15 +12,10 @@ from torchrl_flowvla._checks import is_int
 from torchrl_flowvla.components import schedule_spec
 from torchrl_flowvla.evaluation.tables import paired_table, rate_cell, result_rows, success_rates
 from torchrl_flowvla.experiments.claims import Claim, untestable
-from torchrl_flowvla.experiments.studies.cells import check_eval, evaluate, long_cell
-from torchrl_flowvla.experiments.studies.policies import (
-    Ledger,
-    load,
-    schedule_study_policy,
-    train_all,
-    trained_H,
-)
-from torchrl_flowvla.experiments.studies.tables import paired_text, paper_rows, plot_rate_lines
+
+from .cells import check_eval, evaluate, long_cell
+from .policies import Ledger, load, schedule_study_policy, train_all, trained_H
+from .tables import paired_text, paper_rows, plot_rate_lines
 
 PAPER_R = (1, 2, 5, 10)
 # The paper's H10 replanning table (LIBERO-Long, success %): (recipe, fs) -> r=1, 2, 5, 10.

@@ -16,15 +16,10 @@ from torchrl_flowvla.evaluation.tables import (
     success_rates,
 )
 from torchrl_flowvla.experiments.claims import Claim
-from torchrl_flowvla.experiments.studies.cells import check_eval, evaluate, long_cell, study_report
-from torchrl_flowvla.experiments.studies.policies import (
-    Ledger,
-    check_horizons,
-    load,
-    long_policy,
-    train_all,
-)
-from torchrl_flowvla.experiments.studies.tables import paired_text, paper_rows
+
+from .cells import check_eval, evaluate, long_cell, study_report
+from .policies import Ledger, check_horizons, load, long_policy, train_all
+from .tables import paired_text, paper_rows
 
 # The paper's table (LIBERO-Long, success %): recipe -> fs=1 Mask7, Full32, fs=10 Mask7, Full32.
 PAPER = {

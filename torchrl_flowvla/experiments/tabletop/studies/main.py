@@ -16,7 +16,7 @@ the paper's, the claims checked with paired tests) and the paper's figure.
 
     python recipes/tabletop_studies/run.py study=conditions preset=ci|cpu|paper \\
         data_path=... root=results
-    python -m torchrl_flowvla.experiments.tabletop_studies study=conditions ...   # the same
+    python -m torchrl_flowvla.experiments.tabletop.studies.main study=conditions ...   # the same
 
 Paper coordinate: ``t = 0`` is noise, ``t = 1`` is data.
 """
@@ -29,9 +29,10 @@ from omegaconf import DictConfig
 
 from torchrl_flowvla._checks import is_int
 from torchrl_flowvla.experiments.recipe import start_run
-from torchrl_flowvla.experiments.studies import MODULES as STUDIES
-from torchrl_flowvla.experiments.studies.policies import Ledger
+from torchrl_flowvla.experiments.tabletop.studies import MODULES as STUDIES
 from torchrl_flowvla.io import atomic_write_text
+
+from .policies import Ledger
 
 MIN_CELL = 20  # episodes per (recipe, fs, suite) cell below which no claim is judged
 
