@@ -237,7 +237,10 @@ def test_the_position_cells_stand_beside_libero_pros_position_test(tmp_path):
     assert "## Beside LIBERO-Pro's Position: `layout_shuffle` on the object suite" in summary
     assert "(6 episodes per cell" in summary  # tasks 6 and 8, 3 init states each
     assert "| ours, uniform |" in summary and "| ours, shift(4.0, uniform) |" in summary
-    assert "| LIBERO-Pro Position, pi0 (rate over its four suites) | 0.00 |" in summary
+    assert (
+        "| LIBERO-Pro Position, pi0 (its own decoding; the range over its four suites) | 0 |"
+        in summary
+    )
     rows = json.loads((tmp_path / "results.json").read_text())["rows"]
     position = [r for r in rows if r["experiment"] == "tabletop_robustness_position"]
     assert {(r["schedule"], r["fs"], r["suite"]) for r in position} == {
@@ -267,7 +270,7 @@ def test_the_varied_set_is_seeded_fixed_and_mild():
 
 def test_readiness_and_its_rank_correlation():
     study_module()
-    from torchrl_flowvla.experiments.studies.profiles import readiness, spearman
+    from torchrl_flowvla.experiments.tabletop.studies.profiles import readiness, spearman
 
     assert readiness([0.0, 0.5, 1.0], [1.0, 2.0, 3.0]) == (1.0, 0.0)  # minimum at the noise end
     assert readiness([0.0, 0.5, 1.0], [3.0, 1.0, 2.0]) == (3.0, 0.5)  # lowest mid-path
@@ -299,7 +302,7 @@ def test_pooled_cells_pair_on_the_condition_too():
 
 def test_condition_claims_come_out_badly_when_the_rows_say_so():
     study_module()
-    from torchrl_flowvla.experiments.studies.conditions import check_claims
+    from torchrl_flowvla.experiments.tabletop.studies.conditions import check_claims
 
     def rows(recipe, successes):
         return [
@@ -328,7 +331,7 @@ def test_condition_claims_come_out_badly_when_the_rows_say_so():
 
 def test_padded_claims_follow_the_papers_sign_per_cell():
     study_module()
-    from torchrl_flowvla.experiments.studies.padded import check_claims
+    from torchrl_flowvla.experiments.tabletop.studies.padded import check_claims
 
     def rows(schedule, fs, supervision, n_success):
         return [
