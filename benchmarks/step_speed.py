@@ -8,7 +8,9 @@ module, as that flag did before, not in the default ``modes`` because it recompi
 new batch's instruction strings; both compile during the warm-up steps), times ``steps``
 AdamW steps of ``loss(batch).backward()`` on the same pre-drawn batches at a fixed thread
 count, and reports steps/s, the ratio to fp32 of the same configuration, and the mean loss
-over the timed steps beside fp32's (an unchanged loss curve is what makes a faster mode admissible). Each mode is timed in ``rounds``
+over the timed steps beside fp32's (an unchanged loss curve is what makes a faster mode admissible);
+``batch128`` and ``batch256`` step on batches of 128 and 256 (a larger batch at fewer steps,
+judged by samples/s against fp32's; their curve is a training's, not this loss). Each mode is timed in ``rounds``
 interleaved rounds and the median is kept, because this machine is noisy.
 
     python benchmarks/step_speed.py data=/tmp/demos_v2 steps=40 threads=1
@@ -53,7 +55,14 @@ MODES = (
     "fused_adamw",  # AdamW(fused=True): one kernel over every parameter
     "foreach_adamw",  # AdamW(foreach=True): the multi-tensor path
     "flush_denormal",  # torch.set_flush_denormal(True)
+    "batch128",  # 2x the batch (fewer steps at an equal sample count): compare samples/s
+    "batch256",  # 4x the batch
 )
+
+
+def batch_size_of(mode: str, base: int) -> int:
+    """The batch a mode steps on: ``batch<N>`` its own N, every other mode the base."""
+    return int(mode.removeprefix("batch")) if mode.startswith("batch") else base
 
 
 def build(demos, overrides, seed=0):
@@ -146,13 +155,16 @@ def main():
             raise SystemExit(f"{name} must be >= 1, got {getattr(args, name)}")
     torch.set_num_threads(args.threads)
     demos = TabletopDemos(args.data)
-    loader = demos.chunk_loader(10, args.batch_size, seed=0)
-    batches = [loader.sample() for _ in range(args.steps + 3)]
+    batch_sets = {}
+    for size in sorted({batch_size_of(m, args.batch_size) for m in modes}):
+        loader = demos.chunk_loader(10, size, seed=0)
+        batch_sets[size] = [loader.sample() for _ in range(args.steps + 3)]
     rates = {(c, m): [] for c in configs for m in modes}
     info = {}
     for _ in range(args.rounds):  # interleaved rounds: drift hits every mode alike
         for cname, overrides in configs.items():
             for mode in modes:
+                batches = batch_sets[batch_size_of(mode, args.batch_size)]
                 rate, mean_loss, n = run_mode(demos, overrides, mode, batches, args.steps)
                 rates[cname, mode].append(rate)
                 info[cname, mode] = (mean_loss, n)
@@ -161,13 +173,17 @@ def main():
         f"torch {torch.__version__}, {args.threads} thread(s), batch {args.batch_size}, "
         f"{args.steps} steps x {args.rounds} rounds, {platform.processor() or platform.machine()}"
     )
-    print("| config | params | mode | steps/s | vs fp32 | mean loss (fp32's) |")
-    print("|---|---|---|---|---|---|")
+    print(
+        "| config | params | mode | batch | steps/s | vs fp32 | samples/s vs fp32 | mean loss (fp32's) |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
     for cname in configs:
         base = statistics.median(rates[cname, "fp32"])
         for mode in modes:
             r = statistics.median(rates[cname, mode])
             mean_loss, n = info[cname, mode]
+            size = batch_size_of(mode, args.batch_size)
+            samples = r * size / (base * args.batch_size)
             rows.append(
                 {
                     "config": cname,
@@ -175,13 +191,15 @@ def main():
                     "params": n,
                     "steps_per_s": r,
                     "ratio": r / base,
+                    "batch_size": size,
+                    "samples_ratio": samples,
                     "mean_loss": mean_loss,
                     "fp32_mean_loss": info[cname, "fp32"][0],
                 }
             )
             print(
-                f"| {cname} | {n / 1e6:.2f}M | {mode} | {r:.2f} | {r / base:.2f}x | "
-                f"{mean_loss:.4f} ({info[cname, 'fp32'][0]:.4f}) |"
+                f"| {cname} | {n / 1e6:.2f}M | {mode} | {size} | {r:.2f} | {r / base:.2f}x | "
+                f"{samples:.2f}x | {mean_loss:.4f} ({info[cname, 'fp32'][0]:.4f}) |"
             )
     if args.out:
         with open(args.out, "w") as f:

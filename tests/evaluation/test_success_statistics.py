@@ -46,3 +46,18 @@ def test_paired_bootstrap_centres_on_the_mean_difference():
     assert paired_bootstrap(a, b, n_boot=4000, seed=1) == out  # seeded
     same = paired_bootstrap(a, a, n_boot=100)
     assert same == {"mean": 0.0, "low": 0.0, "high": 0.0}
+
+
+def test_the_suite_figure_draws_a_cell_where_every_episode_succeeded(tmp_path):
+    """Ten successes of ten: Wilson's upper bound is 1 - 1e-16 in floating point, which
+    matplotlib refused as a negative error bar before the figure clamped it."""
+    from torchrl_flowvla.evaluation.statistics import wilson_interval
+    from torchrl_flowvla.evaluation.tables import plot_suite_trends
+
+    assert wilson_interval(10, 10)[1] < 1.0  # the rounding the figure must absorb
+    rows = [
+        {"suite": "goal", "task": 0, "init_index": i, "fs": 1, "schedule": "s", "success": True}
+        for i in range(10)
+    ]
+    path = plot_suite_trends(rows, tmp_path / "figure.png")
+    assert path.exists() and path.stat().st_size > 0

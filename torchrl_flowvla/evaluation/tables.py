@@ -183,8 +183,9 @@ def plot_suite_trends(
                     continue
                 xs.append(k)
                 ys.append(100 * c["rate"])
-                lo.append(100 * (c["rate"] - c["low"]))
-                hi.append(100 * (c["high"] - c["rate"]))
+                # Wilson's bound at 0 or n successes can miss the rate by a rounding error
+                lo.append(max(0.0, 100 * (c["rate"] - c["low"])))
+                hi.append(max(0.0, 100 * (c["high"] - c["rate"])))
             ax.errorbar(xs, ys, yerr=[lo, hi], marker="o", capsize=3, label=f"fs={fs}")
         ax.set_title(suite)
         ax.set_xticks(range(len(recipes)))
