@@ -10,13 +10,18 @@ noisy, so compare the ratios):
 Each policy measure runs twice: rendering every step, and rendering only on the policy's
 query steps (``render_every=10``, the evaluator's ``skip_renders`` default). Reported:
 fs=1 / raw (raw renders every step), fs=10 / fs=1, the same with skipped renders, the
-scaling from 1 to 2 workers, and the collector against the batched backend.
+scaling from 1 to 2 workers, and the collector against the batched backend. Then each
+backend against its floor: the bare env (no TorchRL transforms, no ``SerialEnv`` or
+``ParallelEnv``, no collector) and the same policy calls (a batch-1 query every 10 steps)
+in a plain loop, one process per worker, both cores busy at 2 workers: the evaluator's
+machinery is what separates a backend from its floor.
 
-    python benchmarks/eval_throughput.py checkpoint=PATH steps=1000 [round_trip=true]
+    python benchmarks/eval_throughput.py checkpoint=PATH steps=1000 rounds=3 [round_trip=true]
 """
 
 from __future__ import annotations
 
+import statistics
 import tempfile
 import time
 from functools import partial
@@ -29,6 +34,7 @@ from torchrl_flowvla.envs.jobs import EpisodeQueue
 from torchrl_flowvla.evaluation.actors import make_eval_actor, make_eval_env, make_eval_workers
 from torchrl_flowvla.evaluation.latency import torch_threads
 from torchrl_flowvla.policies import FlowVLAConfig, FlowVLAPolicy
+from torchrl_flowvla.policies.modules import CHUNK_KEY
 
 WARMUP = 50
 
@@ -119,6 +125,47 @@ def collector_steps_per_s(
     return rate
 
 
+def _floor_worker(args) -> float:
+    """One process of :func:`floor_steps_per_s`: its own env and policy copy."""
+    policy, steps, fs, render_every, offset = args
+    torch.set_num_threads(1)
+    with tempfile.TemporaryDirectory() as root:
+        queue = EpisodeQueue(root, _jobs(10_000)[offset::2])
+        env = make_eval_env(queue, image_size=policy.config.image_size, render_every=render_every)
+        td = env.reset()
+        chunk, k = None, 0
+        for n in range(WARMUP + steps):
+            if n == WARMUP:
+                start = time.perf_counter()
+            if chunk is None or k == 10:  # a query on the reset observation and every r=10
+                with torch.no_grad():
+                    chunk = policy(td.unsqueeze(0), fs=fs).get(CHUNK_KEY)[0]
+                k = 0
+            td.set("action", chunk[k])
+            k += 1
+            step, td = env.step_and_maybe_reset(td)
+            if bool(step.get(("next", "done"))):
+                chunk = None  # a new episode: query its reset observation
+        rate = steps / (time.perf_counter() - start)
+        env.close()
+    return rate
+
+
+def floor_steps_per_s(
+    policy, workers: int, steps: int, *, fs: int, render_every: int | None = None
+) -> float:
+    """The floor the evaluator is measured against: ``workers`` processes at once, each a
+    bare env (no TorchRL transforms, no ``SerialEnv``/``ParallelEnv``, no collector) and the
+    same policy calls (a batch-1 query every 10 steps), in a plain loop. Steps/s over all."""
+    import multiprocessing
+
+    jobs = [(policy, steps, fs, render_every, w) for w in range(workers)]
+    if workers == 1:
+        return _floor_worker(jobs[0])
+    with multiprocessing.get_context("spawn").Pool(workers) as pool:
+        return sum(pool.map(_floor_worker, jobs))
+
+
 def _plain_env():
     from torchrl_flowvla.envs import TabletopEnv
 
@@ -155,19 +202,32 @@ def round_trip_steps_per_s(kind: str, workers: int, steps: int, *, text: bool = 
 def main() -> None:
     # checkpoint: a policy.pt (null: untrained); steps: env steps per worker per measure;
     # round_trip: also isolate ParallelEnv's cost
-    args = script_options({"checkpoint": None, "steps": 1000, "round_trip": False}, __doc__)
-    if args.steps < 1:
-        raise SystemExit(f"steps must be >= 1, got {args.steps}")
+    # rounds: every measure once per round, interleaved; the median is kept
+    args = script_options(
+        {"checkpoint": None, "steps": 1000, "round_trip": False, "rounds": 3}, __doc__
+    )
+    for name in ("steps", "rounds"):
+        if getattr(args, name) < 1:
+            raise SystemExit(f"{name} must be >= 1, got {getattr(args, name)}")
     policy = _policy(args.checkpoint)
-    rates = {}
+    runs: dict[tuple, list[float]] = {}
     measures = [(None, None), (1, None), (10, None), (1, 10), (10, 10)]
     with torch_threads(1):
-        for fs, every in measures:
-            name = "raw" if fs is None else f"fs={fs}" + (" skip" if every else "")
-            kw = {"fs": fs, "render_every": every}
-            rates[("batched", 1, name)] = batched_steps_per_s(policy, 1, args.steps, **kw)
-            rates[("batched", 2, name)] = batched_steps_per_s(policy, 2, args.steps, **kw)
-            rates[("collector", 2, name)] = collector_steps_per_s(policy, 2, args.steps, **kw)
+        for _ in range(args.rounds):
+            for fs, every in measures:
+                name = "raw" if fs is None else f"fs={fs}" + (" skip" if every else "")
+                kw = {"fs": fs, "render_every": every}
+                for backend, w, measure in (
+                    ("batched", 1, batched_steps_per_s),
+                    ("batched", 2, batched_steps_per_s),
+                    ("collector", 2, collector_steps_per_s),
+                    *([("floor", 1, floor_steps_per_s), ("floor", 2, floor_steps_per_s)]
+                      if fs is not None else []),
+                ):  # fmt: skip
+                    rate = measure(policy, w, args.steps, **kw)
+                    runs.setdefault((backend, w, name), []).append(rate)
+    rates = {k: statistics.median(v) for k, v in runs.items()}
+    print(f"{args.rounds} interleaved rounds, the median of each measure")
     print(
         f"policy: {policy.num_parameters() / 1e6:.2f}M parameters, r=10, H={policy.config.H}, "
         f"{args.steps} steps per worker per measure, jobs ordered as the evaluator's; "
@@ -182,6 +242,22 @@ def main() -> None:
         print(
             f"| {backend} | {w} | {raw:.0f} | {one:.0f} | {ten:.0f} | {one_s:.0f} | {ten_s:.0f} "
             f"| {one / raw:.2f} | {one_s / raw:.2f} | {ten / one:.2f} | {one_s / one:.2f} |"
+        )
+    floors = {(w, n): rates[("floor", w, n)] for w in (1, 2) for n in names[1:]}
+    print(
+        "\nAgainst the floor (the bare env and the same policy calls in a plain loop, one "
+        "process per worker, both cores busy at 2): steps/s, and the evaluator / floor\n"
+    )
+    print("| measure | floor, 1 | batched, 1 | / floor | floor, 2 | batched, 2 | / floor "
+          "| collector, 2 | / floor |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|")
+    for name in names[1:]:
+        f1, f2 = floors[(1, name)], floors[(2, name)]
+        b1_, b2_, c2 = (rates[(b, w, name)] for b, w in
+                        (("batched", 1), ("batched", 2), ("collector", 2)))  # fmt: skip
+        print(
+            f"| {name} | {f1:.0f} | {b1_:.0f} | {b1_ / f1:.2f} | {f2:.0f} | {b2_:.0f} "
+            f"| {b2_ / f2:.2f} | {c2:.0f} | {c2 / f2:.2f} |"
         )
     b1 = rates[("batched", 1, "fs=1")]
     print(
