@@ -80,14 +80,26 @@ def _training_s(run_dir: Path) -> float:
 
 
 def _ran_at(preset: str, data: dict | None) -> str:
-    """Where a section ran: its preset and the tabletop suite version of the policies it
-    used (each run's results.json), e.g. ``preset `cpu40`, suite version 2``."""
+    """Where a section ran: its preset, and for a tabletop section the suite version of the
+    policies it used (each run's results.json) and their demos (the tabletop_vla preset
+    they were trained at: its ``data.dart_noise``, null being the dataset's own, plain as
+    the recipe writes it), e.g. ``preset `cpu40`, suite version 2, DART demos (noise 0.1),
+    50 per task``."""
     out = f"preset `{preset}`"
     runs = data.get("policies") if isinstance(data, dict) else None
     versions = sorted({v for p in runs or () if (v := run_suite_version(Path(p))) is not None})
-    if versions:
-        out += f", suite version {', '.join(map(str, versions))}"
-    return out
+    if not versions:
+        return out
+    out += f", suite version {', '.join(map(str, versions))}"
+    from torchrl_flowvla.experiments.tabletop import compose_config
+
+    train_preset = (data.get("config") or {}).get("train_preset") or preset
+    try:
+        demos = compose_config(str(train_preset)).data
+    except ValueError:  # no such tabletop_vla preset: the demos are not named by one
+        return out
+    kind = f"DART demos (noise {demos.dart_noise:g})" if demos.dart_noise else "plain demos"
+    return f"{out}, {kind}, {demos.n_per_task} per task"
 
 
 def _ours(root: Path, item, preset: str, *, pinned: bool) -> list[str]:

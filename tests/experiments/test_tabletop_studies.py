@@ -379,7 +379,8 @@ def test_paper_md_marks_a_step_partial_from_its_results_not_a_later_killed_run(t
 
 
 def test_paper_md_names_each_sections_preset_and_suite_version(tmp_path):
-    """Each section names the preset and the suite version of the policies it used; a
+    """Each section names the preset, the suite version of the policies it used and their
+    demos (the tabletop_vla preset's: DART at cpu40, plain at cpu); a
     section the registry also shows at cpu40 gets its cpu40 result after the page's, and a
     compute row of its own."""
     from torchrl_flowvla.paper_report import write_paper
@@ -398,8 +399,13 @@ def test_paper_md_names_each_sections_preset_and_suite_version(tmp_path):
     step("cpu", 1, 10.0)
     step("cpu40", 2, 20.0)
     text = write_paper(tmp_path, "cpu").read_text()
-    own = text.index("**Ours (preset `cpu`, suite version 1):** [tabletop_schedules/cpu/")
-    other = text.index("**Ours (preset `cpu40`, suite version 2, whatever this page's):**")
+    own = text.index(
+        "**Ours (preset `cpu`, suite version 1, plain demos, 50 per task):** [tabletop_schedules/cpu/"
+    )
+    other = text.index(
+        "**Ours (preset `cpu40`, suite version 2, DART demos (noise 0.1), 50 per task, "
+        "whatever this page's):**"
+    )
     assert own < text.index("| cpu table |") < other < text.index("| cpu40 table |")
     assert "| tabletop_schedules at `cpu40` | 7 | - | done |" in text
     assert "At preset `cpu40`: 23 s (0.0 h) more." in text
