@@ -126,7 +126,9 @@ def collector_steps_per_s(
 
 
 def _floor_worker(args) -> float:
-    """One process of :func:`floor_steps_per_s`: its own env and policy copy."""
+    """One process of :func:`floor_steps_per_s`: its own env and policy copy, on every second
+    job of the evaluator's order from ``offset`` (at one worker too: init states 0, 2, 4, ...
+    of a task), so each process runs the same job stream whether one or two run."""
     policy, steps, fs, render_every, offset = args
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as root:

@@ -15,11 +15,10 @@ import json
 import time
 from pathlib import Path
 
-from torchrl_flowvla.evaluation.curve import run_suite_version
 from torchrl_flowvla.experiments.claims import Claim
 from torchrl_flowvla.experiments.registry import EXPERIMENTS, PAPER_ITEMS, STEPS
 from torchrl_flowvla.io import atomic_write_text
-from torchrl_flowvla.training.records import training_seconds
+from torchrl_flowvla.training.records import run_suite_version, training_seconds
 
 __all__ = ["write_paper"]
 

@@ -22,9 +22,9 @@ from torchrl_flowvla.evaluation.curve import (
     curve_points,
     flattens_at,
     plot_curve,
-    run_suite_version,
 )
 from torchrl_flowvla.io import write_json
+from torchrl_flowvla.training.records import run_suite_version
 
 __all__ = ["OPTIONS", "main"]
 

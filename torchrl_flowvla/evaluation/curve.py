@@ -15,7 +15,6 @@ writes ``<run>/curve/curve.json`` and ``curve.png`` (atomically) and prints the 
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import torch
@@ -51,13 +50,6 @@ def curve_points(run_dir: str | Path, config: EvalConfig, *, threads: int = 1, d
         for fs, stats in success_rates(rows, lambda r: r["fs"]).items():
             points.append({"step": step, "train_s": seconds, "fs": fs, **stats})
     return points
-
-
-def run_suite_version(run_dir: Path) -> int | None:
-    """The suite version of a tabletop_vla run's demos: its results.json's (1 when it names
-    none, as every run before version 2), or None before it has one."""
-    path = Path(run_dir) / "results.json"
-    return int(json.loads(path.read_text()).get("suite_version", 1)) if path.exists() else None
 
 
 def flattens_at(points: list[dict], tolerance: float = 5.0) -> dict | None:

@@ -1,11 +1,15 @@
 """What every result records besides its rows: the machine, the thread count and the
-versions (:func:`environment_record`), and a run's training time (:func:`training_seconds`)."""
+versions (:func:`environment_record`), and what a run's results.json says of it: its training
+time (:func:`training_seconds`) and its demos' suite version (:func:`run_suite_version`)."""
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import torch
 
-__all__ = ["environment_record", "training_seconds"]
+__all__ = ["environment_record", "run_suite_version", "training_seconds"]
 
 
 def environment_record() -> dict:
@@ -35,3 +39,10 @@ def training_seconds(results: dict) -> float:
     if value is None:
         value = results.get("wall_seconds")
     return float(value or 0.0)
+
+
+def run_suite_version(run_dir: str | Path) -> int | None:
+    """The suite version of a tabletop_vla run's demos: its results.json's (1 when it names
+    none, as every run before version 2), or None before it has one."""
+    path = Path(run_dir) / "results.json"
+    return int(json.loads(path.read_text()).get("suite_version", 1)) if path.exists() else None
