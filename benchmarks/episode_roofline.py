@@ -9,7 +9,8 @@ Measured side by side in one run, one process, one torch thread, ``replan`` r:
   stubbed, minus physics;
 - ``policy``: one query (encode + fs Euler steps, batch 1) every r steps, per step;
 - ``evaluator``: the evaluator's loop (one in-process worker, the policy in the loop, every
-  step rendered and with ``render_every=r``), minus the parts above: its bookkeeping.
+  step rendered, with ``render_every=r``, and with ``render_every=r`` and a query's r
+  actions in one TorchRL step, ``chunk_steps``), minus the parts above: its bookkeeping.
 
 Each part's share of an evaluator step, and episodes per second per core for an episode of
 ``episode_steps`` steps (the mean length of a committed cell: ``cell=PATH`` reads it).
@@ -82,20 +83,45 @@ def env_parts(steps: int) -> dict[str, float]:
     return {"physics": physics, "renders": renders, "env_stubbed": stubbed}
 
 
-def evaluator_step(policy, steps: int, fs: int, replan: int, render_every) -> float:
-    """Seconds per step of the batched evaluator's loop, one in-process worker."""
+def evaluator_step(policy, steps: int, fs: int, replan: int, render_every, chunked=False) -> float:
+    """Seconds per env step of the batched evaluator's loop, one in-process worker
+    (``chunked``: a query's ``replan`` actions in one TorchRL step; ``steps`` counts those)."""
     with tempfile.TemporaryDirectory() as root:
         jobs = [("goal", (k // 50) % 10, k % 50) for k in range(10_000)]
-        env = make_eval_workers(policy, EpisodeQueue(root, jobs), 1, render_every=render_every)
-        actor = make_eval_actor(policy, replan, fs=fs, seed=0)
-        state = {"td": env.reset()}
+        env = make_eval_workers(
+            policy,
+            EpisodeQueue(root, jobs),
+            1,
+            render_every=render_every,
+            chunked=replan if chunked else None,
+        )
+        actor = make_eval_actor(policy, replan, fs=fs, seed=0, chunked=chunked)
+        state = {"td": env.reset(), "actions": 0}
 
         def step():
-            state["td"] = env.step_and_maybe_reset(actor(state["td"]))[1]
+            out, state["td"] = env.step_and_maybe_reset(actor(state["td"]))
+            if chunked:
+                count = out.get(("next", "step_count")) - out.get("step_count")
+                state["actions"] += int(count.sum())
 
-        seconds = _timed(step, steps)
+        if not chunked:
+            seconds = _timed(step, steps)
+        else:  # as many env actions as the unchunked measure, in about steps / r calls
+            calls = max(1, steps // replan)
+            for _ in range(WARMUP // replan + 1):
+                step()
+            state["actions"] = 0
+            seconds = _timed_once(step, calls) * calls / state["actions"]
         env.close()
     return seconds
+
+
+def _timed_once(fn, calls: int) -> float:
+    """Seconds per call of ``fn`` over ``calls`` calls, no warm-up."""
+    start = time.perf_counter()
+    for _ in range(calls):
+        fn()
+    return (time.perf_counter() - start) / calls
 
 
 def main() -> None:
@@ -120,23 +146,24 @@ def main() -> None:
         table = []
         for fs in args.fs:
             query = query_latency(policy, probe, int(fs), repeats=50) / 1000
-            for every in (None, r):
-                total = evaluator_step(policy, args.steps, int(fs), r, every)
+            for every, chunked in ((None, False), (r, False), (r, True)):
+                total = evaluator_step(policy, args.steps, int(fs), r, every, chunked)
                 render = parts["renders"] / (1 if every is None else r)
                 wrapper = max(parts["env_stubbed"] - parts["physics"], 0.0)
                 shares = {"physics": parts["physics"], "renders": render, "env wrapper": wrapper,
                           "policy": query / r}  # fmt: skip
                 shares["evaluator bookkeeping"] = max(total - sum(shares.values()), 0.0)
-                table.append((fs, every, total, shares))
+                table.append((fs, every, chunked, total, shares))
     print(f"policy {policy.num_parameters() / 1e6:.2f}M parameters, r={r}, {args.steps} steps "
           f"per measure, one thread; an episode of {episode_steps:.1f} steps\n")  # fmt: skip
     names = ["physics", "renders", "env wrapper", "policy", "evaluator bookkeeping"]
     print("| fs | renders | ms per step | " + " | ".join(names) + " | episodes/s per core |")
     print("|---|---|---|" + "---|" * len(names) + "---|")
-    for fs, every, total, shares in table:
+    for fs, every, chunked, total, shares in table:
         cells = " | ".join(f"{1000 * shares[n]:.2f} ({100 * shares[n] / total:.0f}%)"
                            for n in names)  # fmt: skip
         how = "every step" if every is None else f"every {every}th"
+        how += ", chunked" if chunked else ""
         print(f"| {fs} | {how} | {1000 * total:.2f} | {cells} | "
               f"{1 / (total * episode_steps):.2f} |")  # fmt: skip
 

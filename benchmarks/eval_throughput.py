@@ -70,56 +70,84 @@ class _ZeroAction(torch.nn.Module):
         return torch.zeros(*state.shape[:-1], 4)
 
 
+def _actions(step) -> int:
+    """Env actions one TorchRL step executed, over all workers (``MultiAction``: up to r)."""
+    return int((step.get(("next", "step_count")) - step.get("step_count")).sum())
+
+
 def batched_steps_per_s(
-    policy, workers: int, steps: int, *, fs: int | None, render_every: int | None = None
+    policy,
+    workers: int,
+    steps: int,
+    *,
+    fs: int | None,
+    render_every: int | None = None,
+    chunked: bool = False,
 ) -> float:
     """The batched backend: lockstep workers (``ParallelEnv``; one in-process env for 1),
-    the policy in this process. Env steps/s over all workers; ``fs=None``: constant action."""
+    the policy in this process. Env steps/s over all workers; ``fs=None``: constant action;
+    ``chunked``: each TorchRL step executes a query's 10 actions (``chunk_steps``)."""
     with tempfile.TemporaryDirectory() as root:
         queue = EpisodeQueue(root, _jobs(10_000))
-        env = make_eval_workers(policy, queue, workers, render_every=render_every)
-        actor = make_eval_actor(policy, 10, fs=fs, seed=0)
+        env = make_eval_workers(
+            policy, queue, workers, render_every=render_every, chunked=10 if chunked else None
+        )
+        actor = make_eval_actor(policy, 10, fs=fs, seed=0, chunked=chunked)
         td = env.reset()
         zero = torch.zeros(*env.batch_size, 4)
-        for k in range(WARMUP + steps):
-            if k == WARMUP:
-                start = time.perf_counter()
+        done, start = 0, None
+        while done < (WARMUP + steps) * workers:
+            if start is None and done >= WARMUP * workers:
+                start, done0 = time.perf_counter(), done
             if fs is None:
                 td.set("action", zero)
             else:
                 td = actor(td)
-            _, td = env.step_and_maybe_reset(td)
-        rate = steps * workers / (time.perf_counter() - start)
+            step, td = env.step_and_maybe_reset(td)
+            done += _actions(step) if chunked else workers
+        rate = (done - done0) / (time.perf_counter() - start)
         env.close()
     return rate
 
 
 def collector_steps_per_s(
-    policy, workers: int, steps: int, *, fs: int | None, render_every: int | None = None
+    policy,
+    workers: int,
+    steps: int,
+    *,
+    fs: int | None,
+    render_every: int | None = None,
+    chunked: bool = False,
 ) -> float:
-    """The collector backend: ``MultiSyncCollector``, env and policy copy in each worker."""
+    """The collector backend: ``MultiSyncCollector``, env and policy copy in each worker;
+    ``chunked``: each TorchRL step executes a query's 10 actions, batches of 10 steps."""
     from tensordict.nn import TensorDictModule
     from torchrl.collectors import MultiSyncCollector
 
-    from torchrl_flowvla.evaluation.actors import collector_env
+    from torchrl_flowvla.evaluation.actors import chunked_env, collector_env
 
     with tempfile.TemporaryDirectory() as root:
         queue = EpisodeQueue(root, _jobs(10_000))
-        make = partial(collector_env, make_eval_env, queue, policy.config.H, 4,
-                       **({"render_every": render_every} if render_every else {}))  # fmt: skip
+        kw = {"render_every": render_every} if render_every else {}
+        if chunked:
+            make = partial(chunked_env, make_eval_env, queue, replan=10, **kw)
+        else:
+            make = partial(collector_env, make_eval_env, queue, policy.config.H, 4, **kw)
         if fs is None:
             actor = TensorDictModule(_ZeroAction(), [("observation", "state")], ["action"])
         else:
-            actor = make_eval_actor(policy, 10, fs=fs, seed=0)
+            actor = make_eval_actor(policy, 10, fs=fs, seed=0, chunked=chunked)
+        per_batch = (10 if chunked else 100) * workers
         collector = MultiSyncCollector(
-            [make] * workers, actor, frames_per_batch=100 * workers, total_frames=-1
+            [make] * workers, actor, frames_per_batch=per_batch, total_frames=-1
         )
         it = iter(collector)
         next(it)  # worker start-up
         start = time.perf_counter()
         done = 0
         while done < steps * workers:
-            done += next(it).numel()
+            batch = next(it)
+            done += _actions(batch) if chunked else batch.numel()
         rate = done / (time.perf_counter() - start)
         shutdown_collector(collector)
     return rate
@@ -213,27 +241,39 @@ def main() -> None:
             raise SystemExit(f"{name} must be >= 1, got {getattr(args, name)}")
     policy = _policy(args.checkpoint)
     runs: dict[tuple, list[float]] = {}
-    measures = [(None, None), (1, None), (10, None), (1, 10), (10, 10)]
+    # (fs, render_every, chunked); "chunk": the evaluator's defaults (skip and chunk_steps)
+    measures = [
+        (None, None, False),
+        (1, None, False),
+        (10, None, False),
+        (1, 10, False),
+        (10, 10, False),
+        (1, 10, True),
+        (10, 10, True),
+    ]
     with torch_threads(1):
         for _ in range(args.rounds):
-            for fs, every in measures:
+            for fs, every, chunked in measures:
                 name = "raw" if fs is None else f"fs={fs}" + (" skip" if every else "")
+                name += " chunk" if chunked else ""
                 kw = {"fs": fs, "render_every": every}
                 for backend, w, measure in (
                     ("batched", 1, batched_steps_per_s),
                     ("batched", 2, batched_steps_per_s),
                     ("collector", 2, collector_steps_per_s),
                     *([("floor", 1, floor_steps_per_s), ("floor", 2, floor_steps_per_s)]
-                      if fs is not None else []),
+                      if fs is not None and not chunked else []),
                 ):  # fmt: skip
-                    rate = measure(policy, w, args.steps, **kw)
+                    extra = {"chunked": True} if chunked else {}
+                    rate = measure(policy, w, args.steps, **kw, **extra)
                     runs.setdefault((backend, w, name), []).append(rate)
     rates = {k: statistics.median(v) for k, v in runs.items()}
     print(f"{args.rounds} interleaved rounds, the median of each measure")
     print(
         f"policy: {policy.num_parameters() / 1e6:.2f}M parameters, r=10, H={policy.config.H}, "
         f"{args.steps} steps per worker per measure, jobs ordered as the evaluator's; "
-        "skip: rendering only on query steps (render_every=10)\n"
+        "skip: rendering only on query steps (render_every=10); chunk: each TorchRL step "
+        "executes a query's 10 actions (MultiAction, the evaluator's chunk_steps)\n"
     )
     print("| backend | workers | raw | fs=1 | fs=10 | fs=1 skip | fs=10 skip | fs=1 / raw "
           "| fs=1 skip / raw | fs=10 / fs=1 | skip / every step (fs=1) |")  # fmt: skip
@@ -246,9 +286,14 @@ def main() -> None:
             f"| {one / raw:.2f} | {one_s / raw:.2f} | {ten / one:.2f} | {one_s / one:.2f} |"
         )
     floors = {(w, n): rates[("floor", w, n)] for w in (1, 2) for n in names[1:]}
+    for fs in (1, 10):  # the chunked measures' floor: the same renders, one action a step
+        floors.update({(w, f"fs={fs} skip chunk"): floors[(w, f"fs={fs} skip")] for w in (1, 2)})
+    names = (*names, "fs=1 skip chunk", "fs=10 skip chunk")
     print(
         "\nAgainst the floor (the bare env and the same policy calls in a plain loop, one "
-        "process per worker, both cores busy at 2): steps/s, and the evaluator / floor\n"
+        "process per worker, both cores busy at 2): steps/s, and the evaluator / floor; "
+        "chunk: a query's 10 actions in one TorchRL step (chunk_steps), against the skip "
+        "floor\n"
     )
     print("| measure | floor, 1 | batched, 1 | / floor | floor, 2 | batched, 2 | / floor "
           "| collector, 2 | / floor |")  # fmt: skip

@@ -20,7 +20,8 @@ tables; read from the run's results.json beside the checkpoint when absent), dev
 threads (torch threads of this process; 1 by default during the episodes), backend
 (auto | collector | batched, see docs/evaluation.md), skip_renders (true: render the cameras
 only on the policy's query steps and every step of a video episode; the same episodes),
-suite_version (the benchmark's version:
+chunk_steps (true: execute each query's ``replan`` actions in one TorchRL step, TorchRL's
+``MultiAction``; the same episodes), suite_version (the benchmark's version:
 by default the one the checkpoint's run was trained on, read from its results.json).
 """
 
@@ -58,6 +59,7 @@ OPTIONS = {
     "threads": None,
     "backend": "auto",
     "skip_renders": True,
+    "chunk_steps": True,
 }
 
 
@@ -106,6 +108,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         backend=opts["backend"],
         threads=int(opts["threads"] or 1),
         skip_renders=bool(opts["skip_renders"]),
+        chunk_steps=bool(opts["chunk_steps"]),
     )
     rows = evaluator.run()
     summary = write_report(

@@ -9,11 +9,18 @@ import multiprocessing as mp
 
 import pytest
 import torch
+from torchrl.envs import TransformedEnv
 
 from torchrl_flowvla.components.encoders import WordTokenizer
 from torchrl_flowvla.envs import TabletopEnv, get_task
 from torchrl_flowvla.envs.jobs import EpisodeQueue
-from torchrl_flowvla.evaluation.actors import EpisodeNoise, make_eval_env
+from torchrl_flowvla.evaluation.actors import (
+    EXECUTED_KEY,
+    EpisodeNoise,
+    ExecuteActions,
+    make_eval_actor,
+    make_eval_env,
+)
 from torchrl_flowvla.evaluation.closed_loop import Evaluator
 from torchrl_flowvla.evaluation.config import EvalConfig, EvaluationError
 from torchrl_flowvla.evaluation.tables import paired_comparison, paired_table, schedule_table
@@ -220,23 +227,57 @@ def test_results_do_not_depend_on_the_worker_count(evaluated, tmp_path, backend)
     assert not list(tmp_path.glob("videos/*.mp4"))  # videos=0: none recorded
 
 
+def _rows_and_videos(evaluator, out_dir) -> tuple[list, dict]:
+    """An evaluation's rows (without their wall time) and its videos' bytes by name."""
+    rows = [{k: v for k, v in r.items() if k != "wall_s"} for r in evaluator.run()]
+    videos = {v.name: v.read_bytes() for v in sorted((out_dir / "videos").glob("*.mp4"))}
+    return rows, videos
+
+
 @pytest.mark.parametrize("backend", ["collector", "batched"])
-def test_rendering_only_where_the_policy_reads_changes_no_episode(evaluated, tmp_path, backend):
-    """``skip_renders`` (the default) renders the cameras only on query steps, and every step
-    of a video episode: the rows (end states included, exactly) and the videos are the same
-    as an evaluation that renders every step."""
+@pytest.mark.parametrize("option", ["skip_renders", "chunk_steps"])
+def test_the_speed_options_change_no_episode(evaluated, tmp_path, backend, option):
+    """Each speed option, on by default, gives the rows (steps and end states exactly) and
+    the videos of an evaluation without it. ``skip_renders`` renders the cameras only on
+    query steps (and every step of a video episode); ``chunk_steps`` executes each query's
+    ``r`` actions in one TorchRL step (``MultiAction``; video episodes one action a step).
+    replan=5 and max_steps=12: the step limit truncates an episode 2 actions into a chunk.
+    (Episodes that succeed inside a chunk: the 40-task cells of benchmarks/README.md.)"""
     policy, _, _ = evaluated
     out = {}
-    for skip in (True, False):
-        d = tmp_path / f"skip_{skip}"
-        ev = Evaluator(policy, quick_config(videos=1, replan=3), d, backend=backend,
-                       skip_renders=skip)  # fmt: skip
-        assert ev.render_every == (3 if skip else None)
-        rows = [{k: v for k, v in r.items() if k != "wall_s"} for r in ev.run()]
-        videos = {v.name: v.read_bytes() for v in sorted((d / "videos").glob("*.mp4"))}
-        out[skip] = rows, videos
+    for on in (True, False):
+        d = tmp_path / f"{option}_{on}"
+        ev = Evaluator(policy, quick_config(videos=1, replan=5), d, backend=backend,
+                       **{option: on})  # fmt: skip
+        attribute = "render_every" if option == "skip_renders" else "chunked"
+        assert getattr(ev, attribute) == (5 if on else None)
+        out[on] = _rows_and_videos(ev, d)
     assert out[True][0] == out[False][0]
+    assert {r["steps"] for r in out[True][0]} == {12}
     assert len(out[True][1]) == 4 and out[True][1] == out[False][1]
+
+
+def test_execute_actions_runs_a_chunk_and_stops_at_the_episode_end():
+    """:class:`ExecuteActions` steps the env once per row of the chunk, counts them, and
+    stops where the episode ends (here the step limit, 7, inside the second chunk of 5)."""
+    env = TransformedEnv(TabletopEnv("goal", 0, max_steps=7, step_count=True), ExecuteActions(5))
+    assert env.full_action_spec[EXECUTED_KEY].shape == (5, 4)
+    plain = TabletopEnv("goal", 0, max_steps=7)
+    actions = torch.rand(10, 4, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    td, ref = env.reset(), plain.reset()
+    assert td["step_count"].item() == 0
+    for k in range(7):
+        ref = plain.step(ref.set("action", actions[k]))["next"]
+    td = env.step(td.set(EXECUTED_KEY, actions[:5]))["next"]
+    assert td["step_count"].item() == 5 and not td["done"].item()
+    td = env.step(td.set(EXECUTED_KEY, actions[5:]))["next"]
+    assert td["step_count"].item() == 7 and td["truncated"].item() and td["done"].item()
+    assert torch.equal(td["observation", "state"], ref["observation", "state"])
+    with pytest.raises(ValueError, match="n must be an int >= 1, got 0"):
+        ExecuteActions(0)
+    H = tiny_policy().config.H
+    with pytest.raises(ValueError, match=rf"replan_steps must be in \[1, H={H}\], got {H + 1}"):
+        make_eval_actor(tiny_policy(), H + 1, chunked=True)
 
 
 def test_the_env_renders_only_every_render_every_steps():

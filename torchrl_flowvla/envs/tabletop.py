@@ -114,6 +114,10 @@ class TabletopEnv(EnvBase):
             other steps repeat the last frames; physics, state and success are untouched.
             Jobs that ``jobs`` marks ``every_frame`` (recorded videos) render every step.
             None (default): every step.
+        step_count: emit ``step_count`` ``[1]`` int64, the actions executed in this episode so
+            far (what TorchRL's ``StepCounter`` writes): for a caller that executes several
+            actions in one TorchRL step (``MultiAction``), where a ``StepCounter`` after it
+            would count chunks.
         device: device of the output tensordicts.
     """
 
@@ -139,6 +143,7 @@ class TabletopEnv(EnvBase):
         jobs: EpisodeQueue | None = None,
         release_render_context: bool = False,
         render_every: int | None = None,
+        step_count: bool = False,
         device: torch.device | str = "cpu",
     ):
         super().__init__(device=device, batch_size=torch.Size([]))
@@ -180,6 +185,7 @@ class TabletopEnv(EnvBase):
         ):
             raise ValueError(f"render_every must be None or an int >= 1, got {render_every!r}")
         self.render_every = render_every
+        self.step_count = bool(step_count)
         self._every_frame = True  # this episode renders every step
         self._frames: dict[str, torch.Tensor] = {}
         self.image_size = image_size
@@ -254,6 +260,10 @@ class TabletopEnv(EnvBase):
                 task_id=Unbounded(shape=(1,), dtype=torch.int64, device=self.device),
                 init_index=Unbounded(shape=(1,), dtype=torch.int64, device=self.device),
                 shape=(),
+            )
+        if self.step_count:
+            self.observation_spec["step_count"] = Unbounded(
+                shape=(1,), dtype=torch.int64, device=self.device
             )
         if self.jobs is not None:
             self.observation_spec["episode"] = Composite(
@@ -336,6 +346,8 @@ class TabletopEnv(EnvBase):
                 batch_size=_SCALAR,
                 device=_CPU,
             )
+        if self.step_count:
+            out["step_count"] = torch.tensor([self._elapsed])
         td = unsafe(out, batch_size=_SCALAR, device=_CPU)
         return td if self.device == _CPU else td.to(self.device)
 

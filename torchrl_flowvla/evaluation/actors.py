@@ -1,5 +1,18 @@
 """The evaluation env and actor: the tabletop (or LIBERO) env of one worker, the worker
-pool, the per-episode decoding noise and the chunking actor, and a collector worker's env."""
+pool, the per-episode decoding noise and the chunking actor, and a collector worker's env.
+
+Two ways to execute a query's ``r`` actions, with the same episodes (tested episode for
+episode):
+
+- **one TorchRL step per action** (any env): ``MultiStepActorWrapper`` caches the chunk and
+  hands out one action a step; ``InitTracker``, the chunk primer and a ``StepCounter`` ride
+  on the env (:func:`make_eval_workers`, :func:`collector_env`);
+- **one TorchRL step per query** (our env, ``chunked=True``): the actor writes the chunk's
+  first ``r`` actions under :data:`EXECUTED_KEY` and TorchRL's ``MultiAction`` executes them
+  inside one env step, stopping at the episode's end (:func:`chunked_env`); the env counts
+  its own steps (``TabletopEnv(step_count=True)``), so the transforms, the worker round trip
+  and the collector's bookkeeping are paid once a query instead of once an action.
+"""
 
 from __future__ import annotations
 
@@ -9,8 +22,15 @@ from functools import partial
 import numpy as np
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase, TensorDictSequential
-from torchrl.envs import EnvBase, ParallelEnv, SerialEnv, StepCounter, TransformedEnv
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
+from torchrl.envs import (
+    EnvBase,
+    MultiAction,
+    ParallelEnv,
+    SerialEnv,
+    StepCounter,
+    TransformedEnv,
+)
 from torchrl.modules import MultiStepActorWrapper
 
 from torchrl_flowvla.components.keys import NOISE
@@ -23,14 +43,22 @@ from torchrl_flowvla.policies import FlowVLAPolicy, actor_transforms
 from torchrl_flowvla.policies.modules import CHUNK_KEY
 
 __all__ = [
+    "EXECUTED_KEY",
     "EpisodeNoise",
+    "ExecuteActions",
     "StepsQuery",
+    "chunked_env",
     "collector_env",
     "episode_seed",
     "make_eval_actor",
     "make_eval_env",
     "make_eval_workers",
 ]
+
+
+#: the first ``r`` actions of a query's chunk ``[*B, r, action_dim]``: what ``MultiAction``
+#: executes in one env step (chunked evaluation)
+EXECUTED_KEY = ("vla_action", "executed")
 
 
 # -- the env and the actor ------------------------------------------------------------------------
@@ -44,6 +72,7 @@ def make_eval_env(
     perturbation: str | None = None,
     suite_version: int = SUITE_VERSION,
     render_every: int | None = None,
+    step_count: bool = False,
 ) -> TabletopEnv:
     """One worker's env: a :class:`TabletopEnv` that claims its episodes from ``queue``
     (module-level, so spawned ``ParallelEnv`` workers can import it).
@@ -60,6 +89,7 @@ def make_eval_env(
         perturbation=perturbation,
         suite_version=suite_version,
         render_every=render_every,
+        step_count=step_count,
     )
 
 
@@ -73,14 +103,18 @@ def make_eval_workers(
     perturbation: str | None = None,
     suite_version: int | None = None,
     render_every: int | None = None,
+    chunked: int | None = None,
 ) -> TransformedEnv:
     """``workers`` envs claiming from ``queue`` (a spawned ``ParallelEnv``; one in-process
     env for 1), rendered for ``policy``, with ``InitTracker``, the chunk primer and a
     ``StepCounter``: batch ``[workers]``. ``perturbation``, ``suite_version`` and
-    ``render_every`` are passed to ``env_factory`` only when set."""
+    ``render_every`` are passed to ``env_factory`` only when set. ``chunked=r``: each
+    worker is a :func:`chunked_env` executing ``r`` actions a step (``env_factory`` must
+    take ``step_count=``), and no transform is added."""
     cfg = policy.config
     factory = partial(
-        env_factory,
+        chunked_env if chunked is not None else env_factory,
+        *((env_factory,) if chunked is not None else ()),
         queue,
         image_size=cfg.image_size,
         wrist="wrist_image" in cfg.cameras,
@@ -88,11 +122,14 @@ def make_eval_workers(
         **({"perturbation": perturbation} if perturbation is not None else {}),
         **({"suite_version": suite_version} if suite_version is not None else {}),
         **({"render_every": render_every} if render_every is not None else {}),
+        **({"replan": chunked} if chunked is not None else {}),
     )
     if workers == 1:
         base = SerialEnv(1, factory)
     else:
         base = ParallelEnv(workers, factory, mp_start_method="spawn")
+    if chunked is not None:
+        return base
     env = TransformedEnv(base, actor_transforms(policy))
     env.append_transform(StepCounter())
     return env
@@ -165,10 +202,13 @@ def make_eval_actor(
     fs: int | None = None,
     seed: int = 0,
     noise_scale: float = 1.0,
+    chunked: bool = False,
 ):
     """``MultiStepActorWrapper`` over (episode noise -> policy at ``fs`` Euler steps, its
     ``config.fs`` when None): a query every ``r`` actions, decoded from
-    :class:`EpisodeNoise` (times ``noise_scale``)."""
+    :class:`EpisodeNoise` (times ``noise_scale``). ``chunked``: a query on every call
+    instead, its first ``r`` actions written under :data:`EXECUTED_KEY` (for a
+    :func:`chunked_env`, whose ``MultiAction`` executes them in one step)."""
     cfg = policy.config
     noise = EpisodeNoise(
         cfg.H,
@@ -178,6 +218,11 @@ def make_eval_actor(
         scale=noise_scale,
     )
     query = StepsQuery(policy, cfg.fs if fs is None else fs)
+    if chunked:
+        if not 1 <= replan_steps <= cfg.H:
+            raise ValueError(f"replan_steps must be in [1, H={cfg.H}], got {replan_steps!r}")
+        first = TensorDictModule(_FirstActions(replan_steps), [CHUNK_KEY], [EXECUTED_KEY])
+        return TensorDictSequential(noise, query, first)
     return MultiStepActorWrapper(
         TensorDictSequential(noise, query),
         n_steps=cfg.H,
@@ -194,3 +239,58 @@ def collector_env(env_factory, queue, H: int, action_dim: int, **kwargs) -> Tran
     env = TransformedEnv(env_factory(queue, **kwargs), chunk_transforms(H, action_dim))
     env.append_transform(StepCounter())
     return env
+
+
+class _FirstActions(torch.nn.Module):
+    def __init__(self, n: int) -> None:
+        super().__init__()
+        self.n = int(n)
+
+    def forward(self, chunk: torch.Tensor) -> torch.Tensor:
+        return chunk[..., : self.n, :]
+
+
+class ExecuteActions(MultiAction):
+    """TorchRL's ``MultiAction`` for exactly ``n`` actions a step: the ``[n, action_dim]``
+    actions under ``chunk_key`` are executed one after the other in the parent env,
+    stopping at the episode's end, and the last observation is returned. The chunk's spec
+    has ``n`` rows (``MultiAction``'s is dynamic), so a ``ParallelEnv`` or a collector can
+    preallocate its buffers. Rewards are the last executed step's (``reward_aggregation=
+    "last"``; ours are the success flag)."""
+
+    def __init__(self, n: int, *, chunk_key=EXECUTED_KEY, action_key="action") -> None:
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise ValueError(f"n must be an int >= 1, got {n!r}")
+        super().__init__(
+            action_key=action_key,
+            chunk_key=chunk_key,
+            stack_rewards=False,
+            reward_aggregation="last",
+        )
+        self.n = n
+
+    @property
+    def parent(self):
+        """The env this transform steps: the base env itself when no transform comes before
+        this one (TorchRL's parent is then an empty ``TransformedEnv`` around it, whose
+        ``step`` clones each action's input and completes its done flags again)."""
+        parent = super().parent
+        if isinstance(parent, TransformedEnv) and not len(parent.transform):
+            return parent.base_env
+        return parent
+
+    def transform_input_spec(self, input_spec):
+        action = input_spec["full_action_spec", self.in_keys_inv[0]].clone()
+        input_spec = super().transform_input_spec(input_spec)
+        nd = input_spec.ndim
+        shape = (*action.shape[:nd], self.n, *action.shape[nd:])
+        input_spec["full_action_spec", self.out_keys_inv[0]] = action.unsqueeze(nd).expand(shape)
+        return input_spec
+
+
+def chunked_env(env_factory, queue, *, replan: int, **kwargs) -> TransformedEnv:
+    """One worker's env executing a query's ``replan`` actions in one step: ``env_factory(
+    queue, step_count=True, **kwargs)`` (it counts its own steps, so ``step_count`` is the
+    actions executed, not the TorchRL steps) under :class:`ExecuteActions`. Needs no
+    ``InitTracker``, primer or ``StepCounter``: the actor queries on every step."""
+    return TransformedEnv(env_factory(queue, step_count=True, **kwargs), ExecuteActions(replan))

@@ -31,7 +31,8 @@ from torchrl_flowvla.evaluation.store import CellStore
 
 __all__ = ["EpisodeRecorder", "PassState", "frame", "run_batched", "run_collector", "video_jobs"]
 
-#: steps per worker in one collector batch
+#: env actions per worker in one collector batch (``COLLECTOR_T // r`` TorchRL steps when
+#: each step executes a query's ``r`` actions)
 COLLECTOR_T = 100
 
 
@@ -167,11 +168,15 @@ def run_collector(
     record: Record,
     *,
     ray: bool = False,
+    actions_per_step: int = 1,
 ) -> None:
     """``workers`` collector workers, each building its env with ``env_factory()`` and
-    running its own copy of ``actor``; episodes are recorded as their batches come back."""
+    running its own copy of ``actor``; episodes are recorded as their batches come back.
+    ``actions_per_step``: the env actions one TorchRL step executes (``r`` for a chunked
+    env), which sizes the batches and times the episodes."""
     from torchrl.collectors import Collector, MultiSyncCollector
 
+    per_worker = max(1, COLLECTOR_T // actions_per_step)
     if ray:
         from torchrl.collectors.distributed import RayCollector
 
@@ -181,16 +186,16 @@ def run_collector(
             collector_class=Collector,
             num_collectors=workers,
             sync=True,
-            frames_per_batch=workers * COLLECTOR_T,
+            frames_per_batch=workers * per_worker,
             total_frames=2**62,
             remote_configs={"num_cpus": 1},
         )
     else:
         collector = MultiSyncCollector(
-            [env_factory] * workers, actor, frames_per_batch=workers * COLLECTOR_T, total_frames=-1
+            [env_factory] * workers, actor, frames_per_batch=workers * per_worker, total_frames=-1
         )
     try:
-        _record_batches(collector, workers, state, record)
+        _record_batches(collector, workers, per_worker, state, record, actions_per_step)
     except Exception:
         state.in_flight = state.unrecorded(range(queue.claimed()))  # claimed, never recorded
         raise
@@ -199,15 +204,25 @@ def run_collector(
     state.in_flight = []
 
 
-def _record_batches(collector, workers: int, state: PassState, record: Record) -> None:
-    """Records the episodes that end in each ``[workers, T]`` batch until the pass is done."""
+def _record_batches(
+    collector,
+    workers: int,
+    per_worker: int,
+    state: PassState,
+    record: Record,
+    actions_per_step: int = 1,
+) -> None:
+    """Records the episodes that end in each batch (``[workers, T]`` from a synchronous
+    collector, one worker's ``[T]`` from an asynchronous one) until the pass is done. An
+    episode's wall time: its share of the batch's by the TorchRL steps it took, the batch's
+    time counted on every worker."""
     frames: dict[int, list] = {}
     start = time.perf_counter()
     for batch in collector:
-        batch = batch.reshape(workers, -1)
-        per_step = (time.perf_counter() - start) / batch.shape[1]
+        batch = batch.reshape(-1, per_worker)
+        per_step = (time.perf_counter() - start) * workers / batch.numel()
         start = time.perf_counter()
-        for w in range(workers):
+        for w in range(batch.shape[0]):
             row = batch[w]
             jobs_now = row.get(EVAL_JOB).reshape(-1).tolist()
             done = row.get(("next", "done")).reshape(-1).tolist()
@@ -218,7 +233,8 @@ def _record_batches(collector, workers: int, state: PassState, record: Record) -
                     if j in state.video_jobs:  # only recorded jobs get a video
                         state.frames[j] = frames.pop(j, [])
                     nxt = row[t].get("next")
-                    record(state, j, nxt, per_step * int(nxt.get(STEP_COUNT).item()))
+                    steps = -(-int(nxt.get(STEP_COUNT).item()) // actions_per_step)
+                    record(state, j, nxt, per_step * steps)
         state.in_flight = state.unrecorded(batch.get(EVAL_JOB)[:, -1].reshape(-1).tolist())
         if state.n_done >= len(state.jobs):
             break

@@ -28,6 +28,7 @@ from torchrl_flowvla.envs.libero import (
     make_libero_eval_env,
 )
 from torchrl_flowvla.evaluation.actors import (
+    chunked_env,
     collector_env,
     make_eval_actor,
     make_eval_env,
@@ -89,6 +90,12 @@ class Evaluator:
             ``replan``-th, ``TabletopEnv(render_every=)``), every step of a video episode;
             the episodes are the same with it off (tested episode for episode). Off: every
             step renders.
+        chunk_steps: with the default env and a local backend, execute each query's ``r``
+            actions inside one TorchRL step (TorchRL's ``MultiAction``,
+            :func:`~torchrl_flowvla.evaluation.actors.chunked_env`), so the transforms, the
+            worker round trip and the collector's bookkeeping are paid once a query, not
+            once an action; the episodes are the same with it off (tested episode for
+            episode). Video episodes, which need every step's frame, run one action a step.
     """
 
     def __init__(
@@ -105,6 +112,7 @@ class Evaluator:
         threads: int | None = 1,
         ray_address: str | None = None,
         skip_renders: bool = True,
+        chunk_steps: bool = True,
     ) -> None:
         config.check_policy(policy)
         self.policy, self.config = policy, config
@@ -127,8 +135,10 @@ class Evaluator:
             backend = "collector" if config.workers > 1 and on_cpu else "batched"
         self.backend = backend
         # only our env knows render_every, and the Ray queue keeps no video marks
-        skip = bool(skip_renders) and env_factory is make_eval_env and backend != "ray"
-        self.render_every = config.replan if skip else None
+        ours = env_factory is make_eval_env and backend != "ray"
+        self.render_every = config.replan if skip_renders and ours else None
+        # the actions one TorchRL step executes (None: one, through MultiStepActorWrapper)
+        self.chunked = config.replan if chunk_steps and ours else None
         self.jobs = config.jobs()
         self.store = CellStore(self.out_dir, config)
         self.recorder = EpisodeRecorder(self.store, policy.config.H, self.label)
@@ -195,7 +205,7 @@ class Evaluator:
         ]
         return sorted(rows, key=lambda r: order[(r["fs"], r["suite"], r["task"], r["init_index"])])
 
-    def _make_env(self, queue: EpisodeQueue) -> TransformedEnv:
+    def _make_env(self, queue: EpisodeQueue, chunked: int | None) -> TransformedEnv:
         return make_eval_workers(
             self.policy,
             queue,
@@ -205,7 +215,19 @@ class Evaluator:
             perturbation=self.config.perturbation,
             suite_version=None if self.config.libero else self.config.suite_version,
             render_every=self.render_every,
+            chunked=chunked,
         )
+
+    def _sub_passes(self, jobs: list) -> list[tuple[list, set, int | None]]:
+        """``(jobs, video job indices, chunked)`` of each sub-pass of one fs pass: all jobs
+        in one, or, chunked, the video jobs one action a step and then the rest chunked."""
+        videos = video_jobs(jobs, self.config.videos)
+        if self.chunked is None:
+            return [(jobs, videos, None)]
+        framed = [j for k, j in enumerate(jobs) if k in videos]
+        rest = [j for k, j in enumerate(jobs) if k not in videos]
+        out = [(framed, set(range(len(framed))), None)] if framed else []
+        return out + ([(rest, set(), self.chunked)] if rest else [])
 
     def _run_pending(self, pending: dict, total: int, already: int) -> None:
         first = next(v for v in pending.values() if v)
@@ -216,23 +238,23 @@ class Evaluator:
             queue = RayEpisodeQueue(str(self.out_dir / "queue"), first)
         else:
             queue = EpisodeQueue(self.out_dir / "queue", first)
-        env = self._make_env(queue) if self.backend == "batched" else None
+        envs: dict = {}  # the batched backend's workers, one pool per chunking
         bar = tqdm(total=total, initial=already, desc="episodes", disable=not self.progress)
         successes = [r["success"] for r in self.finished()]
         masked_before = self.policy.encoder.masked
         self.policy.mask_components(self.config.mask)
         state = None
         try:
-            for fs, jobs in pending.items():
-                if not jobs:
-                    continue
-                videos = video_jobs(jobs, self.config.videos)
-                if self.render_every is not None:
-                    queue.load(jobs, every_frame=videos)
-                else:
-                    queue.load(jobs)
-                state = PassState(fs, jobs, videos, bar, successes)
-                self._run_pass(queue, env, state)
+            for fs, pass_jobs in pending.items():
+                for jobs, videos, chunked in self._sub_passes(pass_jobs):
+                    if self.render_every is not None:
+                        queue.load(jobs, every_frame=videos)
+                    else:
+                        queue.load(jobs)
+                    if self.backend == "batched" and chunked not in envs:
+                        envs[chunked] = self._make_env(queue, chunked)
+                    state = PassState(fs, jobs, videos, bar, successes)
+                    self._run_pass(queue, envs.get(chunked), state, chunked)
         except EvaluationError:
             raise
         except Exception as err:
@@ -246,31 +268,40 @@ class Evaluator:
             bar.close()
             if hasattr(queue, "close"):
                 queue.close()
-            if env is not None:
+            for env in envs.values():
                 try:
                     env.close(raise_if_closed=False)
                 except Exception:  # noqa: BLE001 - a crashed worker may refuse a clean close
                     pass
 
-    def _run_pass(self, queue: EpisodeQueue, env, state: PassState) -> None:
+    def _run_pass(self, queue: EpisodeQueue, env, state: PassState, chunked: int | None) -> None:
         actor = make_eval_actor(
             self.policy,
             self.config.replan,
             fs=state.fs,
             seed=self.config.seed,
             noise_scale=self.config.noise_scale,
+            chunked=chunked is not None,
         )
         if self.backend == "batched":
             run_batched(env, actor, state, self.recorder)
             return
         ray = self.backend == "ray"
-        factory = partial(
-            collector_env,
-            self.env_factory,
+        kwargs = {**self._env_kwargs(), **({"release_render_context": True} if ray else {})}
+        if chunked is not None:
+            factory = partial(chunked_env, self.env_factory, queue, replan=chunked, **kwargs)
+        else:
+            cfg = self.policy.config
+            factory = partial(
+                collector_env, self.env_factory, queue, cfg.H, cfg.action_dim, **kwargs
+            )
+        run_collector(
+            factory,
+            actor,
             queue,
-            self.policy.config.H,
-            self.policy.config.action_dim,
-            **self._env_kwargs(),
-            **({"release_render_context": True} if ray else {}),
+            self.config.workers,
+            state,
+            self.recorder,
+            ray=ray,
+            actions_per_step=chunked or 1,
         )
-        run_collector(factory, actor, queue, self.config.workers, state, self.recorder, ray=ray)
