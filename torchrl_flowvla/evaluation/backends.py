@@ -3,9 +3,9 @@ which (same jobs, same init states, same decoding noise); only the wall time doe
 
 - :func:`run_batched`: lockstep ``ParallelEnv`` workers (one in-process env for one
   worker), the policy in this process batched across them;
-- :func:`run_collector`: a ``MultiSyncCollector``, each worker running its env and its own
-  copy of the policy (no per-step inter-process traffic), batches of ``[workers, T]``
-  steps coming back;
+- :func:`run_collector`: a ``MultiAsyncCollector``, each worker running its env and its own
+  copy of the policy (no per-step inter-process traffic), each worker's batch of ``T``
+  steps coming back as it is full;
 - the same with TorchRL's ``RayCollector`` (``ray=True``), one Ray actor per worker.
 
 Each calls ``record(state, job, next_td, wall_s)`` once per finished episode
@@ -174,7 +174,7 @@ def run_collector(
     running its own copy of ``actor``; episodes are recorded as their batches come back.
     ``actions_per_step``: the env actions one TorchRL step executes (``r`` for a chunked
     env), which sizes the batches and times the episodes."""
-    from torchrl.collectors import Collector, MultiSyncCollector
+    from torchrl.collectors import Collector, MultiAsyncCollector
 
     per_worker = max(1, COLLECTOR_T // actions_per_step)
     if ray:
@@ -191,8 +191,10 @@ def run_collector(
             remote_configs={"num_cpus": 1},
         )
     else:
-        collector = MultiSyncCollector(
-            [env_factory] * workers, actor, frames_per_batch=workers * per_worker, total_frames=-1
+        # asynchronous: each worker's batch comes back as it is full, no worker waits for
+        # the other (1.21x the synchronous collector's steps/s, benchmarks/README.md)
+        collector = MultiAsyncCollector(
+            [env_factory] * workers, actor, frames_per_batch=per_worker, total_frames=-1
         )
     try:
         _record_batches(collector, workers, per_worker, state, record, actions_per_step)

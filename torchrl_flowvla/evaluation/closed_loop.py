@@ -71,8 +71,8 @@ class Evaluator:
             spawned workers. Defaults to :func:`make_eval_env`, or
             :func:`make_libero_eval_env` for LIBERO jobs.
         progress: show a progress bar.
-        backend: ``"collector"`` (a ``MultiSyncCollector``: each worker runs its env and its
-            own policy copy), ``"batched"`` (lockstep ``ParallelEnv`` workers, the policy in
+        backend: ``"collector"`` (a ``MultiAsyncCollector``: each worker runs its env and
+            its own policy copy), ``"batched"`` (lockstep ``ParallelEnv`` workers, the policy in
             this process batched across them) or ``"auto"``: the collector for several
             workers on a CPU policy (measured 1.6x faster here, benchmarks/README.md), else
             batched; or ``"ray"``: TorchRL's ``RayCollector``, one Ray actor per worker, on a
