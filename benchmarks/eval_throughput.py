@@ -5,7 +5,9 @@ noisy, so compare the ratios):
 
 - ``batched``: lockstep workers (a spawned ``ParallelEnv``; one in-process env for 1
   worker), the policy queried in this process, batched across the workers;
-- ``collector``: ``MultiSyncCollector``, each worker runs its env and its own policy copy.
+- ``collector``: ``MultiAsyncCollector``, each worker runs its env and its own policy copy
+  (``collector_sync=true``: only that against the ``MultiSyncCollector`` it replaced and the
+  floor, the chunked fs=1 measure, in interleaved rounds).
 
 Each policy measure runs twice: rendering every step, and rendering only on the policy's
 query steps (``render_every=10``, the evaluator's ``skip_renders`` default). Reported:
@@ -17,6 +19,7 @@ in a plain loop, one process per worker, both cores busy at 2 workers: the evalu
 machinery is what separates a backend from its floor.
 
     python benchmarks/eval_throughput.py checkpoint=PATH steps=1000 rounds=3 [round_trip=true]
+    python benchmarks/eval_throughput.py checkpoint=PATH steps=1500 rounds=3 collector_sync=true
 """
 
 from __future__ import annotations
@@ -118,11 +121,13 @@ def collector_steps_per_s(
     fs: int | None,
     render_every: int | None = None,
     chunked: bool = False,
+    synchronous: bool = False,
 ) -> float:
-    """The collector backend: ``MultiSyncCollector``, env and policy copy in each worker;
-    ``chunked``: each TorchRL step executes a query's 10 actions, batches of 10 steps."""
+    """The collector backend: ``MultiAsyncCollector`` (``synchronous``: the
+    ``MultiSyncCollector`` it replaced), env and policy copy in each worker; ``chunked``:
+    each TorchRL step executes a query's 10 actions, batches of 10 steps."""
     from tensordict.nn import TensorDictModule
-    from torchrl.collectors import MultiSyncCollector
+    from torchrl.collectors import MultiAsyncCollector, MultiSyncCollector
 
     from torchrl_flowvla.evaluation.actors import chunked_env, collector_env
 
@@ -137,12 +142,17 @@ def collector_steps_per_s(
             actor = TensorDictModule(_ZeroAction(), [("observation", "state")], ["action"])
         else:
             actor = make_eval_actor(policy, 10, fs=fs, seed=0, chunked=chunked)
-        per_batch = (10 if chunked else 100) * workers
-        collector = MultiSyncCollector(
-            [make] * workers, actor, frames_per_batch=per_batch, total_frames=-1
+        per_worker = 10 if chunked else 100
+        cls = MultiSyncCollector if synchronous else MultiAsyncCollector
+        collector = cls(
+            [make] * workers,
+            actor,
+            frames_per_batch=per_worker * (workers if synchronous else 1),
+            total_frames=-1,
         )
         it = iter(collector)
-        next(it)  # worker start-up
+        for _ in range(1 if synchronous else workers):
+            next(it)  # worker start-up
         start = time.perf_counter()
         done = 0
         while done < steps * workers:
@@ -229,17 +239,48 @@ def round_trip_steps_per_s(kind: str, workers: int, steps: int, *, text: bool = 
     return rate
 
 
+def collector_sync(policy, steps: int, rounds: int) -> None:
+    """Env steps/s of 2 workers at fs=1, rendering on query steps and a query's 10 actions
+    in one TorchRL step: the 2-process floor, the synchronous and the asynchronous collector,
+    interleaved over ``rounds``; medians."""
+    kw = {"fs": 1, "render_every": 10}
+    runs: dict[str, list[float]] = {}
+    with torch_threads(1):
+        for _ in range(rounds):
+            for name, measure in (
+                ("floor, 2 processes", lambda: floor_steps_per_s(policy, 2, steps, **kw)),
+                ("MultiSyncCollector", lambda: collector_steps_per_s(
+                    policy, 2, steps, **kw, chunked=True, synchronous=True)),
+                ("MultiAsyncCollector", lambda: collector_steps_per_s(
+                    policy, 2, steps, **kw, chunked=True)),
+            ):  # fmt: skip
+                runs.setdefault(name, []).append(measure())
+    rates = {k: statistics.median(v) for k, v in runs.items()}
+    floor, sync = rates["floor, 2 processes"], rates["MultiSyncCollector"]
+    print(f"{rounds} interleaved rounds, medians; 2 workers, fs=1, render_every=10, chunked\n")
+    print("| measure | steps/s | / floor | / MultiSyncCollector | rounds |\n|---|---|---|---|---|")
+    for name, rate in rates.items():
+        each = ", ".join(f"{r:.0f}" for r in runs[name])
+        print(f"| {name} | {rate:.0f} | {rate / floor:.2f} | {rate / sync:.2f} | {each} |")
+
+
 def main() -> None:
     # checkpoint: a policy.pt (null: untrained); steps: env steps per worker per measure;
     # round_trip: also isolate ParallelEnv's cost
     # rounds: every measure once per round, interleaved; the median is kept
+    # collector_sync: only the asynchronous collector against the synchronous one
     args = script_options(
-        {"checkpoint": None, "steps": 1000, "round_trip": False, "rounds": 3}, __doc__
-    )
+        {"checkpoint": None, "steps": 1000, "round_trip": False, "rounds": 3,
+         "collector_sync": False},
+        __doc__,
+    )  # fmt: skip
     for name in ("steps", "rounds"):
         if getattr(args, name) < 1:
             raise SystemExit(f"{name} must be >= 1, got {getattr(args, name)}")
     policy = _policy(args.checkpoint)
+    if args.collector_sync:
+        collector_sync(policy, args.steps, args.rounds)
+        return
     runs: dict[tuple, list[float]] = {}
     # (fs, render_every, chunked); "chunk": the evaluator's defaults (skip and chunk_steps)
     measures = [
