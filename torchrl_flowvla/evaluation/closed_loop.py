@@ -4,8 +4,9 @@ tabletop suites.
 An evaluation is a list of jobs ``(suite, task, init_index)`` run once per flow-step
 count ``fs``. Env workers (a ``ParallelEnv``; one in-process env for ``workers=1``) claim
 jobs from one :class:`~torchrl_flowvla.envs.jobs.EpisodeQueue`, so every episode starts
-from exactly its init state whatever the worker count. The policy runs as
-``make_actor(policy, replan_steps=r)``, batched across the workers, and decodes from noise
+from exactly its init state whatever the worker count. The policy queries every ``r``
+actions (each query's ``r`` actions executed in one TorchRL step by ``MultiAction``, or
+handed out one a step by ``MultiStepActorWrapper``: :mod:`.actors`) and decodes from noise
 seeded by ``(task, init_index, seed, step)``: fs=1 and fs=10 see the same init states and
 the same noise draws (paired). Each finished episode is appended to ``episodes.jsonl`` at
 once, so a killed evaluation resumes where it stopped.
