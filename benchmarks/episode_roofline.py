@@ -55,10 +55,7 @@ def _timed(fn, steps: int) -> float:
     """Seconds per call of ``fn`` over ``steps`` calls, after ``WARMUP``."""
     for _ in range(WARMUP):
         fn()
-    start = time.perf_counter()
-    for _ in range(steps):
-        fn()
-    return (time.perf_counter() - start) / steps
+    return _timed_once(fn, steps)
 
 
 def env_parts(steps: int) -> dict[str, float]:

@@ -112,9 +112,10 @@ def make_eval_workers(
     worker is a :func:`chunked_env` executing ``r`` actions a step (``env_factory`` must
     take ``step_count=``), and no transform is added."""
     cfg = policy.config
+    if chunked is not None:
+        env_factory = partial(chunked_env, env_factory, replan=chunked)
     factory = partial(
-        chunked_env if chunked is not None else env_factory,
-        *((env_factory,) if chunked is not None else ()),
+        env_factory,
         queue,
         image_size=cfg.image_size,
         wrist="wrist_image" in cfg.cameras,
@@ -122,7 +123,6 @@ def make_eval_workers(
         **({"perturbation": perturbation} if perturbation is not None else {}),
         **({"suite_version": suite_version} if suite_version is not None else {}),
         **({"render_every": render_every} if render_every is not None else {}),
-        **({"replan": chunked} if chunked is not None else {}),
     )
     if workers == 1:
         base = SerialEnv(1, factory)

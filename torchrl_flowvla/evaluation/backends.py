@@ -192,7 +192,8 @@ def run_collector(
         )
     else:
         # asynchronous: each worker's batch comes back as it is full, no worker waits for
-        # the other (1.21x the synchronous collector's steps/s, benchmarks/README.md)
+        # the other (1.09x and 1.21x the synchronous collector's steps/s in two runs,
+        # benchmarks/README.md)
         collector = MultiAsyncCollector(
             [env_factory] * workers, actor, frames_per_batch=per_worker, total_frames=-1
         )
