@@ -9,7 +9,7 @@ import multiprocessing as mp
 
 import pytest
 import torch
-from torchrl.envs import TransformedEnv
+from torchrl.envs import MultiAction, TransformedEnv
 
 from torchrl_flowvla.components.encoders import WordTokenizer
 from torchrl_flowvla.envs import TabletopEnv, get_task
@@ -278,6 +278,66 @@ def test_execute_actions_runs_a_chunk_and_stops_at_the_episode_end():
     H = tiny_policy().config.H
     with pytest.raises(ValueError, match=rf"replan_steps must be in \[1, H={H}\], got {H + 1}"):
         make_eval_actor(tiny_policy(), H + 1, chunked=True)
+
+
+class _TorchRLLoop(ExecuteActions):
+    """:class:`ExecuteActions` through ``MultiAction``'s own loop (``parent.step`` and
+    ``step_mdp`` per action), to check the direct loop against."""
+
+    _inv_call = MultiAction._inv_call
+
+
+def _leaves(td) -> dict:
+    return {k: td.get(k) for k in td.keys(True, True, is_leaf=lambda c: not hasattr(c, "keys"))}
+
+
+def _both_loops(actions, n: int = 5, **env_kwargs) -> dict:
+    """Steps one env per loop (the direct one, TorchRL's) with ``actions`` in chunks of
+    ``n`` until the episode ends, asserting each step's tensordicts equal; the last ``next``."""
+    envs = [
+        TransformedEnv(TabletopEnv("goal", 0, step_count=True, **env_kwargs), t(n))
+        for t in (ExecuteActions, _TorchRLLoop)
+    ]
+    tds = [env.reset() for env in envs]
+    for k in range(len(actions) // n):
+        outs = [env.step(td.set(EXECUTED_KEY, actions[n * k : n * k + n])) for env, td in
+                zip(envs, tds, strict=True)]  # fmt: skip
+        direct, loop = (_leaves(o) for o in outs)
+        assert direct.keys() == loop.keys()
+        for key, value in loop.items():
+            other = direct[key]
+            same = torch.equal(other, value) if torch.is_tensor(value) else other == value
+            assert same, (k, key, other, value)
+        if outs[1]["next", "done"].item():
+            return outs[0]["next"]
+        tds = [env.step_mdp(o) for env, o in zip(envs, outs, strict=True)]
+    raise AssertionError("the episode did not end")
+
+
+@pytest.mark.parametrize("max_steps", [7, 10, 12])
+def test_the_direct_chunk_loop_gives_torchrl_loops_tensordicts(max_steps):
+    """The evaluator's direct loop (:meth:`ExecuteActions._execute_direct`) and TorchRL's
+    ``MultiAction`` loop return the same steps, entry for entry, over an episode that hits
+    its step limit inside a chunk (7, 12) or on a chunk's last action (10)."""
+    actions = torch.rand(15, 4, generator=torch.Generator().manual_seed(1)) * 2 - 1
+    last = _both_loops(actions, max_steps=max_steps)
+    assert last["step_count"].item() == max_steps and last["truncated"].item()
+
+
+@pytest.mark.parametrize("n", [5, 3])
+def test_the_direct_chunk_loop_reports_a_success(n):
+    """The expert's actions replayed in chunks of ``n``: the episode succeeds at step 87,
+    on the 2nd action of a chunk of 5 and on the last of a chunk of 3, and both loops
+    report it, reward 1 included."""
+    expert = TabletopEnv("goal", 0, expert=True)
+    td, actions = expert.reset(), []
+    while not td["done"].item():
+        actions.append(td["expert", "action"])
+        td = expert.step(td.set("action", actions[-1]))["next"]
+    assert td["success"].item() and len(actions) == 87
+    last = _both_loops(torch.stack(actions + [torch.zeros(4)] * 3), n)
+    assert last["step_count"].item() == 87
+    assert last["reward"].item() == 1.0 and last["terminated"].item()
 
 
 def test_the_env_renders_only_every_render_every_steps():

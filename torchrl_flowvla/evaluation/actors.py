@@ -279,6 +279,36 @@ class ExecuteActions(MultiAction):
             return parent.base_env
         return parent
 
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        parent = super().parent
+        direct = isinstance(parent, TransformedEnv) and not len(parent.transform)
+        if not direct or tensordict.batch_dims:
+            return super()._inv_call(tensordict)  # TorchRL's loop: any parent, any batch
+        return self._execute_direct(parent.base_env, tensordict)
+
+    def _execute_direct(self, env: EnvBase, tensordict: TensorDictBase) -> TensorDictBase:
+        """``MultiAction``'s loop for one env stepped directly (the evaluator's worker): the
+        first ``n - 1`` actions go to the env's ``_step`` with nothing else done between
+        them (no ``EnvBase.step`` wrapper, ``step_mdp`` or per-step reward bookkeeping: the
+        intermediate observations are never read), and the last one is left for the outer
+        step, as in ``MultiAction``. Where the episode ends inside the chunk, the outer
+        step is skipped and its ``next`` is the ending step's output. It returns the same
+        tensordicts as TorchRL's loop, entry for entry (``test_the_direct_chunk_loop_*``)."""
+        chunk_key, action_key = self.out_keys_inv[0], self.in_keys_inv[0]
+        actions = tensordict.get(chunk_key, None)
+        if actions is None:
+            raise KeyError(f"ExecuteActions expected the chunk under {chunk_key!r}")
+        # what MultiAction._step reads after the outer step: the last action's reward
+        self._reward_batch_size, self._reward_total = tensordict.batch_size, None
+        self._final_active, self._final_global_idx = torch.ones((), dtype=torch.bool), None
+        done_spec = env.full_done_spec
+        for index in range(actions.shape[0] - 1):
+            tensordict.set(action_key, actions[index])
+            nxt = env._complete_done(done_spec, env._step(tensordict))
+            if nxt.get("done").any():  # the outer step is skipped: its next is this one
+                return nxt.set("_step", torch.zeros((), dtype=torch.bool))
+        return tensordict.set(action_key, actions[-1])
+
     def transform_input_spec(self, input_spec):
         action = input_spec["full_action_spec", self.in_keys_inv[0]].clone()
         input_spec = super().transform_input_spec(input_spec)
