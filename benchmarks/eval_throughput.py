@@ -16,7 +16,10 @@ scaling from 1 to 2 workers, and the collector against the batched backend. Then
 backend against its floor: the bare env (no TorchRL transforms, no ``SerialEnv`` or
 ``ParallelEnv``, no collector) and the same policy calls (a batch-1 query every 10 steps)
 in a plain loop, one process per worker, both cores busy at 2 workers: the evaluator's
-machinery is what separates a backend from its floor.
+machinery is what separates a backend from its floor. The floor steps its env through
+TorchRL's ``EnvBase.step_and_maybe_reset`` one action at a time; the chunked evaluator
+(``chunk_steps``) steps a chunk's first ``r - 1`` actions straight through the env's
+``_step``, so it can run above its floor.
 
     python benchmarks/eval_throughput.py checkpoint=PATH steps=1000 rounds=3 [round_trip=true]
     python benchmarks/eval_throughput.py checkpoint=PATH steps=1500 rounds=3 collector_sync=true
@@ -303,10 +306,14 @@ def main() -> None:
                     ("batched", 2, batched_steps_per_s),
                     ("collector", 2, collector_steps_per_s),
                     *([("floor", 1, floor_steps_per_s), ("floor", 2, floor_steps_per_s)]
-                      if fs is not None and not chunked else []),
+                      if fs is not None else []),
                 ):  # fmt: skip
-                    extra = {"chunked": True} if chunked else {}
-                    rate = measure(policy, w, args.steps, **kw, **extra)
+                    # the chunked rows get floors of their own, measured beside them (the
+                    # machine drifts within a round); every measure starts at one thread
+                    # (TorchRL's collector and ParallelEnv raise it when they shut down)
+                    extra = {"chunked": True} if chunked and backend != "floor" else {}
+                    with torch_threads(1):
+                        rate = measure(policy, w, args.steps, **kw, **extra)
                     runs.setdefault((backend, w, name), []).append(rate)
     rates = {k: statistics.median(v) for k, v in runs.items()}
     print(f"{args.rounds} interleaved rounds, the median of each measure")
@@ -326,15 +333,16 @@ def main() -> None:
             f"| {backend} | {w} | {raw:.0f} | {one:.0f} | {ten:.0f} | {one_s:.0f} | {ten_s:.0f} "
             f"| {one / raw:.2f} | {one_s / raw:.2f} | {ten / one:.2f} | {one_s / one:.2f} |"
         )
-    floors = {(w, n): rates[("floor", w, n)] for w in (1, 2) for n in names[1:]}
-    for fs in (1, 10):  # the chunked measures' floor: the same renders, one action a step
-        floors.update({(w, f"fs={fs} skip chunk"): floors[(w, f"fs={fs} skip")] for w in (1, 2)})
     names = (*names, "fs=1 skip chunk", "fs=10 skip chunk")
+    # a chunked measure's floor: the same renders, one action a step, measured beside it
+    floors = {(w, n): rates[("floor", w, n)] for w in (1, 2) for n in names[1:]}
     print(
         "\nAgainst the floor (the bare env and the same policy calls in a plain loop, one "
         "process per worker, both cores busy at 2): steps/s, and the evaluator / floor; "
         "chunk: a query's 10 actions in one TorchRL step (chunk_steps), against the skip "
-        "floor\n"
+        "floor measured beside it (the floor's env steps one action at a time, through "
+        "TorchRL's EnvBase.step; the chunked evaluator steps a chunk's first 9 through the "
+        "env's _step)\n"
     )
     print("| measure | floor, 1 | batched, 1 | / floor | floor, 2 | batched, 2 | / floor "
           "| collector, 2 | / floor |")  # fmt: skip

@@ -256,7 +256,9 @@ class ExecuteActions(MultiAction):
     stopping at the episode's end, and the last observation is returned. The chunk's spec
     has ``n`` rows (``MultiAction``'s is dynamic), so a ``ParallelEnv`` or a collector can
     preallocate its buffers. Rewards are the last executed step's (``reward_aggregation=
-    "last"``; ours are the success flag)."""
+    "last"``; ours are the success flag). On one env with nothing before this transform
+    (the evaluator's worker) the chunk runs in a direct loop over the env's ``_step``
+    (:meth:`_execute_direct`); anywhere else through ``MultiAction``'s own loop."""
 
     def __init__(self, n: int, *, chunk_key=EXECUTED_KEY, action_key="action") -> None:
         if isinstance(n, bool) or not isinstance(n, int) or n < 1:
