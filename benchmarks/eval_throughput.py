@@ -38,6 +38,7 @@ from torchrl_flowvla.cli import script_options
 from torchrl_flowvla.compat import shutdown_collector
 from torchrl_flowvla.envs.jobs import EpisodeQueue
 from torchrl_flowvla.evaluation.actors import make_eval_actor, make_eval_env, make_eval_workers
+from torchrl_flowvla.evaluation.backends import COLLECTOR_QUERIES, COLLECTOR_T
 from torchrl_flowvla.evaluation.latency import torch_threads
 from torchrl_flowvla.policies import FlowVLAConfig, FlowVLAPolicy
 from torchrl_flowvla.policies.modules import CHUNK_KEY
@@ -128,7 +129,7 @@ def collector_steps_per_s(
 ) -> float:
     """The collector backend: ``MultiAsyncCollector`` (``synchronous``: the
     ``MultiSyncCollector`` it replaced), env and policy copy in each worker; ``chunked``:
-    each TorchRL step executes a query's 10 actions, batches of 10 steps."""
+    each TorchRL step executes a query's 10 actions; the evaluator's batch sizes."""
     from tensordict.nn import TensorDictModule
     from torchrl.collectors import MultiAsyncCollector, MultiSyncCollector
 
@@ -145,7 +146,7 @@ def collector_steps_per_s(
             actor = TensorDictModule(_ZeroAction(), [("observation", "state")], ["action"])
         else:
             actor = make_eval_actor(policy, 10, fs=fs, seed=0, chunked=chunked)
-        per_worker = 10 if chunked else 100
+        per_worker = COLLECTOR_QUERIES if chunked else COLLECTOR_T  # the evaluator's batches
         cls = MultiSyncCollector if synchronous else MultiAsyncCollector
         collector = cls(
             [make] * workers,

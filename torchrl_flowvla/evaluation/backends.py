@@ -31,9 +31,12 @@ from torchrl_flowvla.evaluation.store import CellStore
 
 __all__ = ["EpisodeRecorder", "PassState", "frame", "run_batched", "run_collector", "video_jobs"]
 
-#: env actions per worker in one collector batch (``COLLECTOR_T // r`` TorchRL steps when
-#: each step executes a query's ``r`` actions)
+#: TorchRL steps per worker in one collector batch: one env action each
 COLLECTOR_T = 100
+#: TorchRL steps per worker in one collector batch when each executes a query's ``r``
+#: actions (500 actions at r=10): 1.08x the env steps/s of 10 queries a batch, where the
+#: batch's hand-over to the main process was paid every 100 actions (benchmarks/README.md)
+COLLECTOR_QUERIES = 50
 
 
 @dataclasses.dataclass
@@ -176,7 +179,7 @@ def run_collector(
     env), which sizes the batches and times the episodes."""
     from torchrl.collectors import Collector, MultiAsyncCollector
 
-    per_worker = max(1, COLLECTOR_T // actions_per_step)
+    per_worker = COLLECTOR_T if actions_per_step == 1 else COLLECTOR_QUERIES
     if ray:
         from torchrl.collectors.distributed import RayCollector
 
