@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
+import os
 
 import pytest
 import torch
@@ -18,6 +19,7 @@ from torchrl_flowvla.evaluation.actors import (
     EXECUTED_KEY,
     EpisodeNoise,
     ExecuteActions,
+    PolledParallelEnv,
     make_eval_actor,
     make_eval_env,
 )
@@ -338,6 +340,26 @@ def test_the_direct_chunk_loop_reports_a_success(n):
     last = _both_loops(torch.stack(actions + [torch.zeros(4)] * 3), n)
     assert last["step_count"].item() == 87
     assert last["reward"].item() == 1.0 and last["terminated"].item()
+
+
+def _dying_env():
+    env = TabletopEnv("goal", 0)
+    env._step = lambda td: os._exit(3)  # the worker dies inside its step
+    return env
+
+
+def test_the_polled_worker_pool_reports_a_dead_worker():
+    """:class:`PolledParallelEnv` sleeps between looks at its workers' done flags instead of
+    spinning, and still stops with a clear error when a worker dies inside a step."""
+    env = PolledParallelEnv(2, _dying_env, mp_start_method="spawn")
+    try:
+        td = env.reset()
+        env.BATCHED_PIPE_TIMEOUT = 30.0  # without the health check: a timeout, not this error
+        with pytest.raises(RuntimeError, match=r"worker \d dead"):
+            env.step_and_maybe_reset(td.set("action", torch.zeros(2, 4)))
+    finally:
+        for worker in env._workers:  # whatever happened, no worker outlives the test
+            worker.kill()
 
 
 def test_the_env_renders_only_every_render_every_steps():

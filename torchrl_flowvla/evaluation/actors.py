@@ -16,6 +16,7 @@ episode):
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from functools import partial
 
@@ -46,6 +47,7 @@ __all__ = [
     "EXECUTED_KEY",
     "EpisodeNoise",
     "ExecuteActions",
+    "PolledParallelEnv",
     "StepsQuery",
     "chunked_env",
     "collector_env",
@@ -93,6 +95,42 @@ def make_eval_env(
     )
 
 
+class PolledParallelEnv(ParallelEnv):
+    """TorchRL's ``ParallelEnv`` whose main process sleeps ``poll_s`` between looks at its
+    workers' done flags, where TorchRL's spins on them: a spinning main process holds a
+    core the workers it waits for need (two workers on two cores: 1.84x the chunked env
+    steps/s, benchmarks/README.md). A look costs one sleep's latency (tens of
+    microseconds) on steps of milliseconds. Every other wait is TorchRL's."""
+
+    poll_s = 2e-5
+    #: looks between two checks that no worker died
+    health_every = 1000
+
+    def _wait_for_workers(self, workers_range):
+        flags = getattr(self, "_shm_done_flags", None)
+        if not self._use_buffers or flags is None:
+            return super()._wait_for_workers(workers_range)
+        index, start, looks = self._worker_indices, time.monotonic(), 0
+        while not all(flags[index[i]] for i in workers_range):
+            time.sleep(self.poll_s)
+            looks += 1
+            if looks % self.health_every:
+                continue
+            if time.monotonic() - start > self.BATCHED_PIPE_TIMEOUT:
+                raise RuntimeError(
+                    f"Failed to run all workers within the {self.BATCHED_PIPE_TIMEOUT} s limit "
+                    "(the BATCHED_PIPE_TIMEOUT env variable)"
+                )
+            for i in workers_range:
+                if not flags[index[i]] and not self._workers[i].is_alive():
+                    try:
+                        self._shutdown_workers()
+                    finally:
+                        raise RuntimeError(f"Cannot proceed, worker {i} dead.")
+        for i in workers_range:
+            flags[index[i]] = 0
+
+
 def make_eval_workers(
     policy: FlowVLAPolicy,
     queue: EpisodeQueue,
@@ -127,7 +165,7 @@ def make_eval_workers(
     if workers == 1:
         base = SerialEnv(1, factory)
     else:
-        base = ParallelEnv(workers, factory, mp_start_method="spawn")
+        base = PolledParallelEnv(workers, factory, mp_start_method="spawn")
     if chunked is not None:
         return base
     env = TransformedEnv(base, actor_transforms(policy))
