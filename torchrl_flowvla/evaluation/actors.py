@@ -98,9 +98,9 @@ def make_eval_env(
 class PolledParallelEnv(ParallelEnv):
     """TorchRL's ``ParallelEnv`` whose main process sleeps ``poll_s`` between looks at its
     workers' done flags, where TorchRL's spins on them: a spinning main process holds a
-    core the workers it waits for need (two workers on two cores: 1.84x the chunked env
-    steps/s, benchmarks/README.md). A look costs one sleep's latency (tens of
-    microseconds) on steps of milliseconds. Every other wait is TorchRL's."""
+    core the workers it waits for need (two workers on two cores: 1.14x the chunked env
+    steps/s side by side, benchmarks/README.md). A look costs one sleep's latency (tens
+    of microseconds) on steps of milliseconds. Every other wait is TorchRL's."""
 
     poll_s = 2e-5
     #: looks between two checks that no worker died
