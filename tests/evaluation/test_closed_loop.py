@@ -4,6 +4,7 @@ before any episode runs."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import multiprocessing as mp
 import os
@@ -359,7 +360,8 @@ def test_the_polled_worker_pool_reports_a_dead_worker():
             env.step_and_maybe_reset(td.set("action", torch.zeros(2, 4)))
     finally:
         for worker in env._workers:  # whatever happened, no worker outlives the test
-            worker.kill()
+            with contextlib.suppress(ValueError):  # closed by the pool's own shutdown
+                worker.kill()
 
 
 def test_the_env_renders_only_every_render_every_steps():
