@@ -107,10 +107,12 @@ class PolledParallelEnv(ParallelEnv):
     health_every = 1000
 
     def _wait_for_workers(self, workers_range):
+        # the shared-memory flags TorchRL 0.15 spins on; any other version waits its own way
         flags = getattr(self, "_shm_done_flags", None)
-        if not self._use_buffers or flags is None:
+        index = getattr(self, "_worker_indices", None)
+        if not self._use_buffers or flags is None or index is None:
             return super()._wait_for_workers(workers_range)
-        index, start, looks = self._worker_indices, time.monotonic(), 0
+        start, looks = time.monotonic(), 0
         while not all(flags[index[i]] for i in workers_range):
             time.sleep(self.poll_s)
             looks += 1
