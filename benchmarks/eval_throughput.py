@@ -23,6 +23,8 @@ TorchRL's ``EnvBase.step_and_maybe_reset`` one action at a time; the chunked eva
 
     python benchmarks/eval_throughput.py checkpoint=PATH steps=1000 rounds=3 [round_trip=true]
     python benchmarks/eval_throughput.py checkpoint=PATH steps=1500 rounds=3 collector_sync=true
+    python benchmarks/eval_throughput.py checkpoint=PATH steps=3000 lockstep=true
+    python benchmarks/eval_throughput.py checkpoint=PATH steps=3000 rounds=2 async_pool=true
 """
 
 from __future__ import annotations
@@ -210,6 +212,92 @@ def floor_steps_per_s(
         return sum(pool.map(_floor_worker, jobs))
 
 
+def lockstep_parts(policy, workers: int, steps: int, *, fs: int) -> dict:
+    """The batched backend's lockstep cycle against the floor's, in ms (chunked, rendering on
+    query steps): per TorchRL step of ``workers`` workers, the actor's wall time (the policy
+    at batch ``workers``), the step's wall time (the workers' chunks of 10 actions and
+    ``ParallelEnv``'s exchange) and this process's CPU time in the step; and in one process
+    the floor's cycle: the policy at batch 1 and the bare env's 10 actions. The cycle is
+    serial (the workers wait for the policy, the policy for the workers), so the batched
+    backend runs at ``(policy_1 + env) / (actor + step)`` of the floor, and at most
+    ``(policy_1 + env) / (actor + env)`` with a free exchange."""
+    with tempfile.TemporaryDirectory() as root:
+        queue = EpisodeQueue(root, _jobs(10_000))
+        env = make_eval_workers(policy, queue, workers, render_every=10, chunked=10)
+        actor = make_eval_actor(policy, 10, fs=fs, seed=0, chunked=True)
+        td = env.reset()
+        parts: dict[str, list[float]] = {"actor": [], "step": [], "step_cpu": []}
+        for n in range(WARMUP + steps // 10):
+            t0 = time.perf_counter()
+            td = actor(td)
+            t1, c1 = time.perf_counter(), time.process_time()
+            _, td = env.step_and_maybe_reset(td)
+            t2, c2 = time.perf_counter(), time.process_time()
+            if n >= WARMUP:
+                parts["actor"].append(t1 - t0)
+                parts["step"].append(t2 - t1)
+                parts["step_cpu"].append(c2 - c1)
+        env.close()
+        out = {k: 1000 * statistics.median(v) for k, v in parts.items()}
+        queue = EpisodeQueue(root + "/floor", _jobs(10_000)[::2])
+        bare = make_eval_env(queue, image_size=policy.config.image_size, render_every=10)
+        td = bare.reset()
+        query, chunk_ms = [], []
+        for n in range(WARMUP + steps // 10):
+            t0 = time.perf_counter()
+            with torch.no_grad():
+                chunk = policy(td.unsqueeze(0), fs=fs).get(CHUNK_KEY)[0]
+            t1 = time.perf_counter()
+            for k in range(10):
+                td.set("action", chunk[k])
+                step, td = bare.step_and_maybe_reset(td)
+                if bool(step.get(("next", "done"))):
+                    break
+            if n >= WARMUP:
+                query.append(t1 - t0)
+                chunk_ms.append((time.perf_counter() - t1) / (k + 1) * 10)
+        bare.close()
+    out["policy_1"] = 1000 * statistics.median(query)
+    out["env"] = 1000 * statistics.median(chunk_ms)
+    floor = out["policy_1"] + out["env"]
+    out["predicted"] = floor / (out["actor"] + out["step"])
+    out["ceiling"] = floor / (out["actor"] + out["env"])
+    return out
+
+
+def async_pool_steps_per_s(policy, workers: int, steps: int, *, fs: int) -> float:
+    """TorchRL's ``AsyncEnvPool`` (multiprocessing) of chunked workers rendering on query
+    steps, the policy queried in this process on whichever workers are ready (``min_get=1``)
+    and sent straight back: the batched backend without its lockstep. Env steps/s."""
+    from torchrl.envs import AsyncEnvPool
+
+    from torchrl_flowvla.evaluation.actors import chunked_env
+
+    with tempfile.TemporaryDirectory() as root:
+        queue = EpisodeQueue(root, _jobs(10_000))
+        make = partial(
+            chunked_env, make_eval_env, queue, replan=10, render_every=10,
+            image_size=policy.config.image_size,
+        )  # fmt: skip
+        pool = AsyncEnvPool([make] * workers, backend="multiprocessing", exchange="auto")
+        actor = make_eval_actor(policy, 10, fs=fs, seed=0, chunked=True)
+        with torch.no_grad():
+            pool.async_step_and_maybe_reset_send(actor(pool.reset()))
+            queries, done, start = 0, 0, None
+            while done < steps * workers:
+                if start is None and queries >= WARMUP * workers:
+                    start, done = time.perf_counter(), 0
+                step, nxt = pool.async_step_and_maybe_reset_recv(min_get=1)
+                queries += step.shape[0]
+                done += _actions(step)
+                pool.async_step_and_maybe_reset_send(actor(nxt))
+            rate = done / (time.perf_counter() - start)
+            pool.async_step_and_maybe_reset_recv(min_get=workers)
+        print(f"  (AsyncEnvPool exchange: {pool.resolved_exchange})")
+        pool.close()
+    return rate
+
+
 def _plain_env():
     from torchrl_flowvla.envs import TabletopEnv
 
@@ -273,9 +361,11 @@ def main() -> None:
     # round_trip: also isolate ParallelEnv's cost
     # rounds: every measure once per round, interleaved; the median is kept
     # collector_sync: only the asynchronous collector against the synchronous one
+    # lockstep: only the batched backend's lockstep cycle, part by part, against the floor's
+    # async_pool: only TorchRL's AsyncEnvPool against the lockstep backend and the floor
     args = script_options(
         {"checkpoint": None, "steps": 1000, "round_trip": False, "rounds": 3,
-         "collector_sync": False},
+         "collector_sync": False, "lockstep": False, "async_pool": False},
         __doc__,
     )  # fmt: skip
     for name in ("steps", "rounds"):
@@ -284,6 +374,40 @@ def main() -> None:
     policy = _policy(args.checkpoint)
     if args.collector_sync:
         collector_sync(policy, args.steps, args.rounds)
+        return
+    if args.async_pool:
+        print("2 workers, fs=1, chunked, rendering on query steps: env steps/s, "
+              f"{args.rounds} interleaved rounds")  # fmt: skip
+        for _ in range(args.rounds):
+            for name, measure in (
+                ("floor, 2 processes", lambda: floor_steps_per_s(
+                    policy, 2, args.steps, fs=1, render_every=10)),
+                ("batched (lockstep)", lambda: batched_steps_per_s(
+                    policy, 2, args.steps, fs=1, render_every=10, chunked=True)),
+                ("AsyncEnvPool, min_get=1", lambda: async_pool_steps_per_s(
+                    policy, 2, args.steps, fs=1)),
+            ):  # fmt: skip
+                with torch_threads(1):
+                    print(f"| {name} | {measure():.0f} |", flush=True)
+        return
+    if args.lockstep:
+        print(
+            "The batched backend's lockstep cycle at 2 workers (chunked, rendering on query "
+            "steps; ms, medians) against the floor's in one process:\n"
+        )
+        print(
+            "| fs | actor (batch 2) | step wall | this process's CPU in it | policy (batch 1) "
+            "| bare env, 10 actions | predicted / floor | ceiling (free exchange) |"
+        )
+        print("|---|---|---|---|---|---|---|---|")
+        with torch_threads(1):
+            for fs in (1, 10):
+                p = lockstep_parts(policy, 2, args.steps, fs=fs)
+                print(
+                    f"| {fs} | {p['actor']:.2f} | {p['step']:.2f} | {p['step_cpu']:.2f} "
+                    f"| {p['policy_1']:.2f} | {p['env']:.2f} | {p['predicted']:.2f} "
+                    f"| {p['ceiling']:.2f} |"
+                )
         return
     runs: dict[tuple, list[float]] = {}
     # (fs, render_every, chunked); "chunk": the evaluator's defaults (skip and chunk_steps)
