@@ -10,7 +10,9 @@ from torchrl_flowvla._fields import DictFields
 
 __all__ = ["AMP_MODES", "TrainerConfig"]
 
-AMP_MODES = (None, "bf16")
+#: None: fp32; "bf16": autocast over the whole step; "bf16_encoders": over the modules the
+#: loss names in ``autocast_targets()`` only (a FlowVLALoss: the camera encoders)
+AMP_MODES = (None, "bf16", "bf16_encoders")
 
 
 def _positive(name, value, *, integer=False, allow_zero=False):
@@ -28,7 +30,10 @@ class TrainerConfig(DictFields):
 
     ``lr`` is the peak learning rate; a group's rate is ``lr * lr_mult`` (the encoders use
     ``backbone_lr_mult``). ``warmup_steps`` linear warmup, then cosine to ``final_lr``
-    (scaled by the same multiplier). ``ema_decay`` None disables the EMA.
+    (scaled by the same multiplier). ``ema_decay`` None disables the EMA. ``amp``: one of
+    :data:`AMP_MODES`; ``fused_optimizer``: ``AdamW(fused=True)``, one kernel over every
+    parameter (on CPU, 1.02-1.03x a step of the cpu preset; with ``amp="bf16_encoders"``,
+    1.08x: benchmarks/README.md).
     """
 
     LIST_FIELDS = ("betas",)  # to_dict's lists (not a field)
@@ -46,6 +51,7 @@ class TrainerConfig(DictFields):
     grad_accum: int = 1
     amp: str | None = None
     compile: bool = False
+    fused_optimizer: bool = False
     log_every: int = 50
     checkpoint_every: int = 1000
     keep_last: int = 2
@@ -80,6 +86,10 @@ class TrainerConfig(DictFields):
             _positive(name, getattr(self, name), integer=True)
         if self.keep_every is not None:
             _positive("keep_every", self.keep_every, integer=True)
+        if not isinstance(self.fused_optimizer, bool):
+            raise ValueError(
+                f"TrainerConfig.fused_optimizer must be true or false, got {self.fused_optimizer!r}"
+            )
         if self.amp not in AMP_MODES:
             raise ValueError(f"TrainerConfig.amp must be one of {AMP_MODES}, got {self.amp!r}")
 

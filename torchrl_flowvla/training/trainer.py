@@ -42,6 +42,7 @@ from torchrl_flowvla.training.checkpoint import (
     set_rng_state,
 )
 from torchrl_flowvla.training.config import TrainerConfig
+from torchrl_flowvla.training.precision import ModuleAutocast
 from torchrl_flowvla.training.prefetch import Prefetcher
 from torchrl_flowvla.training.schedules import warmup_cosine
 from torchrl_flowvla.training.sources import BatchSource
@@ -107,7 +108,11 @@ class Trainer:
         self.history: list[dict] = []
         groups = self._groups(param_groups)
         self.optimizer = torch.optim.AdamW(
-            groups, betas=config.betas, eps=config.eps, weight_decay=config.weight_decay
+            groups,
+            betas=config.betas,
+            eps=config.eps,
+            weight_decay=config.weight_decay,
+            **({"fused": True} if config.fused_optimizer else {}),
         )
         self.scheduler = warmup_cosine(
             self.optimizer,
@@ -122,6 +127,17 @@ class Trainer:
             if config.ema_decay is not None
             else None
         )
+        # after the EMA's copy of the model: the inference weights run in fp32
+        self._module_autocast = None
+        if config.amp == "bf16_encoders":
+            targets = getattr(loss_module, "autocast_targets", None)
+            modules = targets() if callable(targets) else []
+            if not modules:
+                raise ValueError(
+                    f"amp='bf16_encoders' needs a loss whose autocast_targets() names the "
+                    f"modules to run in bf16; {type(loss_module).__name__} names none"
+                )
+            self._module_autocast = ModuleAutocast(modules, self.device.type)
         self.world_size = int(os.environ.get("WORLD_SIZE", "1"))
         self._forward = loss_module
         if self.world_size > 1:
@@ -277,11 +293,12 @@ class Trainer:
         source_state = self._source_state()
         start, start_step, budget = time.perf_counter(), self.step, stop_after
         spent_before = self.train_seconds
-        autocast = (
-            torch.autocast(self.device.type, dtype=torch.bfloat16)
-            if cfg.amp == "bf16"
-            else contextlib.nullcontext()
-        )
+        if cfg.amp == "bf16":
+            autocast = torch.autocast(self.device.type, dtype=torch.bfloat16)
+        elif cfg.amp == "bf16_encoders":
+            autocast = self._module_autocast
+        else:
+            autocast = contextlib.nullcontext()
         params = [p for g in self.optimizer.param_groups for p in g["params"]]
         self.loss_module.train()
         try:
