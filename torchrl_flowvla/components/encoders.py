@@ -327,6 +327,14 @@ class LanguageEncoder(nn.Module):
         pad = ~mask
         safe = pad.clone()
         safe[:, 0] = False  # an empty instruction still attends to one slot (no NaN rows)
+        if self.layers and h.device.type == "cpu" and torch.is_autocast_enabled("cpu"):
+            # CPU flash attention's bf16 backward is about 9x its fp32 one (as in the action
+            # head's blocks): under CPU autocast these few-token layers run in fp32
+            with torch.autocast("cpu", enabled=False):
+                h = h.float()
+                for layer in self.layers:
+                    h = layer(h, src_key_padding_mask=safe)
+            return h
         for layer in self.layers:
             h = layer(h, src_key_padding_mask=safe)
         return h

@@ -156,6 +156,19 @@ class TransformerVelocityHead(nn.Module):
         return self.out_proj(out).reshape(*batch, self.target_len, self.target_dim)
 
 
+def _attention(q, k, v, mask: torch.Tensor, dropout_p: float) -> torch.Tensor:
+    """``scaled_dot_product_attention``, in fp32 under CPU autocast: CPU flash attention's
+    bf16 backward runs about 9x its fp32 one at the head's shapes (torch 2.13: 15 against
+    1.7 ms a call at the cpu preset's), so there a bf16 step was 0.67-0.73x fp32, and with
+    the attention kept in fp32 (here and in the word encoder) 1.4x (benchmarks/README.md).
+    Elsewhere (fp32, or CUDA autocast) the call is unchanged."""
+    sdpa = nn.functional.scaled_dot_product_attention
+    if q.device.type != "cpu" or not torch.is_autocast_enabled("cpu"):
+        return sdpa(q, k, v, attn_mask=mask, dropout_p=dropout_p)
+    with torch.autocast("cpu", enabled=False):
+        return sdpa(q.float(), k.float(), v.float(), attn_mask=mask, dropout_p=dropout_p)
+
+
 class _Block(nn.Module):
     """Pre-LN transformer block with explicit keys and values, so a prefix can be cached."""
 
@@ -180,15 +193,10 @@ class _Block(nn.Module):
         return q, k, v
 
     def attend(self, h, q, k, v, allowed: torch.Tensor) -> torch.Tensor:
-        """``allowed``: bool ``[B, 1 | Nq, Nk]`` (True = may attend)."""
+        """``allowed``: bool ``[B, 1 | Nq, Nk]`` (True = may attend). Under CPU autocast the
+        attention itself runs in fp32 (see :func:`_attention`)."""
         p = self.p if self.training else 0.0
-        a = nn.functional.scaled_dot_product_attention(
-            self._split(q),
-            self._split(k),
-            self._split(v),
-            attn_mask=allowed.unsqueeze(1),
-            dropout_p=p,
-        )
+        a = _attention(self._split(q), self._split(k), self._split(v), allowed.unsqueeze(1), p)
         h = h + self.dropout(self.out(a.transpose(1, 2).flatten(-2)))
         return h + self.dropout(self.mlp(self.norm2(h)))
 

@@ -366,12 +366,6 @@ class FlowVLAPolicy(VLAWrapperBase):
         mods = [*enc.cameras.values(), enc.language, enc.state, self.head]
         return [m for m in mods if m is not None]
 
-    def autocast_targets(self) -> list[nn.Module]:
-        """The camera encoders, which ``TrainerConfig.amp="bf16_encoders"`` runs under bf16
-        autocast during training (their convolutions are where bf16 pays on CPU; over the
-        whole step it does not: benchmarks/README.md). None with the SigLIP backbone."""
-        return list(self.encoder.cameras.values())  # empty with the SigLIP backbone
-
 
 #: each policy's submodules, walked once (walking its ~100 modules costs ~55 us; a query ~4 ms)
 _SUBMODULES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()

@@ -36,8 +36,6 @@ class LossPolicy(Protocol):
 
     def compile_targets(self) -> list[torch.nn.Module]: ...
 
-    def autocast_targets(self) -> list[torch.nn.Module]: ...
-
     def check_observation(self, tensordict: TensorDictBase) -> None: ...
 
     def normalize_chunk(self, chunk: torch.Tensor) -> torch.Tensor: ...
@@ -77,11 +75,6 @@ class FlowVLALoss(FlowMatchingLoss):
     def compile_targets(self) -> list[torch.nn.Module]:
         """The policy's tensor-only submodules (:meth:`FlowVLAPolicy.compile_targets`)."""
         return self.policy.compile_targets()
-
-    def autocast_targets(self) -> list[torch.nn.Module]:
-        """What ``TrainerConfig.amp="bf16_encoders"`` runs in bf16
-        (:meth:`FlowVLAPolicy.autocast_targets`)."""
-        return self.policy.autocast_targets()
 
     def extra_terms(self, tensordict, work, t) -> dict[str, torch.Tensor]:
         """``loss_target`` (and the unweighted ``target_mse``) with ``aux_target_weight``."""

@@ -10,9 +10,7 @@ from torchrl_flowvla._fields import DictFields
 
 __all__ = ["AMP_MODES", "TrainerConfig"]
 
-#: None: fp32; "bf16": autocast over the whole step; "bf16_encoders": over the modules the
-#: loss names in ``autocast_targets()`` only (a FlowVLALoss: the camera encoders)
-AMP_MODES = (None, "bf16", "bf16_encoders")
+AMP_MODES = (None, "bf16")
 
 
 def _positive(name, value, *, integer=False, allow_zero=False):
@@ -31,9 +29,9 @@ class TrainerConfig(DictFields):
     ``lr`` is the peak learning rate; a group's rate is ``lr * lr_mult`` (the encoders use
     ``backbone_lr_mult``). ``warmup_steps`` linear warmup, then cosine to ``final_lr``
     (scaled by the same multiplier). ``ema_decay`` None disables the EMA. ``amp``: one of
-    :data:`AMP_MODES`; ``fused_optimizer``: ``AdamW(fused=True)``, one kernel over every
-    parameter (on CPU, 1.02-1.03x a step of the cpu preset; with ``amp="bf16_encoders"``,
-    1.08x: benchmarks/README.md).
+    :data:`AMP_MODES` (``"bf16"``: autocast over the whole step); ``fused_optimizer``:
+    ``AdamW(fused=True)``, one kernel over every parameter (on CPU, 1.02-1.03x a step of the
+    cpu preset; with ``amp="bf16"``, 1.33-1.37x a training: benchmarks/README.md).
     """
 
     LIST_FIELDS = ("betas",)  # to_dict's lists (not a field)

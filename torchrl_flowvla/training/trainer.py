@@ -42,7 +42,6 @@ from torchrl_flowvla.training.checkpoint import (
     set_rng_state,
 )
 from torchrl_flowvla.training.config import TrainerConfig
-from torchrl_flowvla.training.precision import ModuleAutocast
 from torchrl_flowvla.training.prefetch import Prefetcher
 from torchrl_flowvla.training.schedules import warmup_cosine
 from torchrl_flowvla.training.sources import BatchSource
@@ -127,17 +126,6 @@ class Trainer:
             if config.ema_decay is not None
             else None
         )
-        # after the EMA's copy of the model: the inference weights run in fp32
-        self._module_autocast = None
-        if config.amp == "bf16_encoders":
-            targets = getattr(loss_module, "autocast_targets", None)
-            modules = targets() if callable(targets) else []
-            if not modules:
-                raise ValueError(
-                    f"amp='bf16_encoders' needs a loss whose autocast_targets() names the "
-                    f"modules to run in bf16; {type(loss_module).__name__} names none"
-                )
-            self._module_autocast = ModuleAutocast(modules, self.device.type)
         self.world_size = int(os.environ.get("WORLD_SIZE", "1"))
         self._forward = loss_module
         if self.world_size > 1:
@@ -293,12 +281,11 @@ class Trainer:
         source_state = self._source_state()
         start, start_step, budget = time.perf_counter(), self.step, stop_after
         spent_before = self.train_seconds
-        if cfg.amp == "bf16":
-            autocast = torch.autocast(self.device.type, dtype=torch.bfloat16)
-        elif cfg.amp == "bf16_encoders":
-            autocast = self._module_autocast
-        else:
-            autocast = contextlib.nullcontext()
+        autocast = (
+            torch.autocast(self.device.type, dtype=torch.bfloat16)
+            if cfg.amp == "bf16"
+            else contextlib.nullcontext()
+        )
         params = [p for g in self.optimizer.param_groups for p in g["params"]]
         self.loss_module.train()
         try:
