@@ -111,7 +111,7 @@ class Trainer:
             betas=config.betas,
             eps=config.eps,
             weight_decay=config.weight_decay,
-            **({"fused": True} if config.fused_optimizer else {}),
+            fused=config.fused_optimizer or None,  # None: torch's own choice, as before
         )
         self.scheduler = warmup_cosine(
             self.optimizer,
