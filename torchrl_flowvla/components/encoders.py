@@ -59,9 +59,27 @@ class ConvImageEncoder(nn.Module):
         self.pos = nn.Parameter(torch.randn(side * side, d_model) * 0.02)
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
-        x = image.float() / 255.0 if image.dtype == torch.uint8 else image.float()
+        x = _unit_image(image, signed=False)
         tokens = self.proj(self.features(x)).flatten(2).transpose(1, 2)  # [B, N, d]
         return tokens + self.pos
+
+
+def _unit_image(image: torch.Tensor, *, signed: bool) -> torch.Tensor:
+    """A camera image as floats: uint8 in [0, 1] (``signed``: [-1, 1]), a float image as is.
+    Under CPU autocast a uint8 image goes straight to the autocast dtype, scaled in place:
+    the first convolution would cast it there anyway, and the fp32 image's four passes over
+    64 x 3 x 64 x 64 floats and its cast were about 5% of a bf16 step. Every byte and every
+    ``byte - 127.5`` is exact in bf16, so each pixel is rounded once: for every byte, the
+    bf16 value the convolution's cast of the fp32 image gave. Elsewhere the arithmetic is
+    unchanged."""
+    if image.dtype != torch.uint8:
+        x = image.float()
+    elif image.device.type == "cpu" and torch.is_autocast_enabled("cpu"):
+        x = image.to(torch.get_autocast_dtype("cpu"))
+        return x.sub_(127.5).mul_(1.0 / 127.5) if signed else x.mul_(1.0 / 255.0)
+    else:
+        x = image.float() / 255.0
+    return x * 2.0 - 1.0 if signed else x
 
 
 def _groups(channels: int) -> int:
@@ -219,8 +237,7 @@ class CameraEncoder(nn.Module):
         film: torch.Tensor | None = None,
         query: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        x = image.float() / 255.0 if image.dtype == torch.uint8 else image.float()
-        x = x * 2.0 - 1.0
+        x = _unit_image(image, signed=True)
         if self.keypoints is not None and query is None:
             raise ValueError("this CameraEncoder has language keypoints: pass query=[B, dim]")
         tapped = None

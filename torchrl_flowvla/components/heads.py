@@ -157,16 +157,30 @@ class TransformerVelocityHead(nn.Module):
 
 
 def _attention(q, k, v, mask: torch.Tensor, dropout_p: float) -> torch.Tensor:
-    """``scaled_dot_product_attention``, in fp32 under CPU autocast: CPU flash attention's
-    bf16 backward runs about 9x its fp32 one at the head's shapes (torch 2.13: 15 against
-    1.7 ms a call at the cpu preset's), so there a bf16 step was 0.67-0.73x fp32, and with
-    the attention kept in fp32 (here and in the word encoder) 1.4x (benchmarks/README.md).
-    Elsewhere (fp32, or CUDA autocast) the call is unchanged."""
+    """``scaled_dot_product_attention``, except under CPU autocast. There CPU flash
+    attention's bf16 backward runs about 9x its fp32 one at the head's shapes (torch 2.13: 15
+    against 1.7 ms a call at the cpu preset's), which made a bf16 step 0.67-0.73x fp32. So
+    under CPU autocast the attention is written out: its two matmuls in the autocast dtype
+    and the masked softmax in fp32 (:func:`_cpu_autocast_attention`), with dropout through
+    fp32 SDPA. Elsewhere (fp32, or CUDA autocast) the call is unchanged.
+    (benchmarks/README.md, "bf16 with the attention in fp32".)"""
     sdpa = nn.functional.scaled_dot_product_attention
     if q.device.type != "cpu" or not torch.is_autocast_enabled("cpu"):
         return sdpa(q, k, v, attn_mask=mask, dropout_p=dropout_p)
+    if dropout_p == 0.0:
+        return _cpu_autocast_attention(q, k, v, mask)
     with torch.autocast("cpu", enabled=False):
         return sdpa(q.float(), k.float(), v.float(), attn_mask=mask, dropout_p=dropout_p)
+
+
+def _cpu_autocast_attention(q, k, v, mask: torch.Tensor) -> torch.Tensor:
+    """Softmax attention under CPU autocast: ``q k^T / sqrt(d)`` and ``p v`` run in the
+    autocast dtype, the masked softmax in fp32. Forward plus backward at the cpu preset's
+    prefix shape ([64, 4, 57, 16]) 4.1 against 5.0 ms for fp32 flash attention. ``mask``: bool,
+    True = may attend; every row must allow one key (the head's masks do)."""
+    scores = torch.matmul(q, k.transpose(-2, -1) * q.shape[-1] ** -0.5)
+    scores = torch.where(mask, scores, float("-inf"))
+    return torch.matmul(torch.softmax(scores, dim=-1, dtype=torch.float32), v)
 
 
 class _Block(nn.Module):
@@ -194,7 +208,7 @@ class _Block(nn.Module):
 
     def attend(self, h, q, k, v, allowed: torch.Tensor) -> torch.Tensor:
         """``allowed``: bool ``[B, 1 | Nq, Nk]`` (True = may attend). Under CPU autocast the
-        attention itself runs in fp32 (see :func:`_attention`)."""
+        attention is written out, its softmax in fp32 (see :func:`_attention`)."""
         p = self.p if self.training else 0.0
         a = _attention(self._split(q), self._split(k), self._split(v), allowed.unsqueeze(1), p)
         h = h + self.dropout(self.out(a.transpose(1, 2).flatten(-2)))
