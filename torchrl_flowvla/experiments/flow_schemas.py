@@ -34,7 +34,7 @@ __all__ = [
 #: where its section does not name them)
 _NOT_IN_FLOWS = (
     "backbone_lr_mult", "eps", "grad_accum", "checkpoint_every", "keep_last", "keep_every",
-    "fused_optimizer",
+    "fused_optimizer", "tune_malloc",
 )  # fmt: skip
 
 

@@ -32,6 +32,10 @@ class TrainerConfig(DictFields):
     :data:`AMP_MODES` (``"bf16"``: autocast over the whole step); ``fused_optimizer``:
     ``AdamW(fused=True)``, one kernel over every parameter (on CPU, 1.02-1.03x a step of the
     cpu preset; with ``amp="bf16"``, 1.33-1.37x a training: benchmarks/README.md).
+    ``tune_malloc`` (on by default): :meth:`Trainer.fit` first fixes glibc's malloc
+    thresholds for the process (:func:`~torchrl_flowvla.training.host.tune_malloc`), which
+    spares a CPU step thousands of page faults; it never changes what is computed, and it is
+    not part of any run key.
     """
 
     LIST_FIELDS = ("betas",)  # to_dict's lists (not a field)
@@ -50,6 +54,7 @@ class TrainerConfig(DictFields):
     amp: str | None = None
     compile: bool = False
     fused_optimizer: bool = False
+    tune_malloc: bool = True
     log_every: int = 50
     checkpoint_every: int = 1000
     keep_last: int = 2
@@ -84,10 +89,11 @@ class TrainerConfig(DictFields):
             _positive(name, getattr(self, name), integer=True)
         if self.keep_every is not None:
             _positive("keep_every", self.keep_every, integer=True)
-        if not isinstance(self.fused_optimizer, bool):
-            raise ValueError(
-                f"TrainerConfig.fused_optimizer must be true or false, got {self.fused_optimizer!r}"
-            )
+        for name in ("fused_optimizer", "tune_malloc"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(
+                    f"TrainerConfig.{name} must be true or false, got {getattr(self, name)!r}"
+                )
         if self.amp not in AMP_MODES:
             raise ValueError(f"TrainerConfig.amp must be one of {AMP_MODES}, got {self.amp!r}")
 

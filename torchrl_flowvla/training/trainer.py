@@ -42,6 +42,7 @@ from torchrl_flowvla.training.checkpoint import (
     set_rng_state,
 )
 from torchrl_flowvla.training.config import TrainerConfig
+from torchrl_flowvla.training.host import tune_malloc
 from torchrl_flowvla.training.prefetch import Prefetcher
 from torchrl_flowvla.training.schedules import warmup_cosine
 from torchrl_flowvla.training.sources import BatchSource
@@ -274,6 +275,8 @@ class Trainer:
     def fit(self, *, stop_after: int | None = None) -> list[dict]:
         """Trains until ``config.steps`` (or ``stop_after`` more steps, for tests)."""
         cfg = self.config
+        if cfg.tune_malloc:
+            tune_malloc()  # glibc's thresholds fixed: no page faults in a step's tensors
         prefetcher = Prefetcher(self.source, self.prefetch)
         bar = tqdm(
             total=cfg.steps, initial=self.step, desc="train", unit="step", disable=not self.progress

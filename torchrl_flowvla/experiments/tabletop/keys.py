@@ -41,6 +41,7 @@ def run_key(cfg: DictConfig, dataset: Mapping) -> str:
     keep["data"].pop("dart_noise", None)
     keep["train"].pop("stop_after")
     keep["train"].pop("keep_every", None)  # which checkpoints stay on disk, not the weights
+    keep["train"].pop("tune_malloc", None)  # where the host's memory comes from, not the weights
     if keep["data"].get("early_steps", 0) == 0 or keep["data"].get("early_weight", 1) == 1:
         keep["data"].pop("early_steps", None)  # either one at its off value: weighting off
         keep["data"].pop("early_weight", None)
