@@ -20,7 +20,9 @@ machine three modes that change nothing computed all read 1.09-1.11x over it). E
 ratio to fp32 is the geometric mean of its paired step-time ratios, with a 95% bootstrap
 interval and an exact sign test's p-value; each loss draws from its own seeded generator,
 so the mean losses compare. ``rounds`` is not used. A mode may be a stack of modes joined by
-``+`` (``bf16_encoders+fused_adamw``): all of them at once.
+``+`` (``bf16_encoders+fused_adamw``): all of them at once. ``flash_fp32`` (not in the
+default ``modes``; with ``bf16`` only) runs the head's attention under CPU autocast as fp32
+SDPA, as it ran before it was written out (``components/heads.py``).
 
     python benchmarks/step_speed.py data=/tmp/demos_v2 steps=40 threads=1
     python benchmarks/step_speed.py data=D configs=[cpu] modes=[fp32,compile]   # a subset
@@ -39,6 +41,7 @@ import time
 import torch
 
 from torchrl_flowvla.cli import REQUIRED, script_options
+from torchrl_flowvla.components import heads
 from torchrl_flowvla.components.encoders import WordTokenizer
 from torchrl_flowvla.data.tabletop_dataset import TabletopDemos
 from torchrl_flowvla.evaluation.statistics import mcnemar_exact, paired_bootstrap
@@ -64,6 +67,7 @@ MODES = (
     "compile",
     "compile_loss",
     "sdpa_math",  # the head's attention through SDPA's math backend, not CPU flash attention
+    "flash_fp32",  # under CPU autocast, the head's attention as fp32 SDPA (before 2026-12-24)
     "fused_adamw",  # AdamW(fused=True): one kernel over every parameter
     "foreach_adamw",  # AdamW(foreach=True): the multi-tensor path
     "flush_denormal",  # torch.set_flush_denormal(True)
@@ -130,9 +134,11 @@ def make_mode(demos, overrides, mode, batches, *, own_draws=False):
             module.compile()
     forward = torch.compile(loss) if "compile_loss" in parts else loss
     flush = "flush_denormal" in parts
+    attention = _fp32_sdpa if "flash_fp32" in parts else LIBRARY_ATTENTION
 
     def step(batch):
         torch.set_flush_denormal(flush)
+        heads._attention = attention
         opt.zero_grad(set_to_none=True)
         with ctx():
             out = forward(batch)["loss_flow"]
@@ -142,6 +148,19 @@ def make_mode(demos, overrides, mode, batches, *, own_draws=False):
         return float(out.detach())
 
     return step, batches, sum(p.numel() for p in policy.parameters())
+
+
+LIBRARY_ATTENTION = heads._attention
+
+
+def _fp32_sdpa(q, k, v, mask, dropout_p):
+    """The head's attention as it ran under CPU autocast before it was written out: SDPA
+    (CPU flash attention) on fp32 copies of q, k and v."""
+    sdpa = torch.nn.functional.scaled_dot_product_attention
+    if q.device.type != "cpu" or not torch.is_autocast_enabled("cpu"):
+        return sdpa(q, k, v, attn_mask=mask, dropout_p=dropout_p)
+    with torch.autocast("cpu", enabled=False):
+        return sdpa(q.float(), k.float(), v.float(), attn_mask=mask, dropout_p=dropout_p)
 
 
 def run_mode(demos, overrides, mode, batches, steps):
@@ -156,6 +175,7 @@ def run_mode(demos, overrides, mode, batches, steps):
         losses.append(step(batches[(3 + i) % len(batches)]))
     rate = steps / (time.perf_counter() - start)
     torch.set_flush_denormal(False)
+    heads._attention = LIBRARY_ATTENTION
     return rate, sum(losses) / len(losses), n
 
 
@@ -182,6 +202,7 @@ def run_paired(demos, overrides, modes, batch_sets, base, steps):
             times[mode].append(time.perf_counter() - t0)
             losses[mode].append(loss)
     torch.set_flush_denormal(False)
+    heads._attention = LIBRARY_ATTENTION
     return {m: (times[m], losses[m], built[m][2]) for m in modes}
 
 
@@ -216,7 +237,7 @@ def main():
             "batch_size": 64,
             "out": None,
             "configs": list(CONFIGS),
-            "modes": [m for m in MODES if m != "compile_loss"],
+            "modes": [m for m in MODES if m not in ("compile_loss", "flash_fp32")],
             "paired": False,
         },
         __doc__,
