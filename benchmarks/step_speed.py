@@ -22,7 +22,9 @@ interval and an exact sign test's p-value; each loss draws from its own seeded g
 so the mean losses compare. ``rounds`` is not used. A mode may be a stack of modes joined by
 ``+`` (``bf16_encoders+fused_adamw``): all of them at once. ``flash_fp32`` (not in the
 default ``modes``; with ``bf16`` only) runs the head's attention under CPU autocast as fp32
-SDPA, as it ran before it was written out (``components/heads.py``).
+SDPA, as it ran before it was written out (``components/heads.py``). ``tune_malloc=true``
+(the default, as in the Trainer) fixes glibc's malloc thresholds first
+(``benchmarks/malloc_speed.py`` measures what that does).
 
     python benchmarks/step_speed.py data=/tmp/demos_v2 steps=40 threads=1
     python benchmarks/step_speed.py data=D configs=[cpu] modes=[fp32,compile]   # a subset
@@ -46,6 +48,7 @@ from torchrl_flowvla.components.encoders import WordTokenizer
 from torchrl_flowvla.data.tabletop_dataset import TabletopDemos
 from torchrl_flowvla.evaluation.statistics import mcnemar_exact, paired_bootstrap
 from torchrl_flowvla.policies import FlowVLAConfig, FlowVLAPolicy
+from torchrl_flowvla.training.host import tune_malloc
 
 CONFIGS = {  # short name (the ``configs`` option) -> FlowVLAConfig overrides
     "cpu": {},
@@ -239,6 +242,7 @@ def main():
             "configs": list(CONFIGS),
             "modes": [m for m in MODES if m not in ("compile_loss", "flash_fp32")],
             "paired": False,
+            "tune_malloc": True,  # as the Trainer does by default (training/host.py)
         },
         __doc__,
     )
@@ -253,6 +257,8 @@ def main():
         if getattr(args, name) < 1:
             raise SystemExit(f"{name} must be >= 1, got {getattr(args, name)}")
     torch.set_num_threads(args.threads)
+    malloc = tune_malloc() if args.tune_malloc else False
+    print(f"glibc malloc thresholds fixed (TrainerConfig.tune_malloc): {malloc}")
     demos = TabletopDemos(args.data)
     batch_sets = {}
     for size in sorted({batch_size_of(m, args.batch_size) for m in modes}):

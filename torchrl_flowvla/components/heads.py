@@ -163,7 +163,7 @@ def _attention(q, k, v, mask: torch.Tensor, dropout_p: float) -> torch.Tensor:
     under CPU autocast the attention is written out: its two matmuls in the autocast dtype
     and the masked softmax in fp32 (:func:`_cpu_autocast_attention`), with dropout through
     fp32 SDPA. Elsewhere (fp32, or CUDA autocast) the call is unchanged.
-    (benchmarks/README.md, "bf16 with the attention in fp32".)"""
+    (benchmarks/README.md, "The attention written out".)"""
     sdpa = nn.functional.scaled_dot_product_attention
     if q.device.type != "cpu" or not torch.is_autocast_enabled("cpu"):
         return sdpa(q, k, v, attn_mask=mask, dropout_p=dropout_p)
@@ -175,9 +175,10 @@ def _attention(q, k, v, mask: torch.Tensor, dropout_p: float) -> torch.Tensor:
 
 def _cpu_autocast_attention(q, k, v, mask: torch.Tensor) -> torch.Tensor:
     """Softmax attention under CPU autocast: ``q k^T / sqrt(d)`` and ``p v`` run in the
-    autocast dtype, the masked softmax in fp32. Forward plus backward at the cpu preset's
-    prefix shape ([64, 4, 57, 16]) 4.1 against 5.0 ms for fp32 flash attention. ``mask``: bool,
-    True = may attend; every row must allow one key (the head's masks do)."""
+    autocast dtype, the masked softmax in fp32: with glibc's allocator tuned (as the Trainer
+    does), a cpu-preset bf16 step 1.455x fp32 against 1.384x with fp32 SDPA here
+    (benchmarks/README.md). ``mask``: bool, True = may attend; every row must allow one key
+    (the head's masks do)."""
     scores = torch.matmul(q, k.transpose(-2, -1) * q.shape[-1] ** -0.5)
     scores = torch.where(mask, scores, float("-inf"))
     return torch.matmul(torch.softmax(scores, dim=-1, dtype=torch.float32), v)

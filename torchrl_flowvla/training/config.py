@@ -31,7 +31,7 @@ class TrainerConfig(DictFields):
     (scaled by the same multiplier). ``ema_decay`` None disables the EMA. ``amp``: one of
     :data:`AMP_MODES` (``"bf16"``: autocast over the whole step); ``fused_optimizer``:
     ``AdamW(fused=True)``, one kernel over every parameter (on CPU, 1.02-1.03x a step of the
-    cpu preset; with ``amp="bf16"``, 1.33-1.37x a training: benchmarks/README.md).
+    cpu preset; with ``amp="bf16"``, 1.41-1.43x a training: benchmarks/README.md).
     ``tune_malloc`` (on by default): :meth:`Trainer.fit` first fixes glibc's malloc
     thresholds for the process (:func:`~torchrl_flowvla.training.host.tune_malloc`), which
     spares a CPU step thousands of page faults; it never changes what is computed, and it is
