@@ -1,5 +1,6 @@
-"""``tune_malloc``: glibc's thresholds fixed (a step's few-MB tensors stop faulting in fresh
-pages), bad values refused by name, the user's own malloc settings left alone."""
+"""``tune_malloc``: glibc's thresholds fixed (a step's large tensors come from the heap, not
+fresh mmaps whose pages fault in again), bad values refused by name, the user's own malloc
+settings left alone, and the Trainer calling it unless told not to."""
 
 from __future__ import annotations
 
@@ -40,38 +41,41 @@ def test_the_users_own_malloc_settings_win(monkeypatch):
     assert host.tune_malloc() is False
 
 
-_FAULTS = """
-import resource, sys, torch
+_MMAPPED = """
+import ctypes, sys, torch
 from torchrl_flowvla.training.host import tune_malloc
+
+class Mallinfo2(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd",
+                "usmblks", "fsmblks", "uordblks", "fordblks", "keepcost")]
+
+libc = ctypes.CDLL(None)
+libc.mallinfo2.restype = Mallinfo2
 if sys.argv[1] == "tuned":
     assert tune_malloc()
-sizes = [(1024, 1024), (1536, 1024), (1024, 1024), (2048, 1024)]  # 4-8 MB of floats
-for shape in sizes:  # the heap's first touch
-    torch.ones(shape)
-before = resource.getrusage(resource.RUSAGE_THREAD).ru_minflt
-for _ in range(10):
-    for shape in sizes:
-        torch.ones(shape)  # allocated, written, freed
-print(resource.getrusage(resource.RUSAGE_THREAD).ru_minflt - before)
+before = libc.mallinfo2().hblkhd  # bytes in mmapped blocks
+block = torch.empty(16 * 2**20)  # a 64 MB tensor, alive
+print(libc.mallinfo2().hblkhd - before)
 """
 
 
-@pytest.mark.skipif(not GLIBC, reason="glibc's allocator only")
-def test_a_tuned_process_reuses_its_heap_for_few_megabyte_tensors():
-    """Each in a fresh process (a test process's heap is fragmented by the tests before)."""
+@pytest.mark.skipif(
+    not GLIBC or not hasattr(ctypes.CDLL(None), "mallinfo2"), reason="glibc >= 2.33 only"
+)
+def test_a_tuned_process_takes_large_tensors_from_its_heap_not_fresh_mmaps():
+    """glibc as it starts maps every block over its mmap threshold afresh (the threshold
+    rises as blocks are freed, but never past 32 MB), so each such tensor's pages fault in
+    again; tuned, blocks up to 256 MiB come from the heap. Each case in a fresh process."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
     env.pop("GLIBC_TUNABLES", None)
-    env["OMP_NUM_THREADS"] = "1"  # the fills on the measured thread
-    faults = {}
+    mapped = {}
     for mode in ("default", "tuned"):
         out = subprocess.run(
-            [sys.executable, "-c", _FAULTS, mode], env=env, capture_output=True, text=True
+            [sys.executable, "-c", _MMAPPED, mode], env=env, capture_output=True, text=True
         )
         assert out.returncode == 0, out.stderr
-        faults[mode] = int(out.stdout.split()[-1])
-    # 10 rounds of 22 MB (about 5,600 pages): glibc as it starts faults thousands of them in
-    # again (about 7,000 on this machine); tuned, the heap is reused
-    assert faults["tuned"] < 100 and faults["default"] > 10 * faults["tuned"] + 1000, faults
+        mapped[mode] = int(out.stdout.split()[-1])
+    assert mapped["default"] >= 64 * 2**20 and mapped["tuned"] == 0, mapped
 
 
 def test_the_trainer_tunes_malloc_unless_told_not_to(monkeypatch):
