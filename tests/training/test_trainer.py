@@ -145,6 +145,21 @@ def test_resume_refuses_missing_corrupt_unsafe_and_other_checkpoints(tmp_path):
         trainer.resume()
 
 
+def test_a_checkpoint_from_before_a_later_field_resumes_at_its_default(tmp_path):
+    trainer, _ = make(tmp_path / "a")
+    trainer.fit(stop_after=5)
+    path = trainer.last_checkpoint()
+    ckpt = torch.load(path, weights_only=True)
+    assert "tune_malloc" not in ckpt["config"]["trainer"]  # never part of the identity
+    del ckpt["config"]["trainer"]["fused_optimizer"]  # as written before the field existed
+    ckpt["config"]["trainer"]["tune_malloc"] = False  # as written while it was in it
+    torch.save(ckpt, path)
+    assert make(tmp_path / "a")[0].resume() == 5
+    assert make(tmp_path / "a", tune_malloc=False)[0].resume() == 5  # the host's, not the run's
+    with pytest.raises(CheckpointError, match="fused_optimizer: checkpoint False != now True"):
+        make(tmp_path / "a", fused_optimizer=True)[0].resume()
+
+
 def test_prefetch_does_not_change_the_batches():
     on, head_on = make()
     on.prefetch = True

@@ -23,6 +23,7 @@ global RNG (model init, dropout) before building the model; the Trainer checkpoi
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import os
 import time
@@ -169,7 +170,10 @@ class Trainer:
 
     # -- checkpoints ------------------------------------------------------------------------
     def _identity(self) -> dict:
-        return {"trainer": self.config.to_dict(), **self.extra}
+        """What a checkpoint must match to resume: the config (less the fields that never
+        change the weights) and ``extra``."""
+        trainer = {k: v for k, v in self.config.to_dict().items() if k not in _NOT_IDENTITY}
+        return {"trainer": trainer, **self.extra}
 
     def checkpoint_dir(self) -> Path:
         if self.out_dir is None:
@@ -240,7 +244,8 @@ class Trainer:
     def resume(self, path: str | Path | None = None) -> int:
         """Restores everything from ``path`` (default: ``last``); returns the step."""
         ckpt = load_checkpoint(self.last_checkpoint() if path is None else path)
-        differences = config_diff(ckpt["config"], self._identity())
+        now = self._identity()
+        differences = config_diff(_with_later_defaults(ckpt["config"], now), now)
         if differences:
             raise CheckpointError(
                 "the checkpoint is from another model or config: " + "; ".join(differences)
@@ -349,6 +354,27 @@ class Trainer:
     def inference_model(self) -> nn.Module:
         """The weights to evaluate and ship: the EMA's averaged model, or the model itself."""
         return self.model if self.ema is None else self.ema.module
+
+
+#: TrainerConfig fields a checkpoint need not match: they never change the weights
+_NOT_IDENTITY = ("tune_malloc",)
+
+
+def _with_later_defaults(saved: dict, now: dict) -> dict:
+    """A checkpoint's identity ``saved`` read as the Trainer's identity ``now`` is: the
+    TrainerConfig fields added after it was written (it lacks them) at their defaults, which
+    is what the Trainer did before they existed, and without the fields outside the identity."""
+    trainer, current = saved.get("trainer"), now.get("trainer")
+    if not isinstance(trainer, dict) or not isinstance(current, dict):
+        return saved
+    defaults = {
+        f.name: f.default
+        for f in dataclasses.fields(TrainerConfig)
+        if f.default is not dataclasses.MISSING
+    }
+    trainer = {k: v for k, v in trainer.items() if k not in _NOT_IDENTITY}
+    later = {k: defaults[k] for k in current if k not in trainer and k in defaults}
+    return {**saved, "trainer": {**trainer, **later}}
 
 
 class _LossAdapter(nn.Module):
