@@ -156,6 +156,7 @@ def test_a_checkpoint_from_before_a_later_field_resumes_at_its_default(tmp_path)
     torch.save(ckpt, path)
     assert make(tmp_path / "a")[0].resume() == 5
     assert make(tmp_path / "a", tune_malloc=False)[0].resume() == 5  # the host's, not the run's
+    assert make(tmp_path / "a", keep_every=5)[0].resume() == 5  # which files stay, not weights
     with pytest.raises(CheckpointError, match="fused_optimizer: checkpoint False != now True"):
         make(tmp_path / "a", fused_optimizer=True)[0].resume()
 

@@ -109,9 +109,3 @@ class TrainerConfig(DictFields):
         if "betas" in values:
             values["betas"] = tuple(values["betas"])
         return cls(**values)
-
-    def to_dict(self) -> dict:
-        out = super().to_dict()
-        if out["keep_every"] is None:  # absent while unset: earlier checkpoints still resume
-            out.pop("keep_every")
-        return out

@@ -356,8 +356,9 @@ class Trainer:
         return self.model if self.ema is None else self.ema.module
 
 
-#: TrainerConfig fields a checkpoint need not match: they never change the weights
-_NOT_IDENTITY = ("tune_malloc",)
+#: TrainerConfig fields a checkpoint need not match: they never change the weights (which
+#: checkpoints stay on disk; where the host's memory comes from)
+_NOT_IDENTITY = ("keep_every", "tune_malloc")
 
 
 def _with_later_defaults(saved: dict, now: dict) -> dict:
